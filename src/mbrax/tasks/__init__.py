@@ -1,0 +1,34 @@
+"""Tasks: pure-JAX control problems and the Gymnasium bridge."""
+
+from __future__ import annotations
+
+from mbrax.tasks.base import Task, TaskState, make_task, rk4
+from mbrax.tasks.cartpole import cartpole_swingup
+from mbrax.tasks.pendulum import pendulum_swingup
+
+# name -> factory(**options) -> Task. Options every factory takes: process_noise, obs_noise.
+BUILTIN_TASKS = {
+    "cartpole-swingup": cartpole_swingup,
+    "pendulum-swingup": pendulum_swingup,
+}
+
+
+def make(name: str, *, process_noise: float = 0.0, obs_noise: float = 0.0) -> Task:
+    """Build a built-in pure-JAX task by name (see :data:`BUILTIN_TASKS`)."""
+    if name not in BUILTIN_TASKS:
+        raise ValueError(
+            f"unknown task '{name}'; built-in tasks: {', '.join(sorted(BUILTIN_TASKS))}"
+        )
+    return BUILTIN_TASKS[name](process_noise=process_noise, obs_noise=obs_noise)
+
+
+__all__ = [
+    "BUILTIN_TASKS",
+    "Task",
+    "TaskState",
+    "cartpole_swingup",
+    "make",
+    "make_task",
+    "pendulum_swingup",
+    "rk4",
+]

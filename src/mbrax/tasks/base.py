@@ -1,0 +1,117 @@
+"""The pure-JAX task protocol and helpers shared by the built-in tasks."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mbrax.types import Array, PRNGKey, RewardFn, TaskSpec, TerminationFn
+
+
+class TaskState(NamedTuple):
+    """State of a pure-JAX task: the physical state, a key for noise, and the step count."""
+
+    x: Array  # physical state [S]
+    key: PRNGKey
+    t: Array  # int32 step counter
+
+
+class Task(NamedTuple):
+    """A pure-JAX task: every function is jit- and vmap-able.
+
+    reset(key) -> (state, obs[D])
+    step(state, action[A]) -> (state, obs[D], reward[], terminated[])
+    reward(obs[D], action[A], next_obs[D]) -> [] and terminated(next_obs[D]) -> bool [],
+    callable by planners on predicted observations.
+    constraints(obs[D]) -> h[K] (safe where h >= 0), or None.
+    dynamics(x[S], action[A]) -> x'[S], the noise-free physics (used by the oracle planner).
+    observe(x[S]) -> obs[D], noise-free.
+    Actions are normalised to the spec's bounds (the built-in tasks use [-1, 1]).
+    """
+
+    spec: TaskSpec
+    reset: Callable
+    step: Callable
+    reward: RewardFn
+    terminated: TerminationFn
+    dynamics: Callable[[Array, Array], Array]
+    observe: Callable[[Array], Array]
+    constraints: Callable[[Array], Array] | None = None
+
+
+def rk4(f: Callable[[Array, Array], Array], x: Array, u: Array, dt: float, substeps: int) -> Array:
+    """Integrate dx/dt = f(x, u) over dt with ``substeps`` classical RK4 steps (u held)."""
+    h = dt / substeps
+
+    def one(x, _):
+        k1 = f(x, u)
+        k2 = f(x + 0.5 * h * k1, u)
+        k3 = f(x + 0.5 * h * k2, u)
+        k4 = f(x + h * k3, u)
+        return x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4), None
+
+    x, _ = jax.lax.scan(one, x, None, length=substeps)
+    return x
+
+
+def make_task(
+    *,
+    spec: TaskSpec,
+    dynamics: Callable[[Array, Array], Array],
+    observe: Callable[[Array], Array],
+    sample_initial: Callable[[PRNGKey], Array],
+    reward: RewardFn,
+    terminated: TerminationFn,
+    process_noise: float = 0.0,
+    obs_noise: float = 0.0,
+    constraints: Callable[[Array], Array] | None = None,
+) -> Task:
+    """Assemble a :class:`Task` from its physics.
+
+    Process noise adds ``process_noise * sqrt(dt) * N(0, I)`` to the state after each step
+    (a Brownian increment, so its size does not depend on dt); observation noise adds
+    ``obs_noise * N(0, I)`` to each observation. Both are off by default.
+    """
+    low = jnp.asarray(spec.act_low, jnp.float32)
+    high = jnp.asarray(spec.act_high, jnp.float32)
+
+    def _obs(x, key):
+        o = observe(x)
+        if obs_noise > 0.0:
+            o = o + obs_noise * jax.random.normal(key, o.shape, o.dtype)
+        return o
+
+    def reset(key: PRNGKey):
+        k_init, k_obs, k_state = jax.random.split(key, 3)
+        x = sample_initial(k_init)
+        state = TaskState(x=x, key=k_state, t=jnp.zeros((), jnp.int32))
+        return state, _obs(x, k_obs)
+
+    def step(state: TaskState, action: Array):
+        action = jnp.clip(action, low, high)
+        k_next, k_proc, k_obs = jax.random.split(state.key, 3)
+        x_next = dynamics(state.x, action)
+        if process_noise > 0.0:
+            x_next = x_next + process_noise * jnp.sqrt(spec.dt) * jax.random.normal(
+                k_proc, x_next.shape, x_next.dtype
+            )
+        # The reward is the true one, computed on noise-free observations.
+        next_obs_clean = observe(x_next)
+        next_obs = _obs(x_next, k_obs)
+        r = reward(observe(state.x), action, next_obs_clean)
+        done = terminated(next_obs_clean)
+        return TaskState(x=x_next, key=k_next, t=state.t + 1), next_obs, r, done
+
+    return Task(
+        spec=spec,
+        reset=reset,
+        step=step,
+        reward=reward,
+        terminated=terminated,
+        dynamics=dynamics,
+        observe=observe,
+        constraints=constraints,
+    )

@@ -1,0 +1,95 @@
+"""Cart-pole swing-up (PILCO / PETS setting), pure JAX.
+
+State x = [cart position p, cart velocity v, pole angle theta, angular velocity omega], with
+theta = 0 hanging down and theta = pi upright. The pole is a uniform rod of length l pivoting
+on the cart; the force acts on the cart against viscous friction b v. Equations of motion
+(Deisenroth & Rasmussen 2011, PILCO, cart-pole appendix), with M the cart and m the pole mass:
+
+    p''     = (2 m l w^2 sin th + 3 m g sin th cos th + 4 (F - b v)) / (4 (M + m) - 3 m cos^2 th)
+    theta'' = (-3 m l w^2 sin th cos th - 6 (M + m) g sin th - 6 (F - b v) cos th)
+              / (4 l (M + m) - 3 m l cos^2 th)
+
+Observation [p, v, sin th, cos th, omega]; action a in [-1, 1] scales the force F = 10 a N.
+Reward exp(-|tip - (0, l)|^2 / l^2) - 0.01 a^2, with tip = (p + l sin th, -l cos th).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mbrax.tasks.base import Task, make_task, rk4
+from mbrax.types import TaskSpec
+
+CART_MASS = 0.5
+POLE_MASS = 0.5
+POLE_LENGTH = 0.6
+FRICTION = 0.1
+GRAVITY = 9.82
+MAX_FORCE = 10.0
+
+
+def cartpole_derivative(x, a):
+    """dx/dt for the state [p, v, theta, omega] under normalised action a[1]."""
+    _, v, th, w = x[0], x[1], x[2], x[3]
+    force = MAX_FORCE * a[0]
+    m, mc, ln, g, b = POLE_MASS, CART_MASS, POLE_LENGTH, GRAVITY, FRICTION
+    s, c = jnp.sin(th), jnp.cos(th)
+    f_net = force - b * v
+    den = 4.0 * (mc + m) - 3.0 * m * c**2
+    p_dd = (2.0 * m * ln * w**2 * s + 3.0 * m * g * s * c + 4.0 * f_net) / den
+    th_dd = (-3.0 * m * ln * w**2 * s * c - 6.0 * (mc + m) * g * s - 6.0 * f_net * c) / (ln * den)
+    return jnp.stack([v, p_dd, w, th_dd])
+
+
+def cartpole_energy(x):
+    """Mechanical energy (J) of the cart-pole; conserved without friction and force."""
+    _, v, th, w = x[0], x[1], x[2], x[3]
+    m, mc, ln, g = POLE_MASS, CART_MASS, POLE_LENGTH, GRAVITY
+    kinetic = 0.5 * (mc + m) * v**2 + 0.5 * m * ln * v * w * jnp.cos(th) + m * ln**2 * w**2 / 6.0
+    return kinetic - 0.5 * m * g * ln * jnp.cos(th)
+
+
+def cartpole_observe(x):
+    return jnp.stack([x[0], x[1], jnp.sin(x[2]), jnp.cos(x[2]), x[3]])
+
+
+def cartpole_tip(obs):
+    """Pole tip position (m) from an observation."""
+    return jnp.stack([obs[0] + POLE_LENGTH * obs[2], -POLE_LENGTH * obs[3]])
+
+
+def cartpole_reward(obs, action, next_obs):
+    del obs
+    d2 = jnp.sum((cartpole_tip(next_obs) - jnp.array([0.0, POLE_LENGTH])) ** 2)
+    return jnp.exp(-d2 / POLE_LENGTH**2) - 0.01 * jnp.sum(action**2)
+
+
+def cartpole_swingup(
+    *,
+    dt: float = 0.05,
+    episode_len: int = 200,
+    process_noise: float = 0.0,
+    obs_noise: float = 0.0,
+    init_noise: float = 0.02,
+    substeps: int = 4,
+) -> Task:
+    """The cart-pole swing-up task: start hanging down at rest (small noise), swing up, balance."""
+    spec = TaskSpec("cartpole-swingup", 5, 1, (-1.0,), (1.0,), episode_len, dt)
+
+    def dynamics(x, a):
+        return rk4(cartpole_derivative, x, a, dt, substeps)
+
+    def sample_initial(key):
+        return init_noise * jax.random.normal(key, (4,), jnp.float32)
+
+    return make_task(
+        spec=spec,
+        dynamics=dynamics,
+        observe=cartpole_observe,
+        sample_initial=sample_initial,
+        reward=cartpole_reward,
+        terminated=lambda next_obs: jnp.zeros((), bool),
+        process_noise=process_noise,
+        obs_noise=obs_noise,
+    )

@@ -1,0 +1,73 @@
+"""Shared types of mbrax: the ground floor every other module builds on.
+
+Shapes follow the convention ``N`` candidates, ``P`` particles, ``H`` horizon, ``E`` ensemble
+members, ``D`` observation size, ``A`` action size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+
+Array = jax.Array
+PRNGKey = jax.Array
+PyTree = Any
+
+# objective(key, actions[N, H, A]) -> (returns[N], violations[N]); larger returns are better,
+# violations count constraint breaches (zero for a task without constraints).
+Objective = Callable[[PRNGKey, Array], tuple[Array, Array]]
+# reward(obs[D], action[A], next_obs[D]) -> scalar
+RewardFn = Callable[[Array, Array, Array], Array]
+# terminated(next_obs[D]) -> bool scalar
+TerminationFn = Callable[[Array], Array]
+
+
+class TaskSpec(NamedTuple):
+    """Static facts of a task. Bounds are tuples so the spec is hashable (a static jit arg)."""
+
+    name: str
+    obs_dim: int
+    act_dim: int
+    act_low: tuple[float, ...]
+    act_high: tuple[float, ...]
+    episode_len: int
+    dt: float
+
+
+class Transition(NamedTuple):
+    """One real step (or a batch of them, with leading axes).
+
+    obs[D], action[A], reward[], next_obs[D], terminated[] (bool: the MDP ended),
+    truncated[] (bool: the episode was cut by a time limit), episode[] (int32 episode id).
+    """
+
+    obs: Array
+    action: Array
+    reward: Array
+    next_obs: Array
+    terminated: Array
+    truncated: Array
+    episode: Array
+
+
+class PlanInfo(NamedTuple):
+    """What a planner reports about one planning call (scalars)."""
+
+    best_return: Array  # best predicted return among the evaluated candidates
+    mean_return: Array  # mean predicted return of the final population
+    violations: Array  # predicted constraint violations of the returned plan
+
+
+class Planner(NamedTuple):
+    """A sampling planner: a pair of pure functions built by a factory.
+
+    ``init() -> state`` builds the first planner state (the warm start lives in it).
+    ``plan(state, key, obs, objective) -> (actions[H, A], new_state, PlanInfo)``: the returned
+    state already holds the previous solution shifted by one step, ready for the next call.
+    ``obs`` is passed through for planners that want it; the objective already knows it.
+    """
+
+    init: Callable[[], PyTree]
+    plan: Callable[[PyTree, PRNGKey, Array, Objective], tuple[Array, PyTree, PlanInfo]]

@@ -32,3 +32,27 @@ __all__ = [
     "pendulum_swingup",
     "rk4",
 ]
+
+from mbrax.tasks.gym_bridge import (  # noqa: E402
+    GymTask,
+    JaxTaskEnv,
+    make_gym_task,
+    register_jax_tasks_with_gymnasium,
+)
+from mbrax.tasks.gym_rewards import (  # noqa: E402
+    GYM_REWARDS,
+    GymRewardEntry,
+    get_gym_reward,
+    register_gym_reward,
+)
+
+__all__ += [
+    "GYM_REWARDS",
+    "GymRewardEntry",
+    "GymTask",
+    "JaxTaskEnv",
+    "get_gym_reward",
+    "make_gym_task",
+    "register_gym_reward",
+    "register_jax_tasks_with_gymnasium",
+]

@@ -1,0 +1,1 @@
+"""Algorithms: each file composes models, rollouts, planners (and later policies, safety)."""

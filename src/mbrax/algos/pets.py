@@ -1,0 +1,322 @@
+"""PETS: probabilistic ensembles with trajectory sampling (Chua et al. 2018).
+
+The loop: a few episodes of uniformly random actions, then repeat: fit the ensemble on all the
+data so far, run one MPC episode that replans at every step through the model, add the
+episode's transitions (data aggregation: the model improves where the controller goes).
+
+On a pure-JAX task a whole MPC episode (plan, step, record, for every step) is one compiled
+``lax.scan``; on a Gymnasium env the planner is one jitted call per step. The model params are
+arguments of the compiled functions, so nothing recompiles after the first episode.
+
+With ``model="oracle"`` the same planner plans through the task's true, noise-free dynamics:
+the reference every learned-model result is stated against.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init
+from mbrax.models.ensemble import EnsembleParams, ModelConfig, make_model
+from mbrax.models.fit import FitConfig, FitResult, fit
+from mbrax.planners import make_planner
+from mbrax.rollout import METHODS, model_objective, oracle_objective
+from mbrax.tasks.base import Task
+from mbrax.types import Planner, TaskSpec, Transition
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """The MPC planner and its main hyperparameters (unused ones are ignored by a planner)."""
+
+    name: Literal["cem", "icem", "mppi", "random"] = "icem"
+    horizon: int = 25
+    population: int = 250
+    iterations: int = 3
+    elites: int = 25
+    momentum: float = 0.1
+    beta: float = 2.0  # iCEM colored-noise exponent
+    decay: float = 1.25  # iCEM population decay per iteration
+    keep_elites: float = 0.3  # iCEM share of elites kept
+    temperature: float = 1.0  # MPPI
+    noise_std: float = 0.5  # MPPI sampling std (in action units)
+
+    def __post_init__(self):
+        for name in ("horizon", "population", "iterations", "elites"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"planner {name} must be positive, got {getattr(self, name)}")
+        if self.name not in ("cem", "icem", "mppi", "random"):
+            raise ValueError(
+                f"unknown planner '{self.name}'; choose one of: cem, icem, mppi, random"
+            )
+
+
+@dataclass(frozen=True)
+class PETSConfig:
+    """Everything a PETS run needs besides the task."""
+
+    episodes: int = 15  # real episodes, the random seed episodes included
+    seed_episodes: int = 1
+    model: Literal["learned", "oracle"] = "learned"
+    propagation: Literal["ts1", "tsinf", "mean", "all"] = "tsinf"
+    particles: int = 5
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    ensemble: ModelConfig = field(
+        default_factory=lambda: ModelConfig(kind="gaussian", members=5, hidden=(200, 200, 200))
+    )
+    fitting: FitConfig = field(default_factory=lambda: FitConfig(max_epochs=40, patience=5))
+
+    def __post_init__(self):
+        if self.episodes <= 0:
+            raise ValueError(f"episodes must be positive, got {self.episodes}")
+        if self.seed_episodes < 0:
+            raise ValueError(f"seed episodes must be non-negative, got {self.seed_episodes}")
+        if self.particles <= 0:
+            raise ValueError(f"particles must be positive, got {self.particles}")
+        if self.propagation not in METHODS:
+            raise ValueError(
+                f"unknown propagation '{self.propagation}'; choose one of: {', '.join(METHODS)}"
+            )
+        if self.model not in ("learned", "oracle"):
+            raise ValueError(f"unknown model '{self.model}'; choose learned or oracle")
+        n_used = self.ensemble.members if self.fitting.elites is None else self.fitting.elites
+        if self.propagation in ("ts1", "tsinf") and self.particles % n_used:
+            raise ValueError(
+                f"particles ({self.particles}) must be a multiple of the members used ({n_used})"
+            )
+
+
+def build_planner(cfg: PlannerConfig, spec: TaskSpec) -> Planner:
+    common = dict(horizon=cfg.horizon, low=spec.act_low, high=spec.act_high)
+    if cfg.name == "cem":
+        kw = dict(population=cfg.population, elites=cfg.elites, iterations=cfg.iterations,
+                  momentum=cfg.momentum)  # fmt: skip
+    elif cfg.name == "icem":
+        kw = dict(population=cfg.population, elites=cfg.elites, iterations=cfg.iterations,
+                  momentum=cfg.momentum, beta=cfg.beta, decay=cfg.decay,
+                  keep_elites=cfg.keep_elites)  # fmt: skip
+    elif cfg.name == "mppi":
+        kw = dict(population=cfg.population, iterations=cfg.iterations,
+                  temperature=cfg.temperature, noise_std=cfg.noise_std)  # fmt: skip
+    else:
+        kw = dict(population=cfg.population)
+    return make_planner(cfg.name, **common, **kw)
+
+
+class EpisodeResult(NamedTuple):
+    transitions: Transition  # fields [T, ...] (numpy)
+    ret: float
+    plan_ms: float  # mean wall time per step of the episode (planning dominates it)
+    wall_s: float
+
+
+class NonFiniteObservation(RuntimeError):
+    """The environment returned a NaN or infinite observation."""
+
+
+class PETS:
+    """A PETS run on one task. Methods are the loop's steps; :meth:`run` does the whole loop.
+
+    Every piece of state the loop carries is explicit: ``params``, ``elites``, ``buffer``,
+    ``key`` and the metrics rows, so a caller (the CLI, a test) can inspect and save it.
+    """
+
+    def __init__(self, task, cfg: PETSConfig, *, seed: int = 0):
+        self.task = task
+        self.cfg = cfg
+        self.spec: TaskSpec = task.spec
+        self.is_jax = isinstance(task, Task)
+        spec = self.spec
+        self.model = make_model(cfg.ensemble, spec.obs_dim, spec.act_dim)
+        self.planner = build_planner(cfg.planner, spec)
+        self.key = jax.random.PRNGKey(seed)
+        self.key, k_init = jax.random.split(self.key)
+        self.params: EnsembleParams = self.model.init(k_init)
+        n_used = cfg.ensemble.members if cfg.fitting.elites is None else cfg.fitting.elites
+        self.elites = jnp.arange(n_used)
+        self.buffer: ReplayBuffer = buffer_init(
+            cfg.episodes * spec.episode_len, spec.obs_dim, spec.act_dim
+        )
+        self.last_fit: FitResult | None = None
+        self.episode = 0
+        self._compiled: dict[str, Callable] = {}
+
+    # -- pieces ------------------------------------------------------------------------------
+
+    def _objective(self, params, members, obs, true_x=None):
+        task, cfg = self.task, self.cfg
+        constraints = getattr(task, "constraints", None)
+        if cfg.model == "oracle":
+            return oracle_objective(task.dynamics, task.observe, true_x, reward_fn=task.reward,
+                                    terminated_fn=task.terminated,
+                                    constraints_fn=constraints)  # fmt: skip
+        return model_objective(self.model, params, obs, reward_fn=task.reward,
+                               terminated_fn=task.terminated, constraints_fn=constraints,
+                               method=cfg.propagation, particles=cfg.particles,
+                               members=members)  # fmt: skip
+
+    def _jax_episode_fn(self, random_actions: bool):
+        """A compiled function running one whole episode of the pure-JAX task."""
+        name = f"episode_random={random_actions}"
+        if name in self._compiled:
+            return self._compiled[name]
+        task, planner, spec = self.task, self.planner, self.spec
+        low = jnp.asarray(spec.act_low, jnp.float32)
+        high = jnp.asarray(spec.act_high, jnp.float32)
+        ep_len = spec.episode_len
+
+        @jax.jit
+        def run(params, members, key, episode_id):
+            k_reset, k_steps = jax.random.split(key)
+            state, obs = task.reset(k_reset)
+            pstate = planner.init()
+
+            def step(carry, k):
+                state, obs, pstate = carry
+                if random_actions:
+                    action = jax.random.uniform(k, low.shape, minval=low, maxval=high)
+                else:
+                    objective = self._objective(params, members, obs, state.x)
+                    seq, pstate, _ = planner.plan(pstate, k, obs, objective)
+                    action = seq[0]
+                state2, obs2, r, done = task.step(state, action)
+                tr = Transition(obs, action, r, obs2, done, state2.t >= ep_len, episode_id)
+                return (state2, obs2, pstate), tr
+
+            keys = jax.random.split(k_steps, ep_len)
+            _, trs = jax.lax.scan(step, (state, obs, pstate), keys)
+            return trs
+
+        self._compiled[name] = run
+        return run
+
+    def _gym_plan_fn(self):
+        if "plan" not in self._compiled:
+            planner = self.planner
+
+            @jax.jit
+            def plan(params, members, pstate, key, obs):
+                objective = self._objective(params, members, obs)
+                seq, pstate, _ = planner.plan(pstate, key, obs, objective)
+                return seq[0], pstate
+
+            self._compiled["plan"] = plan
+        return self._compiled["plan"]
+
+    def collect(self, random_actions: bool) -> EpisodeResult:
+        """Run one real episode (random actions, or MPC through the current model)."""
+        self.key, k_ep = jax.random.split(self.key)
+        t0 = time.perf_counter()
+        if self.is_jax:
+            run = self._jax_episode_fn(random_actions)
+            trs = run(self.params, self.elites, k_ep, jnp.int32(self.episode))
+            trs = jax.tree.map(np.asarray, trs)
+            trs = self._check_finite(trs)
+            # a pure-JAX episode runs to its end; the reward stops counting after termination
+            alive = np.cumprod(np.concatenate([[1.0], 1.0 - trs.terminated[:-1]]))
+            ret = float(np.sum(trs.reward * alive))
+        else:
+            trs, ret = self._gym_episode(k_ep, random_actions)
+        wall = time.perf_counter() - t0
+        steps = trs.obs.shape[0]
+        return EpisodeResult(trs, ret, 1e3 * wall / max(steps, 1), wall)
+
+    def _gym_episode(self, key, random_actions):
+        env, spec = self.task, self.spec
+        low, high = np.asarray(spec.act_low), np.asarray(spec.act_high)
+        obs = env.reset(seed=int(jax.random.randint(key, (), 0, 2**31 - 1)))
+        pstate = self.planner.init()
+        plan = self._gym_plan_fn()
+        rows, ret = [], 0.0
+        rng = np.random.default_rng(int(jax.random.randint(key, (), 0, 2**31 - 1)))
+        for t in range(spec.episode_len):
+            key, k = jax.random.split(key)
+            if random_actions:
+                action = rng.uniform(low, high).astype(np.float32)
+            else:
+                action, pstate = plan(self.params, self.elites, pstate, k, jnp.asarray(obs))
+                action = np.asarray(action)
+            obs2, r, term, trunc = env.step(action)
+            trunc = trunc or t == spec.episode_len - 1
+            if not np.all(np.isfinite(obs2)):
+                self._save_partial(rows)
+                raise NonFiniteObservation(
+                    f"non-finite observation from the environment in episode {self.episode} "
+                    f"at step {t}"
+                )
+            rows.append((obs, action, r, obs2, term, trunc))
+            ret += float(r)
+            obs = obs2
+            if term or trunc:
+                break
+        trs = Transition(
+            obs=np.asarray([r[0] for r in rows], np.float32),
+            action=np.asarray([r[1] for r in rows], np.float32),
+            reward=np.asarray([r[2] for r in rows], np.float32),
+            next_obs=np.asarray([r[3] for r in rows], np.float32),
+            terminated=np.asarray([r[4] for r in rows], bool),
+            truncated=np.asarray([r[5] for r in rows], bool),
+            episode=np.full((len(rows),), self.episode, np.int32),
+        )
+        return trs, ret
+
+    def _check_finite(self, trs: Transition) -> Transition:
+        bad = ~np.all(np.isfinite(trs.next_obs), axis=-1)
+        if bad.any():
+            t = int(np.argmax(bad))
+            self._save_partial_transitions(jax.tree.map(lambda x: x[:t], trs))
+            raise NonFiniteObservation(
+                f"non-finite observation from the environment in episode {self.episode} at step {t}"
+            )
+        return trs
+
+    def _save_partial(self, rows):
+        if rows:
+            trs = Transition(*(np.asarray([r[i] for r in rows]) for i in range(6)),
+                             episode=np.full((len(rows),), self.episode, np.int32))  # fmt: skip
+            self._save_partial_transitions(trs)
+
+    def _save_partial_transitions(self, trs: Transition):
+        if trs.obs.shape[0]:
+            self.buffer = buffer_add(self.buffer, trs)
+
+    def add(self, trs: Transition) -> None:
+        self.buffer = buffer_add(self.buffer, jax.tree.map(jnp.asarray, trs))
+
+    def fit_model(self) -> FitResult:
+        self.key, k_fit = jax.random.split(self.key)
+        self.params, res = fit(self.model, self.params, self.buffer, k_fit, self.cfg.fitting)
+        self.elites = jnp.asarray(np.sort(res.elites), jnp.int32)
+        self.last_fit = res
+        return res
+
+    def run_episode(self) -> dict:
+        """One iteration of the loop: fit (after the seed episodes), collect, add. Returns the
+        metrics row of the episode."""
+        t0 = time.perf_counter()
+        random_actions = self.episode < self.cfg.seed_episodes
+        fit_s, loss, epochs = 0.0, float("nan"), 0
+        if not random_actions and self.cfg.model == "learned":
+            t_fit = time.perf_counter()
+            res = self.fit_model()
+            fit_s, loss, epochs = time.perf_counter() - t_fit, res.elite_mse, res.epochs
+        ep = self.collect(random_actions)
+        self.add(ep.transitions)
+        self.episode += 1
+        return {
+            "episode": self.episode,
+            "env_steps": int(self.buffer.size),
+            "return": ep.ret,
+            "model_holdout_loss": loss,
+            "plan_ms": float("nan") if random_actions else ep.plan_ms,
+            "fit_s": fit_s,
+            "fit_epochs": epochs,
+            "episode_s": time.perf_counter() - t0,
+        }

@@ -1,0 +1,173 @@
+"""Ensembles of MLP dynamics models: deterministic (MSE) or heteroskedastic Gaussian (NLL).
+
+An ensemble is one params pytree whose leaves carry a leading member axis ``E``; the model
+functions are written for one member and one example, and callers batch with ``jax.vmap``
+(over members, XLA turns each layer into one batched matmul for the whole ensemble).
+
+The network maps the normalised input ``z = (concat(obs, action) - mu_in) / sigma_in`` to the
+normalised state difference ``(obs' - obs - mu_out) / sigma_out`` (and, optionally, the reward
+and a termination logit). The Gaussian head bounds its log-variance softly between learned
+limits, as in Chua et al. 2018 (PETS, appendix A.1):
+
+    logvar = max_lv - softplus(max_lv - raw);  logvar = min_lv + softplus(logvar - min_lv)
+
+Normalisation statistics live in the params, so a saved model predicts on its own.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mbrax.data.normalizer import Normalizer
+from mbrax.types import Array, PRNGKey
+
+ACTIVATIONS = {"silu": jax.nn.silu, "relu": jax.nn.relu, "tanh": jnp.tanh, "elu": jax.nn.elu}
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of a dynamics-model ensemble."""
+
+    kind: Literal["gaussian", "deterministic"] = "gaussian"
+    members: int = 5
+    hidden: tuple[int, ...] = (200, 200, 200)
+    activation: str = "silu"
+    learn_reward: bool = False  # a reward head, for tasks whose reward is not given
+    learn_termination: bool = False  # a termination head (logit), trained with cross-entropy
+
+    def __post_init__(self):
+        if self.kind not in ("gaussian", "deterministic"):
+            raise ValueError(f"unknown model kind '{self.kind}'; choose gaussian or deterministic")
+        if self.members <= 0:
+            raise ValueError(f"ensemble members must be positive, got {self.members}")
+        if any(h <= 0 for h in self.hidden):
+            raise ValueError(f"hidden sizes must be positive, got {self.hidden}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(
+                f"unknown activation '{self.activation}'; choose one of {sorted(ACTIVATIONS)}"
+            )
+
+
+class EnsembleParams(NamedTuple):
+    """Every leaf has a leading member axis [E, ...]. ``G = obs_dim + learn_reward``."""
+
+    layers: tuple[tuple[Array, Array], ...]  # (W[E, in, out], b[E, out]) per layer
+    max_logvar: Array  # [E, G] (Gaussian head)
+    min_logvar: Array  # [E, G]
+    noise_logvar: Array  # [E, G] fixed log-variance of a deterministic model (holdout MSE)
+    in_norm: Normalizer  # [E, obs_dim + act_dim]
+    out_norm: Normalizer  # [E, G]
+
+
+class ModelOutput(NamedTuple):
+    """One member's prediction for one example."""
+
+    mean: Array  # [D] mean of the next observation
+    var: Array  # [D] its variance (aleatoric)
+    reward: Array  # [] predicted reward (0 without a reward head)
+    reward_var: Array  # []
+    term_logit: Array  # [] termination logit (-inf without a termination head)
+    mu_norm: Array  # [G] normalised predicted difference (for losses)
+    logvar_norm: Array  # [G] its normalised log-variance
+
+
+class DynamicsModel(NamedTuple):
+    """Functions of one model family; build with :func:`make_model`.
+
+    init(key) -> EnsembleParams
+    forward(member_params, obs[D], action[A]) -> ModelOutput
+    predict(member_params, obs[D], action[A], *, key=None) -> (mean[D], var[D]); with a key,
+        ``mean`` is a sample of the next observation instead (aleatoric noise drawn).
+    """
+
+    config: ModelConfig
+    obs_dim: int
+    act_dim: int
+    init: object
+    forward: object
+    predict: object
+
+
+def member(params: EnsembleParams, e) -> EnsembleParams:
+    """The params of member ``e`` (no member axis)."""
+    return jax.tree.map(lambda x: x[e], params)
+
+
+@functools.lru_cache(maxsize=None)
+def make_model(config: ModelConfig, obs_dim: int, act_dim: int) -> DynamicsModel:
+    """Build the model functions for ``config``. Cached: the same arguments give the same
+    function objects, so jitted callers compile once."""
+    g = obs_dim + int(config.learn_reward)
+    gaussian = config.kind == "gaussian"
+    n_out = g * (2 if gaussian else 1) + int(config.learn_termination)
+    act = ACTIVATIONS[config.activation]
+    sizes = (obs_dim + act_dim, *config.hidden, n_out)
+
+    def init(key: PRNGKey) -> EnsembleParams:
+        e = config.members
+        keys = jax.random.split(key, len(sizes) - 1)
+        layers = []
+        for k, (fan_in, fan_out) in zip(keys, zip(sizes[:-1], sizes[1:], strict=True), strict=True):
+            # truncated-normal init with std 1 / (2 sqrt(fan_in)), as in PETS
+            w = jax.random.truncated_normal(k, -2.0, 2.0, (e, fan_in, fan_out), jnp.float32)
+            layers.append((w / (2.0 * jnp.sqrt(fan_in)), jnp.zeros((e, fan_out), jnp.float32)))
+        return EnsembleParams(
+            layers=tuple(layers),
+            max_logvar=jnp.full((e, g), 0.5, jnp.float32),
+            min_logvar=jnp.full((e, g), -10.0, jnp.float32),
+            noise_logvar=jnp.zeros((e, g), jnp.float32),
+            in_norm=Normalizer(
+                jnp.zeros((e, obs_dim + act_dim), jnp.float32),
+                jnp.ones((e, obs_dim + act_dim), jnp.float32),
+            ),
+            out_norm=Normalizer(jnp.zeros((e, g), jnp.float32), jnp.ones((e, g), jnp.float32)),
+        )
+
+    def forward(p: EnsembleParams, obs: Array, action: Array) -> ModelOutput:
+        in_norm = jax.lax.stop_gradient(p.in_norm)
+        out_norm = jax.lax.stop_gradient(p.out_norm)
+        h = (jnp.concatenate([obs, action]) - in_norm.mean) / in_norm.std
+        for w, b in p.layers[:-1]:
+            h = act(h @ w + b)
+        w, b = p.layers[-1]
+        raw = h @ w + b
+        mu = raw[:g]
+        if gaussian:
+            lv = p.max_logvar - jax.nn.softplus(p.max_logvar - raw[g : 2 * g])
+            lv = p.min_logvar + jax.nn.softplus(lv - p.min_logvar)
+        else:
+            lv = jax.lax.stop_gradient(p.noise_logvar)
+        delta = out_norm.mean + out_norm.std * mu
+        var = out_norm.std**2 * jnp.exp(lv)
+        if config.learn_reward:
+            reward, reward_var = delta[obs_dim], var[obs_dim]
+        else:
+            reward, reward_var = jnp.zeros(()), jnp.zeros(())
+        term_logit = raw[-1] if config.learn_termination else jnp.full((), -jnp.inf)
+        return ModelOutput(
+            mean=obs + delta[:obs_dim],
+            var=var[:obs_dim],
+            reward=reward,
+            reward_var=reward_var,
+            term_logit=term_logit,
+            mu_norm=mu,
+            logvar_norm=lv,
+        )
+
+    def predict(p: EnsembleParams, obs: Array, action: Array, *, key: PRNGKey | None = None):
+        out = forward(p, obs, action)
+        if key is None:
+            return out.mean, out.var
+        return out.mean + jnp.sqrt(out.var) * jax.random.normal(key, out.mean.shape), out.var
+
+    return DynamicsModel(config, obs_dim, act_dim, init, forward, predict)
+
+
+def ensemble_predict(model: DynamicsModel, params: EnsembleParams, obs: Array, action: Array):
+    """Every member's (mean[E, D], var[E, D]) for one example."""
+    return jax.vmap(lambda p: model.predict(p, obs, action))(params)

@@ -1,0 +1,292 @@
+"""Fitting an ensemble on a replay buffer: bootstrap, holdout, early stopping, elites.
+
+Every member trains on its own bootstrap resample of the training windows; a random
+holdout share of the data scores the members after each epoch, and each member keeps the
+params of its best holdout epoch. Training stops when no member has improved its holdout
+error by more than ``min_improvement`` (relative) for ``patience`` epochs.
+
+One epoch is one compiled call (a ``fori_loop`` over minibatches whose count follows the data
+size), and the buffer has a fixed capacity, so a fit compiles once for the whole run.
+
+The multi-step loss (``horizon > 1``) rolls each member out on its own mean predictions for
+``horizon`` steps along real trajectories and scores every step against the real states, with
+gradients through the whole rollout: the remedy for compounding error of Venkatraman et al. 2015
+("Improving multi-step prediction of learned time series models") and the lecture's horizon
+losses. With ``horizon = 1`` it is the usual one-step loss.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from mbrax.data.buffer import ReplayBuffer, sequence_starts, valid_mask
+from mbrax.data.normalizer import fit_normalizer
+from mbrax.models.ensemble import DynamicsModel, EnsembleParams, ModelConfig, make_model
+from mbrax.types import Array, PRNGKey
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """How to fit an ensemble."""
+
+    learning_rate: float = 1e-3
+    batch_size: int = 256
+    max_epochs: int = 100
+    patience: int = 5
+    min_improvement: float = 0.01  # relative holdout improvement that resets patience
+    holdout: float = 0.2  # share of the data held out for early stopping
+    weight_decay: float = 5e-5  # L2 on the weights, added to the loss
+    logvar_bound_weight: float = 0.01  # pulls the learned log-variance bounds together
+    elites: int | None = None  # members kept for planning; None keeps all
+    horizon: int = 1  # multi-step loss horizon (1 = one-step loss)
+    bootstrap: bool = True
+
+    def __post_init__(self):
+        for name in ("learning_rate", "batch_size", "max_epochs", "horizon"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0.0 <= self.holdout < 1.0:
+            raise ValueError(f"holdout must be in [0, 1), got {self.holdout}")
+        if self.patience < 1:
+            raise ValueError(f"patience must be at least 1, got {self.patience}")
+
+
+class FitData(NamedTuple):
+    obs: Array  # [C, k + 1, D] real observations along each window
+    action: Array  # [C, k, A]
+    reward: Array  # [C, k]
+    terminated: Array  # [C, k]
+    order: Array  # [C] window indices, training windows first
+    n_train: Array  # int32
+    holdout: Array  # [C] bool
+    boot: Array  # [E, C] per-member bootstrap resample (indices into the window axis)
+
+
+class FitResult(NamedTuple):
+    holdout_mse: np.ndarray  # [E] best normalised one-step holdout MSE of each member
+    elites: np.ndarray  # [K] member indices, best first
+    epochs: int
+    train_loss: float
+    diverged: bool  # a non-finite loss stopped training (the best finite params are kept)
+
+    @property
+    def elite_mse(self) -> float:
+        return float(np.mean(self.holdout_mse[self.elites]))
+
+
+def _window_loss(model: DynamicsModel, cfg: FitConfig, p: EnsembleParams, obs, act, rew, term):
+    """Loss of one member on one window (obs[k+1, D], act[k, A], rew[k], term[k])."""
+    gaussian = model.config.kind == "gaussian"
+    d = model.obs_dim
+
+    def step(o, xs):
+        a, o_next, r, t = xs
+        out = model.forward(p, o, a)
+        target = o_next - o
+        if model.config.learn_reward:
+            target = jnp.concatenate([target, r[None]])
+        target = (target - p.out_norm.mean) / p.out_norm.std
+        err2 = (out.mu_norm - target) ** 2
+        if gaussian:
+            nll = jnp.mean(err2 * jnp.exp(-out.logvar_norm) + out.logvar_norm)
+        else:
+            nll = jnp.mean(err2)
+        if model.config.learn_termination:
+            nll = nll + optax.sigmoid_binary_cross_entropy(out.term_logit, t.astype(jnp.float32))
+        mse = jnp.mean(err2[:d])
+        return out.mean, (nll, mse)
+
+    _, (nll, mse) = jax.lax.scan(step, obs[0], (act, obs[1:], rew, term))
+    return jnp.mean(nll), mse[0]
+
+
+def _member_loss(model, cfg, p, batch, weight):
+    losses, _ = jax.vmap(lambda *xs: _window_loss(model, cfg, p, *xs))(*batch)
+    loss = jnp.sum(losses * weight) / jnp.maximum(weight.sum(), 1.0)
+    loss = loss + cfg.weight_decay * sum(jnp.sum(w**2) for w, _ in p.layers)
+    if model.config.kind == "gaussian":
+        loss = loss + cfg.logvar_bound_weight * (jnp.sum(p.max_logvar) - jnp.sum(p.min_logvar))
+    return loss
+
+
+@functools.lru_cache(maxsize=None)
+def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
+    """Jitted (prepare, epoch, score) for one model and fit config; cached so a run compiles
+    them once."""
+    model = make_model(config, obs_dim, act_dim)
+    opt = optax.adam(cfg.learning_rate)
+    k = cfg.horizon
+    bsz = cfg.batch_size
+    n_members = config.members
+
+    @jax.jit
+    def prepare(params: EnsembleParams, buf: ReplayBuffer, key: PRNGKey):
+        d = buf.data
+        c = buf.capacity
+        valid = valid_mask(buf)
+        starts = sequence_starts(buf, k)
+        idx = (jnp.arange(c)[:, None] + jnp.arange(k)[None, :]) % c  # [C, k]
+        obs = jnp.concatenate([d.obs[idx], d.next_obs[idx[:, -1:]]], axis=1)
+        # normalisers from every valid transition
+        in_norm = fit_normalizer(jnp.concatenate([d.obs, d.action], axis=1), valid)
+        delta = d.next_obs - d.obs
+        if config.learn_reward:
+            delta = jnp.concatenate([delta, d.reward[:, None]], axis=1)
+        out_norm = fit_normalizer(delta, valid)
+        tile = lambda x: jnp.broadcast_to(x, (n_members, *x.shape))
+        params = params._replace(
+            in_norm=jax.tree.map(tile, in_norm), out_norm=jax.tree.map(tile, out_norm)
+        )
+        k_hold, k_boot = jax.random.split(key)
+        u = jax.random.uniform(k_hold, (c,))
+        holdout = starts & (u < cfg.holdout)
+        train = starts & ~holdout
+        # too little data for a holdout: score on the training windows instead
+        holdout = jnp.where(holdout.sum() == 0, train, holdout)
+        order = jnp.argsort(jnp.where(train, 0, 1), stable=True)
+        n_train = train.sum().astype(jnp.int32)
+        if cfg.bootstrap:
+            pos = jax.random.randint(k_boot, (n_members, c), 0, jnp.maximum(n_train, 1))
+        else:
+            pos = jnp.broadcast_to(jnp.arange(c), (n_members, c))
+        boot = order[pos]
+        data = FitData(obs, d.action[idx], d.reward[idx], d.terminated[idx], order, n_train,
+                       holdout, boot)  # fmt: skip
+        return params, data
+
+    def total_loss(params, batch, weight):
+        return jnp.sum(
+            jax.vmap(lambda p, *b: _member_loss(model, cfg, p, b, weight))(params, *batch)
+        )
+
+    @jax.jit
+    def epoch(params, opt_state, data: FitData, key: PRNGKey):
+        c = data.order.shape[0]
+        u = jax.random.uniform(key, (n_members, c))
+        u = jnp.where(jnp.arange(c)[None, :] < data.n_train, u, 2.0)
+        perm = jnp.argsort(u, axis=1)
+        perm = jnp.concatenate([perm, perm[:, :bsz]], axis=1)  # room for the last slice
+        n_batches = (data.n_train + bsz - 1) // bsz
+
+        def body(b, carry):
+            params, opt_state, total = carry
+            pos = jax.lax.dynamic_slice_in_dim(perm, b * bsz, bsz, axis=1)  # [E, B]
+            weight = (b * bsz + jnp.arange(bsz) < data.n_train).astype(jnp.float32)
+            idx = jnp.take_along_axis(data.boot, pos, axis=1)
+            batch = (data.obs[idx], data.action[idx], data.reward[idx], data.terminated[idx])
+            loss, grads = jax.value_and_grad(total_loss)(params, batch, weight)
+            updates, opt_state = opt.update(grads, opt_state, params)
+            return optax.apply_updates(params, updates), opt_state, total + loss
+
+        params, opt_state, total = jax.lax.fori_loop(
+            0, n_batches, body, (params, opt_state, jnp.zeros(()))
+        )
+        return params, opt_state, total / jnp.maximum(n_batches, 1) / n_members
+
+    @jax.jit
+    def score(params, data: FitData):
+        """[E] normalised one-step holdout MSE, and [E, D] per dimension, looping over the
+        holdout windows only (their count varies, the compiled shapes do not)."""
+        c = data.order.shape[0]
+        hold_order = jnp.argsort(jnp.where(data.holdout, 0, 1), stable=True)
+        hold_order = jnp.concatenate([hold_order, hold_order[:bsz]])
+        n_hold = data.holdout.sum()
+
+        def member_err(p, obs, act):
+            out = model.forward(p, obs[0], act[0])
+            norm = p.out_norm
+            target = (obs[1] - obs[0] - norm.mean[:obs_dim]) / norm.std[:obs_dim]
+            return (out.mu_norm[:obs_dim] - target) ** 2
+
+        def body(b, total):
+            idx = jax.lax.dynamic_slice_in_dim(hold_order, b * bsz, bsz)
+            w = (b * bsz + jnp.arange(bsz) < n_hold).astype(jnp.float32)
+            err = jax.vmap(
+                lambda p: jax.vmap(lambda o, a: member_err(p, o, a))(data.obs[idx], data.action[idx])
+            )(params)  # [E, B, D]
+            return total + jnp.einsum("ebd,b->ed", err, w)
+
+        del c
+        total = jax.lax.fori_loop(
+            0, (n_hold + bsz - 1) // bsz, body, jnp.zeros((n_members, obs_dim))
+        )
+        per_dim = total / jnp.maximum(n_hold, 1)
+        return per_dim.mean(-1), per_dim
+
+    @jax.jit
+    def keep_best(best, new, improved):
+        return jax.tree.map(
+            lambda b, n: jnp.where(improved.reshape((-1,) + (1,) * (b.ndim - 1)), n, b), best, new
+        )
+
+    return model, opt, prepare, epoch, score, keep_best
+
+
+def fit(
+    model: DynamicsModel,
+    params: EnsembleParams,
+    buf: ReplayBuffer,
+    key: PRNGKey,
+    cfg: FitConfig = FitConfig(),
+    *,
+    progress=None,
+) -> tuple[EnsembleParams, FitResult]:
+    """Fit ``params`` (warm start) on the valid data of ``buf``.
+
+    Returns the best-on-holdout params of each member (with the normalisers fitted on the data,
+    and for a deterministic model the per-dimension holdout MSE as its fixed variance) and a
+    :class:`FitResult`. ``progress(epoch, train_loss, holdout_mse)`` is called after each epoch.
+    """
+    if int(buf.size) == 0:
+        raise ValueError("cannot fit a model on an empty buffer")
+    _, opt, prepare, epoch, score, keep_best = _fitter(
+        model.config, model.obs_dim, model.act_dim, cfg
+    )
+    k_prep, key = jax.random.split(key)
+    params, data = prepare(params, buf, k_prep)
+    if int(data.n_train) == 0:
+        raise ValueError(
+            f"no training windows of length {cfg.horizon} in the buffer (episodes too short?)"
+        )
+    opt_state = opt.init(params)
+    best_mse, best_dim = score(params, data)
+    best_mse, best = np.asarray(best_mse), params
+    best_dim = np.asarray(best_dim)
+    since, epochs, train_loss, diverged = 0, 0, float("nan"), False
+    for ep in range(cfg.max_epochs):
+        key, k_ep = jax.random.split(key)
+        new, new_opt, loss = epoch(params, opt_state, data, k_ep)
+        loss = float(loss)
+        if not np.isfinite(loss):
+            diverged = True
+            break
+        params, opt_state, train_loss, epochs = new, new_opt, loss, ep + 1
+        mse, per_dim = score(params, data)
+        mse, per_dim = np.asarray(mse), np.asarray(per_dim)
+        improved = mse < best_mse
+        significant = np.any((best_mse - mse) / np.maximum(best_mse, 1e-12) > cfg.min_improvement)
+        if improved.any():
+            best = keep_best(best, params, jnp.asarray(improved))
+            best_mse = np.where(improved, mse, best_mse)
+            best_dim = np.where(improved[:, None], per_dim, best_dim)
+        since = 0 if significant else since + 1
+        if progress is not None:
+            progress(epochs, train_loss, best_mse)
+        if since >= cfg.patience:
+            break
+    if model.config.kind == "deterministic":
+        g = best.noise_logvar.shape[-1]
+        lv = np.log(np.maximum(best_dim, 1e-8))
+        if g > lv.shape[-1]:  # reward dimension: not scored, keep unit variance
+            lv = np.concatenate([lv, np.zeros((lv.shape[0], g - lv.shape[1]))], axis=1)
+        best = best._replace(noise_logvar=jnp.asarray(lv, jnp.float32))
+    n_elite = model.config.members if cfg.elites is None else min(cfg.elites, model.config.members)
+    elites = np.argsort(best_mse)[:n_elite]
+    return best, FitResult(best_mse, elites, epochs, train_loss, diverged)

@@ -1,0 +1,161 @@
+"""Helpers shared by the sampling planners: validation, bounds, shifting and ranking.
+
+Everything here is either plain Python run once in a factory (validation, bound parsing) or a
+small pure JAX function used inside ``plan`` (shifting, scoring, picking the best candidate).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from numbers import Integral, Real
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from mbrax.types import Array, Objective, PRNGKey
+
+DEFAULT_VIOLATION_PENALTY = 1e3
+"""Default cost of one predicted constraint breach, subtracted from the return when ranking.
+
+It is large against typical per-step rewards of order one summed over a horizon of tens of
+steps, so a feasible candidate beats an infeasible one unless the return gap is huge, while
+staying finite: among candidates that all violate, fewer violations still ranks higher.
+"""
+
+# Score given to candidates whose return or violation count is NaN: the worst finite float32,
+# so they are never ranked first and softmax weights stay well defined.
+_WORST = float(-np.finfo(np.float32).max)
+
+
+def check_int(name: str, value: object, *, minimum: int = 1) -> int:
+    """Return ``value`` as an int, or raise ``ValueError`` if it is not an integer >= minimum."""
+    if isinstance(value, bool) or not isinstance(value, Integral):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def check_float(
+    name: str,
+    value: object,
+    *,
+    low: float = -math.inf,
+    high: float = math.inf,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> float:
+    """Return ``value`` as a float, or raise ``ValueError`` if it is outside the interval."""
+    if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    value = float(value)
+    too_low = value <= low if low_open else value < low
+    too_high = value >= high if high_open else value > high
+    if too_low or too_high:
+        lb = "(" if low_open else "["
+        rb = ")" if high_open else "]"
+        raise ValueError(f"{name} must lie in {lb}{low}, {high}{rb}, got {value}")
+    return value
+
+
+def check_bounds(low: Sequence[float] | Array, high: Sequence[float] | Array):
+    """Parse action bounds into float32 numpy arrays of shape [A], checking low <= high."""
+    lo = np.asarray(low, dtype=np.float32)
+    hi = np.asarray(high, dtype=np.float32)
+    if lo.ndim != 1 or hi.ndim != 1 or lo.shape != hi.shape or lo.size == 0:
+        raise ValueError(
+            f"low and high must be non-empty 1-d sequences of equal length, got shapes "
+            f"{lo.shape} and {hi.shape}"
+        )
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError("low and high must be finite")
+    if np.any(lo > hi):
+        raise ValueError(f"low must be <= high elementwise, got low={lo} and high={hi}")
+    return lo, hi
+
+
+def check_std(name: str, value: object, default: np.ndarray) -> np.ndarray:
+    """Parse a per-action-dimension std (scalar or [A]) into float32 [A]; None means default."""
+    if value is None:
+        return default.astype(np.float32)
+    std = np.asarray(value, dtype=np.float32)
+    if std.ndim == 0:
+        std = np.full(default.shape, std, dtype=np.float32)
+    if std.shape != default.shape:
+        raise ValueError(f"{name} must be a scalar or have shape {default.shape}, got {std.shape}")
+    if not np.all(np.isfinite(std)) or np.any(std < 0):
+        raise ValueError(f"{name} must be finite and >= 0, got {std}")
+    return std
+
+
+def check_plan_state(name: str, seq: Array, horizon: int, act_dim: int) -> None:
+    """Raise ``ValueError`` (at trace time) if a warm-start sequence has the wrong shape."""
+    if tuple(seq.shape) != (horizon, act_dim):
+        raise ValueError(
+            f"{name} has shape {tuple(seq.shape)} but this planner expects "
+            f"(horizon, act_dim) = {(horizon, act_dim)}; was the state made by another planner?"
+        )
+
+
+def shift(seq: Array) -> Array:
+    """Shift a plan one step forward: ``[a_0, ..., a_{H-1}] -> [a_1, ..., a_{H-1}, a_{H-1}]``.
+
+    The freed last step repeats the last action (rather than the bounds' midpoint): for smooth
+    control tasks the last planned action is a better guess for the following step than a fixed
+    default. Works on [H, A] and on batches [..., H, A] (time is axis -2).
+    """
+    return jnp.concatenate([seq[..., 1:, :], seq[..., -1:, :]], axis=-2)
+
+
+def evaluate(
+    objective: Objective, key: PRNGKey, actions: Array, penalty: float
+) -> tuple[Array, Array, Array]:
+    """Evaluate candidates and score them for ranking.
+
+    actions[N, H, A] -> (scores[N], returns[N], violations[N]), float32, with
+    ``scores = returns - penalty * violations``; NaN scores become the worst finite float32.
+    """
+    returns, violations = objective(key, actions)
+    returns = jnp.asarray(returns, jnp.float32)
+    violations = jnp.asarray(violations, jnp.float32)
+    n = actions.shape[0]
+    if returns.shape != (n,) or violations.shape != (n,):
+        raise ValueError(
+            f"objective must return (returns[{n}], violations[{n}]) for actions of shape "
+            f"{tuple(actions.shape)}, got shapes {tuple(returns.shape)} and "
+            f"{tuple(violations.shape)}"
+        )
+    scores = returns - penalty * violations
+    scores = jnp.where(jnp.isnan(scores), _WORST, scores)
+    return scores, returns, violations
+
+
+class Best(NamedTuple):
+    """The best candidate seen so far in one planning call."""
+
+    seq: Array  # [H, A]
+    score: Array  # [] penalised return used for ranking
+    ret: Array  # [] raw predicted return
+    violations: Array  # [] predicted violations
+
+
+def init_best(seq: Array) -> Best:
+    """A tracker holding ``seq`` with score -inf, so the first evaluated candidate replaces it."""
+    ninf = jnp.array(-jnp.inf, jnp.float32)
+    return Best(seq, ninf, ninf, jnp.zeros((), jnp.float32))
+
+
+def update_best(
+    best: Best, candidates: Array, scores: Array, returns: Array, violations: Array
+) -> Best:
+    """Keep the better of ``best`` and the top-scoring row of ``candidates[N, H, A]``."""
+    i = jnp.argmax(scores)
+    better = scores[i] > best.score
+    return Best(
+        seq=jnp.where(better, candidates[i], best.seq),
+        score=jnp.where(better, scores[i], best.score),
+        ret=jnp.where(better, returns[i], best.ret),
+        violations=jnp.where(better, violations[i], best.violations),
+    )

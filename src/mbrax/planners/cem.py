@@ -1,0 +1,130 @@
+"""The cross-entropy method (CEM) as a sampling MPC planner.
+
+CEM (Rubinstein 1999, "The cross-entropy method for combinatorial and continuous
+optimization"), as used for planning in PETS (Chua et al. 2018, "Deep reinforcement learning in
+a handful of trials using probabilistic dynamics models"): keep an independent Gaussian per time
+step and action dimension, sample candidates from it, and refit it to the top-ranked (elite)
+candidates, smoothing the refit with momentum.
+
+Design choices:
+
+* The planner returns the best candidate evaluated over all iterations, not the final mean
+  (PETS executes the mean). The best-ever sequence has actually been evaluated, so its predicted
+  return and violations are known, and it is robust when the elites are multi-modal (their mean
+  may lie between two good modes).
+* The current mean is always one of the candidates (it replaces one sample), so the warm start
+  is evaluated and a good previous plan cannot be lost.
+* All iterations of one call evaluate the objective with the same key (common random numbers),
+  so candidates from different iterations are compared under the same model noise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from mbrax.planners._common import (
+    DEFAULT_VIOLATION_PENALTY,
+    check_bounds,
+    check_float,
+    check_int,
+    check_plan_state,
+    check_std,
+    evaluate,
+    init_best,
+    shift,
+    update_best,
+)
+from mbrax.types import Array, Objective, PlanInfo, Planner, PRNGKey
+
+
+class CEMState(NamedTuple):
+    """Warm start: mean of the first sampling distribution, [H, A] (the previous plan, shifted)."""
+
+    mean: Array
+
+
+def cem(
+    *,
+    horizon: int,
+    low: Sequence[float] | Array,
+    high: Sequence[float] | Array,
+    population: int = 500,
+    elites: int = 50,
+    iterations: int = 5,
+    momentum: float = 0.1,
+    init_std: float | Sequence[float] | Array | None = None,
+    min_std: float | Sequence[float] | Array | None = None,
+    violation_penalty: float = DEFAULT_VIOLATION_PENALTY,
+) -> Planner:
+    """Build a CEM planner (Rubinstein 1999; Chua et al. 2018, PETS).
+
+    Args:
+      horizon: planning horizon ``H`` (>= 1).
+      low, high: action bounds of shape [A]; samples are clipped to them.
+      population: candidates ``N`` per iteration (>= 1), including the current mean.
+      elites: number ``K`` of top-ranked candidates the Gaussian is refit to (1 <= K <= N).
+      iterations: refits per planning call (>= 1), run with ``lax.scan``.
+      momentum: ``mean = momentum * old + (1 - momentum) * elite_mean``, same for the std;
+        in [0, 1).
+      init_std: sampling std at the start of every call, scalar or [A];
+        default ``(high - low) / 4``.
+      min_std: floor on the refit std, scalar or [A]; default ``1e-3 * (high - low)``.
+      violation_penalty: candidates are ranked by ``returns - violation_penalty * violations``.
+
+    Returns:
+      ``Planner(init, plan)``: ``init() -> CEMState`` (mean at the bounds' midpoint) and
+      ``plan(state, key, obs, objective) -> (actions[H, A], state, PlanInfo)``. ``actions`` is
+      the best candidate seen in any iteration; the new state's mean is it shifted one step
+      (last action repeated). The std is reset to ``init_std`` on every call.
+    """
+    horizon = check_int("horizon", horizon)
+    population = check_int("population", population)
+    elites = check_int("elites", elites)
+    if elites > population:
+        raise ValueError(f"elites must be <= population, got elites={elites} > {population}")
+    iterations = check_int("iterations", iterations)
+    momentum = check_float("momentum", momentum, low=0.0, high=1.0, high_open=True)
+    penalty = check_float("violation_penalty", violation_penalty, low=0.0)
+    lo, hi = check_bounds(low, high)
+    act_dim = lo.shape[0]
+    std0 = check_std("init_std", init_std, (hi - lo) / 4)
+    std_min = check_std("min_std", min_std, 1e-3 * (hi - lo))
+    mid = (lo + hi) / 2
+
+    def init() -> CEMState:
+        return CEMState(mean=jnp.broadcast_to(jnp.asarray(mid), (horizon, act_dim)))
+
+    def plan(state: CEMState, key: PRNGKey, obs: Array, objective: Objective):
+        del obs  # the objective already knows the current observation
+        check_plan_state("state.mean", state.mean, horizon, act_dim)
+        sample_key, eval_key = jax.random.split(key)
+        mean0 = jnp.clip(jnp.asarray(state.mean, jnp.float32), lo, hi)
+        std = jnp.broadcast_to(jnp.asarray(std0), (horizon, act_dim))
+
+        def step(carry, k):
+            mean, std, best = carry
+            noise = jax.random.normal(k, (population - 1, horizon, act_dim), jnp.float32)
+            samples = jnp.clip(mean + std * noise, lo, hi)
+            candidates = jnp.concatenate([jnp.clip(mean, lo, hi)[None], samples], axis=0)
+            scores, returns, violations = evaluate(objective, eval_key, candidates, penalty)
+            best = update_best(best, candidates, scores, returns, violations)
+            _, idx = lax.top_k(scores, elites)
+            elite = candidates[idx]
+            mean = momentum * mean + (1 - momentum) * jnp.mean(elite, axis=0)
+            std = momentum * std + (1 - momentum) * jnp.std(elite, axis=0)
+            std = jnp.maximum(std, std_min)
+            return (mean, std, best), jnp.mean(returns)
+
+        keys = jax.random.split(sample_key, iterations)
+        (_, _, best), mean_returns = lax.scan(step, (mean0, std, init_best(mean0)), keys)
+        info = PlanInfo(
+            best_return=best.ret, mean_return=mean_returns[-1], violations=best.violations
+        )
+        return best.seq, CEMState(mean=shift(best.seq)), info
+
+    return Planner(init=init, plan=plan)

@@ -132,9 +132,9 @@ def propagate(
         a_t = xs  # [N, A]
         key, k_noise, k_perm = jax.random.split(key, 3)
         if method == "mean":
-            outs = jax.vmap(
-                lambda p: jax.vmap(lambda oo, aa: model.forward(p, oo, aa))(o, a_t)
-            )(group_params)
+            outs = jax.vmap(lambda p: jax.vmap(lambda oo, aa: model.forward(p, oo, aa))(o, a_t))(
+                group_params
+            )
             o_next = outs.mean.mean(0)
             rew_head = outs.reward.mean(0)
             term_head = outs.term_logit.mean(0)

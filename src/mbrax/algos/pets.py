@@ -38,9 +38,9 @@ class PlannerConfig:
 
     name: Literal["cem", "icem", "mppi", "random"] = "icem"
     horizon: int = 25
-    population: int = 250
+    population: int = 160
     iterations: int = 3
-    elites: int = 25
+    elites: int = 16
     momentum: float = 0.1
     beta: float = 2.0  # iCEM colored-noise exponent
     decay: float = 1.25  # iCEM population decay per iteration
@@ -58,6 +58,13 @@ class PlannerConfig:
             )
 
 
+# The default is sized for 2 CPU cores: PETS-paper sizes (200-unit layers, population 500,
+# 20 particles) cost seconds per step there. Five members of three 128-unit layers, one
+# particle per member and iCEM with 160 samples plan at about 0.1 s per step.
+DEFAULT_ENSEMBLE = ModelConfig(kind="gaussian", members=5, hidden=(128, 128, 128))
+DEFAULT_FITTING = FitConfig(max_epochs=100, patience=10)
+
+
 @dataclass(frozen=True)
 class PETSConfig:
     """Everything a PETS run needs besides the task."""
@@ -68,10 +75,8 @@ class PETSConfig:
     propagation: Literal["ts1", "tsinf", "mean", "all"] = "tsinf"
     particles: int = 5
     planner: PlannerConfig = field(default_factory=PlannerConfig)
-    ensemble: ModelConfig = field(
-        default_factory=lambda: ModelConfig(kind="gaussian", members=5, hidden=(200, 200, 200))
-    )
-    fitting: FitConfig = field(default_factory=lambda: FitConfig(max_epochs=40, patience=5))
+    ensemble: ModelConfig = field(default_factory=lambda: DEFAULT_ENSEMBLE)
+    fitting: FitConfig = field(default_factory=lambda: DEFAULT_FITTING)
 
     def __post_init__(self):
         if self.episodes <= 0:

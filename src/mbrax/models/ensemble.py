@@ -98,7 +98,7 @@ def member(params: EnsembleParams, e) -> EnsembleParams:
     return jax.tree.map(lambda x: x[e], params)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make_model(config: ModelConfig, obs_dim: int, act_dim: int) -> DynamicsModel:
     """Build the model functions for ``config``. Cached: the same arguments give the same
     function objects, so jitted callers compile once."""

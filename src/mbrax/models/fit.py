@@ -70,7 +70,7 @@ class FitData(NamedTuple):
 
 
 class FitResult(NamedTuple):
-    holdout_mse: np.ndarray  # [E] best normalised one-step holdout MSE of each member
+    holdout_mse: np.ndarray  # [E] best holdout score of each member (see ``score``)
     elites: np.ndarray  # [K] member indices, best first
     epochs: int
     train_loss: float
@@ -116,7 +116,7 @@ def _member_loss(model, cfg, p, batch, weight):
     return loss
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
     """Jitted (prepare, epoch, score) for one model and fit config; cached so a run compiles
     them once."""
@@ -190,35 +190,46 @@ def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
         )
         return params, opt_state, total / jnp.maximum(n_batches, 1) / n_members
 
+    g_dim = obs_dim + int(config.learn_reward)
+
     @jax.jit
     def score(params, data: FitData):
-        """[E] normalised one-step holdout MSE, and [E, D] per dimension, looping over the
-        holdout windows only (their count varies, the compiled shapes do not)."""
-        c = data.order.shape[0]
+        """Holdout score of each member, [E], and its squared errors per output, [E, G].
+
+        The score is the one-step mean squared error in normalised units over the state (and
+        reward) outputs, plus the termination head's cross-entropy. It loops over the holdout
+        windows only: their count varies, the compiled shapes do not.
+        """
         hold_order = jnp.argsort(jnp.where(data.holdout, 0, 1), stable=True)
         hold_order = jnp.concatenate([hold_order, hold_order[:bsz]])
         n_hold = data.holdout.sum()
 
-        def member_err(p, obs, act):
+        def member_err(p, obs, act, rew, term):
             out = model.forward(p, obs[0], act[0])
-            norm = p.out_norm
-            target = (obs[1] - obs[0] - norm.mean[:obs_dim]) / norm.std[:obs_dim]
-            return (out.mu_norm[:obs_dim] - target) ** 2
+            target = obs[1] - obs[0]
+            if config.learn_reward:
+                target = jnp.concatenate([target, rew[:1]])
+            target = (target - p.out_norm.mean) / p.out_norm.std
+            err = (out.mu_norm - target) ** 2
+            bce = (
+                optax.sigmoid_binary_cross_entropy(out.term_logit, term[0].astype(jnp.float32))
+                if config.learn_termination
+                else jnp.zeros(())
+            )
+            return err, bce
 
-        def body(b, total):
+        def body(b, carry):
+            tot_err, tot_bce = carry
             idx = jax.lax.dynamic_slice_in_dim(hold_order, b * bsz, bsz)
             w = (b * bsz + jnp.arange(bsz) < n_hold).astype(jnp.float32)
-            err = jax.vmap(
-                lambda p: jax.vmap(lambda o, a: member_err(p, o, a))(data.obs[idx], data.action[idx])
-            )(params)  # [E, B, D]
-            return total + jnp.einsum("ebd,b->ed", err, w)
+            batch = (data.obs[idx], data.action[idx], data.reward[idx], data.terminated[idx])
+            err, bce = jax.vmap(lambda p: jax.vmap(lambda *x: member_err(p, *x))(*batch))(params)
+            return tot_err + jnp.einsum("ebd,b->ed", err, w), tot_bce + bce @ w
 
-        del c
-        total = jax.lax.fori_loop(
-            0, (n_hold + bsz - 1) // bsz, body, jnp.zeros((n_members, obs_dim))
-        )
-        per_dim = total / jnp.maximum(n_hold, 1)
-        return per_dim.mean(-1), per_dim
+        zeros = (jnp.zeros((n_members, g_dim)), jnp.zeros((n_members,)))
+        tot_err, tot_bce = jax.lax.fori_loop(0, (n_hold + bsz - 1) // bsz, body, zeros)
+        per_dim = tot_err / jnp.maximum(n_hold, 1)
+        return per_dim.mean(-1) + tot_bce / jnp.maximum(n_hold, 1), per_dim
 
     @jax.jit
     def keep_best(best, new, improved):
@@ -282,10 +293,7 @@ def fit(
         if since >= cfg.patience:
             break
     if model.config.kind == "deterministic":
-        g = best.noise_logvar.shape[-1]
         lv = np.log(np.maximum(best_dim, 1e-8))
-        if g > lv.shape[-1]:  # reward dimension: not scored, keep unit variance
-            lv = np.concatenate([lv, np.zeros((lv.shape[0], g - lv.shape[1]))], axis=1)
         best = best._replace(noise_logvar=jnp.asarray(lv, jnp.float32))
     n_elite = model.config.members if cfg.elites is None else min(cfg.elites, model.config.members)
     elites = np.argsort(best_mse)[:n_elite]

@@ -1,0 +1,277 @@
+"""The ``mbrax`` command.
+
+    mbrax train pets --task cartpole-swingup --seed 0 --episodes 15 --out DIR
+    mbrax tasks
+
+Errors a user can cause print one line and exit with status 2; nothing saved is lost.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+import sys
+import time
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import tyro
+
+from mbrax.algos.pets import DEFAULT_ENSEMBLE, DEFAULT_FITTING, PETSConfig, PlannerConfig
+
+ALGOS = ("pets",)
+
+
+class UsageError(Exception):
+    """A mistake of the user's: reported as one line, exit status 2."""
+
+
+@dataclass(frozen=True)
+class TrainArgs:
+    """Train with PETS: fit an ensemble, plan through it, act, repeat."""
+
+    task: str = "cartpole-swingup"
+    """built-in task (see `mbrax tasks`) or a Gymnasium id with a registered reward"""
+    seed: int = 0
+    episodes: int = PETSConfig.episodes
+    """real episodes, the random seed episodes included"""
+    seed_episodes: int = PETSConfig.seed_episodes
+    out: Path | None = None
+    """run directory (default: runs/<algo>-<task>-<time>)"""
+    model: Literal["learned", "oracle"] = "learned"
+    """'oracle' plans with the task's true dynamics (pure-JAX tasks only)"""
+    planner: str = PlannerConfig.name
+    """cem, icem, mppi or random"""
+    horizon: int = PlannerConfig.horizon
+    population: int = PlannerConfig.population
+    iterations: int = PlannerConfig.iterations
+    elites: int = PlannerConfig.elites
+    momentum: float = PlannerConfig.momentum
+    beta: float = PlannerConfig.beta
+    temperature: float = PlannerConfig.temperature
+    noise_std: float = PlannerConfig.noise_std
+    propagation: str = PETSConfig.propagation
+    """ts1, tsinf, mean or all"""
+    particles: int = PETSConfig.particles
+    model_kind: Literal["gaussian", "deterministic"] = DEFAULT_ENSEMBLE.kind
+    members: int = DEFAULT_ENSEMBLE.members
+    hidden: tuple[int, ...] = DEFAULT_ENSEMBLE.hidden
+    max_epochs: int = DEFAULT_FITTING.max_epochs
+    patience: int = DEFAULT_FITTING.patience
+    batch_size: int = DEFAULT_FITTING.batch_size
+    learning_rate: float = DEFAULT_FITTING.learning_rate
+    process_noise: float = 0.0
+    obs_noise: float = 0.0
+    quiet: bool = False
+    """no progress bar"""
+
+
+def _make_task(args: TrainArgs):
+    from mbrax import tasks
+
+    if args.task in tasks.BUILTIN_TASKS:
+        return tasks.make(args.task, process_noise=args.process_noise, obs_noise=args.obs_noise)
+    if args.process_noise or args.obs_noise:
+        raise UsageError("--process-noise/--obs-noise apply to built-in tasks only")
+    if args.model == "oracle":
+        raise UsageError(f"--model oracle needs a pure-JAX task; '{args.task}' is a Gymnasium id")
+    try:
+        return tasks.make_gym_task(args.task)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _pets_config(args: TrainArgs):
+    from mbrax.algos.pets import PETSConfig, PlannerConfig
+    from mbrax.models import FitConfig, ModelConfig
+
+    try:
+        return PETSConfig(
+            episodes=args.episodes,
+            seed_episodes=args.seed_episodes,
+            model=args.model,
+            propagation=args.propagation,
+            particles=args.particles,
+            planner=PlannerConfig(
+                name=args.planner,
+                horizon=args.horizon,
+                population=args.population,
+                iterations=args.iterations,
+                elites=args.elites,
+                momentum=args.momentum,
+                beta=args.beta,
+                temperature=args.temperature,
+                noise_std=args.noise_std,
+            ),
+            ensemble=ModelConfig(
+                kind=args.model_kind, members=args.members, hidden=tuple(args.hidden)
+            ),
+            fitting=FitConfig(
+                max_epochs=args.max_epochs,
+                patience=args.patience,
+                batch_size=args.batch_size,
+                learning_rate=args.learning_rate,
+            ),
+        )
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def train(algo: str, args: TrainArgs) -> Path:
+    """Run one experiment; returns the run directory."""
+    if algo not in ALGOS:
+        raise UsageError(f"unknown algorithm '{algo}'; choose one of: {', '.join(ALGOS)}")
+    if args.elites > args.population:
+        raise UsageError(f"elites ({args.elites}) cannot exceed population ({args.population})")
+    cfg = _pets_config(args)
+    task = _make_task(args)
+    out = args.out or Path("runs") / f"{algo}-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
+
+    from mbrax.algos.pets import PETS, NonFiniteObservation
+    from mbrax.planners import make_planner  # noqa: F401  (validates planner names early)
+    from mbrax.runs.rundir import (
+        RunDirError,
+        append_metrics,
+        plot_learning_curve,
+        prepare_run_dir,
+        save_model,
+        to_jsonable,
+    )
+
+    try:
+        pets = PETS(task, cfg, seed=args.seed)
+    except (ValueError, TypeError) as err:
+        raise UsageError(str(err)) from None
+    resolved = {"algo": algo, "task": args.task, "task_spec": to_jsonable(task.spec._asdict()),
+                "seed": args.seed, "args": to_jsonable(args), "pets": to_jsonable(cfg)}  # fmt: skip
+    try:
+        prepare_run_dir(out, resolved)
+    except RunDirError as err:
+        raise UsageError(str(err)) from None
+
+    from mbrax.data.buffer import save_buffer
+
+    t_start = time.perf_counter()
+    rows = []
+    progress = _progress(args.quiet)
+    with progress:
+        bar = progress.add_task(f"{algo} on {args.task}", total=cfg.episodes, ret="-", loss="-")
+        for _ in range(cfg.episodes):
+            try:
+                row = pets.run_episode()
+            except NonFiniteObservation as err:
+                save_buffer(pets.buffer, out / "buffer.npz")
+                raise UsageError(f"{err}; data so far saved in {out / 'buffer.npz'}") from None
+            row["wall_s"] = time.perf_counter() - t_start
+            rows.append(row)
+            append_metrics(out, row)
+            loss = row["model_holdout_loss"]
+            progress.update(bar, advance=1, ret=f"{row['return']:.1f}",
+                            loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
+    save_buffer(pets.buffer, out / "buffer.npz")
+    if cfg.model == "learned":
+        save_model(out, pets.model, pets.params, np.asarray(pets.elites))
+    plot_learning_curve(out, f"{algo} ({cfg.model} model) on {args.task}, seed {args.seed}")
+    best = max(r["return"] for r in rows)
+    print(f"done in {time.perf_counter() - t_start:.0f} s; last return {rows[-1]['return']:.1f}, "
+          f"best {best:.1f}")  # fmt: skip
+    for name in ("config.json", "metrics.csv", "learning_curve.png", "model.npz", "buffer.npz"):
+        if (out / name).exists():
+            print(f"  {out / name}")
+    return out
+
+
+def _progress(quiet: bool):
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("episodes  return {task.fields[ret]}  model loss {task.fields[loss]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        disable=quiet,
+    )
+
+
+def list_tasks() -> None:
+    from mbrax import tasks
+
+    print("built-in tasks (pure JAX):")
+    for name in sorted(tasks.BUILTIN_TASKS):
+        spec = tasks.make(name).spec
+        print(f"  {name:26s} obs {spec.obs_dim}, action {spec.act_dim}, "
+              f"{spec.episode_len} steps of {spec.dt} s")  # fmt: skip
+    print("Gymnasium ids with a registered JAX reward (use as --task):")
+    for env_id, entry in sorted(tasks.GYM_REWARDS.items()):
+        print(f"  {env_id:26s} {'exact' if entry.exact else 'approximate'} reward")
+
+
+USAGE = (
+    "usage: mbrax train ALGO [--task TASK] [--seed N] [--episodes N] [--out DIR] ...\n"
+    "       mbrax tasks\n"
+    "algorithms: " + ", ".join(ALGOS) + "; `mbrax train pets --help` lists every flag"
+)
+
+
+def _parse(cls, argv: list[str], prog: str):
+    """tyro, with its parse errors turned into one line."""
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return tyro.cli(cls, args=argv, prog=prog)
+    except SystemExit as exc:
+        if exc.code in (0, None):
+            sys.stderr.write(err.getvalue())
+            raise
+        text = re.sub(r"\x1b\[[0-9;]*m", "", err.getvalue())
+        lines = [ln.strip(" │╭╮╰╯─┃━") for ln in text.splitlines()]
+        lines = [ln for ln in lines if ln and not ln.lower().startswith(("usage", "for full"))]
+        msg = " ".join(" ".join(lines).split()) or "invalid arguments"
+        raise UsageError(msg[:300]) from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        if not argv or argv[0] in ("-h", "--help"):
+            print(USAGE)
+            return 0 if argv else 2
+        verb, rest = argv[0], argv[1:]
+        if verb == "tasks":
+            list_tasks()
+            return 0
+        if verb == "train":
+            if not rest or rest[0].startswith("-"):
+                raise UsageError(f"train needs an algorithm: one of {', '.join(ALGOS)}")
+            algo = rest[0]
+            if algo not in ALGOS:
+                raise UsageError(f"unknown algorithm '{algo}'; choose one of: {', '.join(ALGOS)}")
+            args = _parse(TrainArgs, rest[1:], prog=f"mbrax train {algo}")
+            train(algo, args)
+            return 0
+        raise UsageError(f"unknown command '{verb}'; choose train or tasks")
+    except UsageError as err:
+        print(f"mbrax: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mbrax: interrupted; everything saved so far is kept", file=sys.stderr)
+        return 130
+
+
+def entrypoint() -> None:
+    sys.exit(main())

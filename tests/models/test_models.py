@@ -1,0 +1,202 @@
+"""Models fit what they should be able to fit, and each option buys what it promises."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mbrax import tasks
+from mbrax.data import buffer_add, buffer_init
+from mbrax.models import FitConfig, ModelConfig, ensemble_predict, fit, make_model, member
+from mbrax.models.fit import _fitter
+from mbrax.types import Transition
+
+
+def transitions_from(x, a, x_next, reward=None, terminated=None, episode=None):
+    n = x.shape[0]
+    return Transition(
+        obs=x,
+        action=a,
+        reward=jnp.zeros((n,)) if reward is None else reward,
+        next_obs=x_next,
+        terminated=jnp.zeros((n,), bool) if terminated is None else terminated,
+        truncated=jnp.zeros((n,), bool),
+        episode=jnp.zeros((n,), jnp.int32) if episode is None else episode,
+    )
+
+
+@functools.cache
+def cartpole_random_buffer(episodes: int = 8, seed: int = 0):
+    """Random-action cart-pole episodes (plus some smooth exploration)."""
+    task = tasks.make("cartpole-swingup")
+    buf = buffer_init(episodes * 200, 5, 1)
+
+    @jax.jit
+    def run(key, ep):
+        k0, k1 = jax.random.split(key)
+        s, o = task.reset(k0)
+        # low-pass filtered noise: swings the pole further than white noise
+        white = jax.random.uniform(k1, (200, 1), minval=-1, maxval=1)
+        acts = jnp.clip(jax.lax.associative_scan(jnp.add, white) / 4.0, -1, 1)
+
+        def body(c, a):
+            s, o = c
+            s2, o2, r, d = task.step(s, a)
+            trunc = s2.t >= 200
+            return (s2, o2), Transition(o, a, r, o2, d, trunc, ep)
+
+        return jax.lax.scan(body, (s, o), acts)[1]
+
+    for ep in range(episodes):
+        buf = buffer_add(buf, run(jax.random.PRNGKey(seed * 100 + ep), jnp.int32(ep)))
+    return buf
+
+
+def test_ensemble_is_one_pytree_with_member_axis():
+    model = make_model(ModelConfig(members=4, hidden=(8, 8)), 3, 2)
+    params = model.init(jax.random.PRNGKey(0))
+    assert all(x.shape[0] == 4 for x in jax.tree.leaves(params))
+    mean, var = ensemble_predict(model, params, jnp.ones(3), jnp.ones(2))
+    assert mean.shape == (4, 3) and var.shape == (4, 3)
+    assert np.all(np.asarray(var) > 0)
+    # members differ (independent initialisation)
+    assert not np.allclose(mean[0], mean[1])
+    # a key samples around the mean
+    s, _ = model.predict(member(params, 0), jnp.ones(3), jnp.ones(2), key=jax.random.PRNGKey(1))
+    assert not np.allclose(s, mean[0])
+
+
+def test_deterministic_mlp_fits_a_smooth_map():
+    key = jax.random.PRNGKey(0)
+    x = jax.random.uniform(key, (1500, 2), minval=-2, maxval=2)
+    a = jax.random.uniform(jax.random.PRNGKey(1), (1500, 1), minval=-1, maxval=1)
+    delta = jnp.stack([0.5 * jnp.sin(x[:, 1]) + 0.3 * a[:, 0], 0.2 * x[:, 0] * a[:, 0]], axis=1)
+    buf = buffer_add(buffer_init(1500, 2, 1), transitions_from(x, a, x + delta))
+    model = make_model(ModelConfig(kind="deterministic", members=2, hidden=(64, 64)), 2, 1)
+    cfg = FitConfig(max_epochs=150, patience=20, batch_size=128, weight_decay=0.0)
+    params, res = fit(model, model.init(key), buf, jax.random.PRNGKey(2), cfg)
+    xt = jax.random.uniform(jax.random.PRNGKey(3), (500, 2), minval=-1.8, maxval=1.8)
+    at = jax.random.uniform(jax.random.PRNGKey(4), (500, 1), minval=-1, maxval=1)
+    true = jnp.stack([0.5 * jnp.sin(xt[:, 1]) + 0.3 * at[:, 0], 0.2 * xt[:, 0] * at[:, 0]], 1)
+    pred = jax.vmap(lambda o, u: model.predict(member(params, 0), o, u)[0])(xt, at) - xt
+    rmse = float(jnp.sqrt(jnp.mean((pred - true) ** 2)))
+    assert rmse < 0.02, rmse  # the targets have std ~0.3
+    # the fixed variance of a deterministic model is its own holdout MSE (in data units)
+    _, var = model.predict(member(params, 0), xt[0], at[0])
+    assert np.all(np.asarray(var) < 1e-2)
+    assert res.elite_mse < 0.01
+
+
+def test_gaussian_variance_is_calibrated_on_known_heteroskedastic_noise():
+    n = 4000
+    x = jax.random.uniform(jax.random.PRNGKey(0), (n, 1), minval=-1, maxval=1)
+    a = jnp.zeros((n, 1))
+    sigma = 0.05 + 0.2 * (x[:, 0] + 1.0) / 2.0  # noise std grows from 0.05 to 0.25 with x
+    noise = sigma * jax.random.normal(jax.random.PRNGKey(1), (n,))
+    x_next = x + (0.3 * x[:, 0] + noise)[:, None]
+    buf = buffer_add(buffer_init(n, 1, 1), transitions_from(x, a, x_next))
+    model = make_model(ModelConfig(kind="gaussian", members=3, hidden=(32, 32)), 1, 1)
+    cfg = FitConfig(max_epochs=120, patience=15, batch_size=256, weight_decay=0.0)
+    params, _ = fit(model, model.init(jax.random.PRNGKey(2)), buf, jax.random.PRNGKey(3), cfg)
+    xs = jnp.array([[-0.8], [0.0], [0.8]])
+    true_std = 0.05 + 0.2 * (xs[:, 0] + 1.0) / 2.0
+    _, var = jax.vmap(lambda o: ensemble_predict(model, params, o, jnp.zeros(1)))(xs)
+    pred_std = np.sqrt(np.asarray(var).mean(axis=1))[:, 0]
+    np.testing.assert_allclose(pred_std, true_std, rtol=0.25)
+    assert pred_std[2] > 2.0 * pred_std[0]  # it learned that noise grows with x
+
+
+def test_fit_keeps_best_holdout_params_and_compiles_once():
+    buf = cartpole_random_buffer()
+    config = ModelConfig(kind="gaussian", members=3, hidden=(32, 32))
+    model = make_model(config, 5, 1)
+    cfg = FitConfig(max_epochs=15, patience=3)
+    params, res = fit(model, model.init(jax.random.PRNGKey(0)), buf, jax.random.PRNGKey(1), cfg)
+    assert res.epochs >= 1 and np.all(np.isfinite(res.holdout_mse))
+    assert len(res.elites) == 3 and res.holdout_mse[res.elites[0]] == res.holdout_mse.min()
+    # the reported holdout error is the one of the params returned
+    _, _, prepare, epoch, score, _ = _fitter(config, 5, 1, cfg)
+    _, data = prepare(params, buf, jax.random.split(jax.random.PRNGKey(1))[0])
+    np.testing.assert_allclose(np.asarray(score(params, data)[0]), res.holdout_mse, rtol=1e-4)
+    # a second fit on more data reuses the compiled epoch
+    n_compiled = epoch._cache_size()
+    bigger = buffer_add(buf, jax.tree.map(lambda x: x[:200], buf.data))
+    fit(model, params, bigger, jax.random.PRNGKey(2), cfg)
+    assert epoch._cache_size() == n_compiled
+
+
+def k_step_error(model, params, buf, k: int) -> float:
+    """Mean squared error (normalised by the state std) of k-step open-loop predictions."""
+    from mbrax.data import sample_sequences
+
+    seq = sample_sequences(buf, jax.random.PRNGKey(7), 300, k)
+    std = jnp.std(buf.data.obs[: int(buf.size)], axis=0)
+
+    def rollout(obs, acts):
+        def step(o, a):
+            o2 = jnp.mean(ensemble_predict(model, params, o, a)[0], axis=0)
+            return o2, o2
+
+        return jax.lax.scan(step, obs, acts)[1]
+
+    pred = jax.vmap(rollout)(seq.obs[:, 0], seq.action)
+    return float(jnp.mean(((pred[:, -1] - seq.next_obs[:, -1]) / std) ** 2))
+
+
+def test_multistep_loss_lowers_the_ten_step_error():
+    train = cartpole_random_buffer(8, seed=0)
+    held = cartpole_random_buffer(3, seed=1)
+    config = ModelConfig(kind="deterministic", members=2, hidden=(32, 32))
+    model = make_model(config, 5, 1)
+    errors = {}
+    for horizon in (1, 10):
+        cfg = FitConfig(max_epochs=60, patience=60, horizon=horizon, batch_size=64)
+        params, _ = fit(model, model.init(jax.random.PRNGKey(0)), train, jax.random.PRNGKey(1),
+                        cfg)  # fmt: skip
+        errors[horizon] = k_step_error(model, params, held, 10)
+    assert errors[10] < 0.8 * errors[1], errors
+
+
+def test_learned_reward_head_matches_the_true_reward():
+    buf = cartpole_random_buffer()
+    config = ModelConfig(kind="gaussian", members=2, hidden=(64, 64), learn_reward=True)
+    model = make_model(config, 5, 1)
+    cfg = FitConfig(max_epochs=80, patience=10)
+    params, _ = fit(model, model.init(jax.random.PRNGKey(0)), buf, jax.random.PRNGKey(1), cfg)
+    held = cartpole_random_buffer(2, seed=3)
+    d = jax.tree.map(lambda x: x[: int(held.size)], held.data)
+    pred = jax.vmap(lambda o, a: model.forward(member(params, 0), o, a).reward)(d.obs, d.action)
+    mae = float(jnp.mean(jnp.abs(pred - d.reward)))
+    # rewards on random data range over [0, ~0.2]; the head must be within 0.01 on average
+    assert mae < 0.01, mae
+
+
+def test_learned_termination_head_classifies_terminations():
+    n = 3000
+    x = jax.random.uniform(jax.random.PRNGKey(0), (n, 1), minval=-1, maxval=1)
+    a = jax.random.uniform(jax.random.PRNGKey(1), (n, 1), minval=-0.2, maxval=0.2)
+    x_next = x + a
+    term = jnp.abs(x_next[:, 0]) > 0.8
+    buf = buffer_add(buffer_init(n, 1, 1), transitions_from(x, a, x_next, terminated=term,
+                                                            episode=jnp.arange(n)))  # fmt: skip
+    config = ModelConfig(kind="gaussian", members=2, hidden=(32, 32), learn_termination=True)
+    model = make_model(config, 1, 1)
+    params, _ = fit(model, model.init(jax.random.PRNGKey(2)), buf, jax.random.PRNGKey(3),
+                    FitConfig(max_epochs=80, patience=10))  # fmt: skip
+    logits = jax.vmap(lambda o, u: model.forward(member(params, 0), o, u).term_logit)(x, a)
+    accuracy = float(jnp.mean((logits > 0) == term))
+    assert accuracy > 0.97, accuracy
+
+
+def test_bad_configs_raise():
+    with pytest.raises(ValueError, match="members"):
+        ModelConfig(members=0)
+    with pytest.raises(ValueError, match="kind"):
+        ModelConfig(kind="bayesian")
+    with pytest.raises(ValueError, match="horizon"):
+        FitConfig(horizon=0)
+    model = make_model(ModelConfig(members=1, hidden=(4,)), 2, 1)
+    with pytest.raises(ValueError, match="empty"):
+        fit(model, model.init(jax.random.PRNGKey(0)), buffer_init(4, 2, 1), jax.random.PRNGKey(0))

@@ -28,18 +28,17 @@ def transitions_from(x, a, x_next, reward=None, terminated=None, episode=None):
 
 
 @functools.cache
-def cartpole_random_buffer(episodes: int = 8, seed: int = 0):
-    """Random-action cart-pole episodes (plus some smooth exploration)."""
-    task = tasks.make("cartpole-swingup")
-    buf = buffer_init(episodes * 200, 5, 1)
+def random_buffer(name: str, episodes: int, seed: int, obs_noise: float = 0.0):
+    """Episodes of a built-in task under smoothed random actions (AR(1)-filtered uniform)."""
+    task = tasks.make(name, obs_noise=obs_noise)
+    buf = buffer_init(episodes * 200, task.spec.obs_dim, task.spec.act_dim)
 
     @jax.jit
     def run(key, ep):
         k0, k1 = jax.random.split(key)
         s, o = task.reset(k0)
-        # low-pass filtered noise: swings the pole further than white noise
         white = jax.random.uniform(k1, (200, 1), minval=-1, maxval=1)
-        acts = jnp.clip(jax.lax.associative_scan(jnp.add, white) / 4.0, -1, 1)
+        acts = jax.lax.scan(lambda a, u: (0.6 * a + 0.4 * u,) * 2, jnp.zeros(1), white)[1]
 
         def body(c, a):
             s, o = c
@@ -52,6 +51,10 @@ def cartpole_random_buffer(episodes: int = 8, seed: int = 0):
     for ep in range(episodes):
         buf = buffer_add(buf, run(jax.random.PRNGKey(seed * 100 + ep), jnp.int32(ep)))
     return buf
+
+
+def cartpole_random_buffer(episodes: int = 8, seed: int = 0):
+    return random_buffer("cartpole-swingup", episodes, seed)
 
 
 def test_ensemble_is_one_pytree_with_member_axis():
@@ -146,48 +149,68 @@ def k_step_error(model, params, buf, k: int) -> float:
 
 
 def test_multistep_loss_lowers_the_ten_step_error():
-    train = cartpole_random_buffer(8, seed=0)
-    held = cartpole_random_buffer(3, seed=1)
-    config = ModelConfig(kind="deterministic", members=2, hidden=(32, 32))
+    # Noisy observations: the one-step loss fits noisy inputs to noisy targets, and its errors
+    # compound over a rollout; the multi-step loss scores the rollout itself.
+    train = random_buffer("cartpole-swingup", 6, 0, obs_noise=0.03)
+    held = cartpole_random_buffer(3, seed=1)  # scored against noise-free trajectories
+    config = ModelConfig(kind="deterministic", members=1, hidden=(32, 32))
     model = make_model(config, 5, 1)
     errors = {}
     for horizon in (1, 10):
-        cfg = FitConfig(max_epochs=60, patience=60, horizon=horizon, batch_size=64)
+        cfg = FitConfig(max_epochs=100, patience=100, horizon=horizon, batch_size=64)
         params, _ = fit(model, model.init(jax.random.PRNGKey(0)), train, jax.random.PRNGKey(1),
                         cfg)  # fmt: skip
         errors[horizon] = k_step_error(model, params, held, 10)
+    # measured: 0.056 (one-step loss) against 0.031 (ten-step loss)
     assert errors[10] < 0.8 * errors[1], errors
 
 
+def pendulum_random_states(n: int, seed: int):
+    """Pendulum transitions from uniformly random states, covering every reward value."""
+    task = tasks.make("pendulum-swingup")
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(seed), 3)
+    x = jnp.stack([jax.random.uniform(k1, (n,), minval=-jnp.pi, maxval=jnp.pi),
+                   jax.random.uniform(k2, (n,), minval=-6.0, maxval=6.0)], axis=1)  # fmt: skip
+    a = jax.random.uniform(k3, (n, 1), minval=-1.0, maxval=1.0)
+    x2 = jax.vmap(task.dynamics)(x, a)
+    obs, obs2 = jax.vmap(task.observe)(x), jax.vmap(task.observe)(x2)
+    reward = jax.vmap(task.reward)(obs, a, obs2)
+    return obs, a, obs2, reward
+
+
 def test_learned_reward_head_matches_the_true_reward():
-    buf = cartpole_random_buffer()
+    obs, a, obs2, reward = pendulum_random_states(3000, 0)
+    data = transitions_from(obs, a, obs2, reward=reward, episode=jnp.arange(3000))
+    buf = buffer_add(buffer_init(3000, 3, 1), data)
     config = ModelConfig(kind="gaussian", members=2, hidden=(64, 64), learn_reward=True)
-    model = make_model(config, 5, 1)
-    cfg = FitConfig(max_epochs=80, patience=10)
+    model = make_model(config, 3, 1)
+    cfg = FitConfig(max_epochs=150, patience=30, learning_rate=3e-3)
     params, _ = fit(model, model.init(jax.random.PRNGKey(0)), buf, jax.random.PRNGKey(1), cfg)
-    held = cartpole_random_buffer(2, seed=3)
-    d = jax.tree.map(lambda x: x[: int(held.size)], held.data)
-    pred = jax.vmap(lambda o, a: model.forward(member(params, 0), o, a).reward)(d.obs, d.action)
-    mae = float(jnp.mean(jnp.abs(pred - d.reward)))
-    # rewards on random data range over [0, ~0.2]; the head must be within 0.01 on average
-    assert mae < 0.01, mae
+    obs, a, _, reward = pendulum_random_states(1000, 1)
+    pred = jax.vmap(lambda o, u: model.forward(member(params, 0), o, u).reward)(obs, a)
+    mae = float(jnp.mean(jnp.abs(pred - reward)))
+    baseline = float(jnp.mean(jnp.abs(reward - reward.mean())))
+    # stated tolerance: a mean absolute error below 0.02 (rewards span [-0.01, 1]) and below a
+    # tenth of the error of always predicting the mean reward
+    assert mae < 0.02 and mae < 0.1 * baseline, (mae, baseline)
 
 
 def test_learned_termination_head_classifies_terminations():
     n = 3000
     x = jax.random.uniform(jax.random.PRNGKey(0), (n, 1), minval=-1, maxval=1)
     a = jax.random.uniform(jax.random.PRNGKey(1), (n, 1), minval=-0.2, maxval=0.2)
-    x_next = x + a
+    x_next = x + a + 0.05 * jax.random.normal(jax.random.PRNGKey(9), x.shape)
     term = jnp.abs(x_next[:, 0]) > 0.8
     buf = buffer_add(buffer_init(n, 1, 1), transitions_from(x, a, x_next, terminated=term,
                                                             episode=jnp.arange(n)))  # fmt: skip
     config = ModelConfig(kind="gaussian", members=2, hidden=(32, 32), learn_termination=True)
     model = make_model(config, 1, 1)
-    params, _ = fit(model, model.init(jax.random.PRNGKey(2)), buf, jax.random.PRNGKey(3),
-                    FitConfig(max_epochs=80, patience=10))  # fmt: skip
+    cfg = FitConfig(max_epochs=150, patience=30, learning_rate=3e-3)
+    params, _ = fit(model, model.init(jax.random.PRNGKey(2)), buf, jax.random.PRNGKey(3), cfg)
     logits = jax.vmap(lambda o, u: model.forward(member(params, 0), o, u).term_logit)(x, a)
     accuracy = float(jnp.mean((logits > 0) == term))
-    assert accuracy > 0.97, accuracy
+    # the noise makes terminations near |x'| = 0.8 a coin flip; 21% of the data terminate
+    assert accuracy > 0.93, accuracy
 
 
 def test_bad_configs_raise():

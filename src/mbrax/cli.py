@@ -125,8 +125,6 @@ def train(algo: str, args: TrainArgs) -> Path:
     """Run one experiment; returns the run directory."""
     if algo not in ALGOS:
         raise UsageError(f"unknown algorithm '{algo}'; choose one of: {', '.join(ALGOS)}")
-    if args.elites > args.population:
-        raise UsageError(f"elites ({args.elites}) cannot exceed population ({args.population})")
     cfg = _pets_config(args)
     task = _make_task(args)
     out = args.out or Path("runs") / f"{algo}-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
@@ -275,3 +273,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def entrypoint() -> None:
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entrypoint()

@@ -56,6 +56,10 @@ class PlannerConfig:
             raise ValueError(
                 f"unknown planner '{self.name}'; choose one of: cem, icem, mppi, random"
             )
+        if self.name in ("cem", "icem") and self.elites > self.population:
+            raise ValueError(
+                f"planner elites ({self.elites}) cannot exceed the population ({self.population})"
+            )
 
 
 # The default is sized for 2 CPU cores: PETS-paper sizes (200-unit layers, population 500,

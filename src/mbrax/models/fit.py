@@ -172,7 +172,8 @@ def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
         u = jax.random.uniform(key, (n_members, c))
         u = jnp.where(jnp.arange(c)[None, :] < data.n_train, u, 2.0)
         perm = jnp.argsort(u, axis=1)
-        perm = jnp.concatenate([perm, perm[:, :bsz]], axis=1)  # room for the last slice
+        # room for the last (masked) slice, even when the capacity is below one batch
+        perm = jnp.concatenate([perm, jnp.zeros((n_members, bsz), perm.dtype)], axis=1)
         n_batches = (data.n_train + bsz - 1) // bsz
 
         def body(b, carry):
@@ -201,7 +202,7 @@ def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
         windows only: their count varies, the compiled shapes do not.
         """
         hold_order = jnp.argsort(jnp.where(data.holdout, 0, 1), stable=True)
-        hold_order = jnp.concatenate([hold_order, hold_order[:bsz]])
+        hold_order = jnp.concatenate([hold_order, jnp.zeros((bsz,), hold_order.dtype)])
         n_hold = data.holdout.sum()
 
         def member_err(p, obs, act, rew, term):

@@ -1,0 +1,106 @@
+"""The command line: a tiny real run end to end, and one clear line for every user mistake."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mbrax.cli import main
+from mbrax.models import member
+from mbrax.runs.rundir import load_model
+
+TINY = ["--episodes", "2", "--population", "16", "--elites", "4", "--horizon", "5",
+        "--iterations", "1", "--hidden", "8", "--members", "1", "--particles", "1",
+        "--max-epochs", "2", "--quiet"]  # fmt: skip
+
+
+def run_cli(args, capsys):
+    code = main(args)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def assert_one_line_error(code, err, *fragments):
+    assert code == 2
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("mbrax: error: ")
+    for f in fragments:
+        assert f in lines[0], lines[0]
+
+
+def test_train_end_to_end(tmp_path, capsys):
+    out = tmp_path / "run"
+    code, stdout, _ = run_cli(["train", "pets", "--task", "pendulum-swingup", "--out", str(out),
+                               *TINY], capsys)  # fmt: skip
+    assert code == 0
+    for name in ("config.json", "metrics.csv", "learning_curve.png", "model.npz", "buffer.npz"):
+        assert (out / name).exists(), name
+        assert str(out / name) in stdout  # the run ends by saying where its outputs are
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2
+    for col in ("episode", "env_steps", "return", "model_holdout_loss", "plan_ms", "wall_s"):
+        assert col in rows[0]
+    assert float(rows[1]["env_steps"]) == 400
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["pets"]["planner"]["population"] == 16 and cfg["task"] == "pendulum-swingup"
+    assert cfg["pets"]["fitting"]["max_epochs"] == 2  # resolved: every default written out
+    model, params, elites = load_model(out)
+    mean, var = model.predict(member(params, int(elites[0])), jnp.zeros(3), jnp.zeros(1))
+    assert mean.shape == (3,) and np.all(np.isfinite(mean)) and np.all(np.asarray(var) > 0)
+
+    # the same directory again: refused, nothing overwritten
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    code, _, err = run_cli(["train", "pets", "--task", "pendulum-swingup", "--out", str(out),
+                            *TINY], capsys)  # fmt: skip
+    assert_one_line_error(code, err, "already holds this run")
+    code, _, err = run_cli(["train", "pets", "--task", "pendulum-swingup", "--out", str(out),
+                            *TINY, "--seed", "1"], capsys)  # fmt: skip
+    assert_one_line_error(code, err, "already holds a different run")
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["train", "pets", "--task", "nope"], "unknown task 'nope'"),
+        (["train", "pets", "--planner", "lbfgs"], "unknown planner 'lbfgs'"),
+        (["train", "pets", "--horizon", "0"], "horizon must be positive"),
+        (["train", "pets", "--population", "-3"], "population must be positive"),
+        (["train", "pets", "--episodes", "0"], "episodes must be positive"),
+        (["train", "pets", "--particles", "3"], "particles"),
+        (["train", "pets", "--propagation", "ts2"], "unknown propagation"),
+        (["train", "pets", "--horizon", "abc"], "--horizon"),
+        (["train", "pets", "--no-such-flag", "1"], "--no-such-flag"),
+        (["train", "sac"], "unknown algorithm 'sac'"),
+        (["train"], "train needs an algorithm"),
+        (["fly"], "unknown command 'fly'"),
+        (["train", "pets", "--task", "Pendulum-v1", "--model", "oracle"], "oracle"),
+    ],
+)
+def test_user_mistakes_get_one_line_and_status_2(tmp_path, capsys, args, fragment):
+    out = tmp_path / "never"
+    code, _, err = run_cli([*args, "--out", str(out)] if args[0] == "train" and len(args) > 1
+                           else args, capsys)  # fmt: skip
+    assert_one_line_error(code, err, fragment)
+    assert not out.exists()
+
+
+def test_tasks_lists_builtin_and_gymnasium_tasks(capsys):
+    code, out, _ = run_cli(["tasks"], capsys)
+    assert code == 0
+    for name in ("cartpole-swingup", "pendulum-swingup", "Pendulum-v1", "HalfCheetah-v5"):
+        assert name in out
+
+
+def test_console_script_parse_error_is_one_line():
+    proc = subprocess.run([sys.executable, "-m", "mbrax.cli", "train", "pets", "--seed", "x"],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "--seed" in lines[0], proc.stderr

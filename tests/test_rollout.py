@@ -1,4 +1,10 @@
-"""Propagation through an ensemble: shapes, randomness, and returns against hand-rolled loops."""
+"""Propagation through an ensemble: shapes, randomness, and returns against hand-rolled loops.
+
+Every propagation is jitted through one wrapper with the functions and options static, and the
+tests share model structures, shapes and functions, so each configuration compiles once.
+"""
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +17,21 @@ from mbrax.rollout import METHODS, model_objective, oracle_objective, propagate
 
 D, A = 3, 1
 N, H = 7, 6
+KEY = jax.random.PRNGKey(0)
+
+prop = jax.jit(
+    propagate,
+    static_argnums=(0,),
+    static_argnames=(
+        "reward_fn",
+        "terminated_fn",
+        "constraints_fn",
+        "method",
+        "particles",
+        "sample",
+        "return_obs",
+    ),
+)
 
 
 def reward_fn(o, a, o2):
@@ -18,54 +39,81 @@ def reward_fn(o, a, o2):
     return -jnp.sum(o2**2) - 0.1 * jnp.sum(a**2) + 0.5 * o[0]
 
 
-def gaussian(members=2, hidden=(8,), seed=0):
-    model = make_model(ModelConfig(kind="gaussian", members=members, hidden=hidden), D, A)
-    params = model.init(jax.random.PRNGKey(seed))
-    # non-zero biases, so the members' means move away from the input
+def limit(o):
+    """A constraint, safe while obs[0] <= 1."""
+    return jnp.array([1.0 - o[0], 1.0])
+
+
+def zeros_like_init(model):
+    """Zero params of the model's structure (traced only, nothing compiled)."""
+    shapes = jax.eval_shape(model.init, jax.random.PRNGKey(0))
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+
+@functools.cache
+def gaussian():
+    """A 2-member Gaussian ensemble with random weights and biases (drawn with numpy, so no
+    initialiser has to compile)."""
+    model = make_model(ModelConfig(kind="gaussian", members=2, hidden=(8,)), D, A)
+    params = zeros_like_init(model)
+    rng = np.random.default_rng(0)
     layers = tuple(
-        (w, 0.3 * jax.random.normal(jax.random.PRNGKey(10 + i), b.shape))
-        for i, (w, b) in enumerate(params.layers)
+        (
+            jnp.asarray(rng.normal(0.0, 0.5 / np.sqrt(w.shape[1]), w.shape), jnp.float32),
+            jnp.asarray(rng.normal(0.0, 0.3, b.shape), jnp.float32),
+        )
+        for w, b in params.layers
     )
-    return model, params._replace(layers=layers)
+    return model, params._replace(
+        layers=layers,
+        max_logvar=jnp.full_like(params.max_logvar, 0.5),
+        min_logvar=jnp.full_like(params.min_logvar, -10.0),
+        in_norm=params.in_norm._replace(std=jnp.ones_like(params.in_norm.std)),
+        out_norm=params.out_norm._replace(std=jnp.ones_like(params.out_norm.std)),
+    )
+
+
+@functools.cache
+def inputs():
+    rng = np.random.default_rng(2)
+    obs = jnp.asarray(rng.normal(0.0, 0.5, (D,)), jnp.float32)
+    actions = jnp.asarray(rng.uniform(-1.0, 1.0, (N, H, A)), jnp.float32)
+    return obs, actions
 
 
 def constant_delta(deltas, *, learn_reward=False, reward=0.0):
-    """A deterministic ensemble whose member e predicts next = obs + deltas[e] exactly."""
-    deltas = np.asarray(deltas, np.float32)
+    """A deterministic ensemble whose member e predicts next = obs + deltas[e] exactly: all
+    weights zero, identity normalisers, the deltas in the last layer's bias."""
     cfg = ModelConfig(
         kind="deterministic", members=len(deltas), hidden=(8,), learn_reward=learn_reward
     )
     model = make_model(cfg, D, A)
-    params = model.init(jax.random.PRNGKey(0))
-    layers = [(jnp.zeros_like(w), jnp.zeros_like(b)) for w, b in params.layers]
-    w, b = layers[-1]
-    b = b.at[:, :D].set(jnp.asarray(deltas))
+    params = zeros_like_init(model)
+    params = params._replace(
+        in_norm=params.in_norm._replace(std=jnp.ones_like(params.in_norm.std)),
+        out_norm=params.out_norm._replace(std=jnp.ones_like(params.out_norm.std)),
+    )
+    w, b = params.layers[-1]
+    b = b.at[:, :D].set(jnp.asarray(deltas, jnp.float32))
     if learn_reward:
         b = b.at[:, D].set(reward)
-    layers[-1] = (w, b)
-    return model, params._replace(layers=tuple(layers))
-
-
-def inputs(n=N, h=H, seed=1):
-    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
-    obs = 0.5 * jax.random.normal(k1, (D,))
-    actions = jax.random.uniform(k2, (n, h, A), minval=-1.0, maxval=1.0)
-    return obs, actions
+    return model, params._replace(layers=(*params.layers[:-1], (w, b)))
 
 
 @pytest.mark.parametrize(
     ("method", "n_particles"), [("ts1", 4), ("tsinf", 4), ("mean", 1), ("all", 2)]
 )
 def test_shapes(method, n_particles):
-    model, params = gaussian(members=2)
+    model, params = gaussian()
     obs, actions = inputs()
-    r = propagate(
+    r = prop(
         model,
         params,
-        jax.random.PRNGKey(0),
+        KEY,
         obs,
         actions,
         reward_fn=reward_fn,
+        constraints_fn=limit,
         method=method,
         particles=4,
         return_obs=True,
@@ -75,36 +123,25 @@ def test_shapes(method, n_particles):
     assert r.obs.shape == (N, n_particles, H + 1, D)
     np.testing.assert_allclose(r.obs[:, :, 0], jnp.broadcast_to(obs, (N, n_particles, D)))
     assert np.all(np.isfinite(r.returns))
-    np.testing.assert_array_equal(r.violations, 0.0)  # no constraints
-    assert (
-        propagate(
-            model,
-            params,
-            jax.random.PRNGKey(0),
-            obs,
-            actions,
-            reward_fn=reward_fn,
-            method=method,
-            particles=4,
-        ).obs
-        is None
-    )
+    assert np.all((r.violations >= 0) & (r.violations <= H))
 
 
 def test_same_key_same_returns_and_aleatoric_sampling_uses_the_key():
-    model, params = gaussian(members=2)
+    model, params = gaussian()
     obs, actions = inputs()
 
     def returns(method, seed):
-        return propagate(
+        return prop(
             model,
             params,
             jax.random.PRNGKey(seed),
             obs,
             actions,
             reward_fn=reward_fn,
+            constraints_fn=limit,
             method=method,
             particles=4,
+            return_obs=True,
         ).returns
 
     for method in METHODS:
@@ -116,112 +153,123 @@ def test_same_key_same_returns_and_aleatoric_sampling_uses_the_key():
         np.testing.assert_array_equal(returns(method, 0), returns(method, 1))
 
 
+@functools.cache
+def _predict(model):
+    return jax.jit(lambda p, o, a: model.predict(p, o, a)[0])
+
+
+_reward = jax.jit(reward_fn)
+
+
 def reference(model, params, obs, actions, combine):
-    """Plain-loop rollouts of each member's mean; ``combine`` = 'all' or 'mean'."""
-    step = jax.jit(lambda p, o, a: model.predict(p, o, a)[0])
-    n_members = params.max_logvar.shape[0]
-    mems = [member(params, e) for e in range(n_members)]
+    """Plain-loop rollouts of the members' means; ``combine`` is 'all' (one trajectory per
+    member, returns averaged) or 'mean' (one trajectory through the members' average)."""
+    step = _predict(model)
+    mems = [member(params, e) for e in range(params.max_logvar.shape[0])]
     returns, trajs = [], []
-    for seq in actions:
+    for seq in np.asarray(actions):
         if combine == "all":
             rets, tr = [], []
             for p in mems:
                 o, ret, traj = obs, 0.0, [obs]
                 for a in seq:
                     o2 = step(p, o, a)
-                    ret += float(reward_fn(o, a, o2))
+                    ret += float(_reward(o, a, o2))
                     o = o2
                     traj.append(o)
                 rets.append(ret)
-                tr.append(jnp.stack(traj))
+                tr.append(np.stack(traj))
             returns.append(np.mean(rets))
-            trajs.append(jnp.stack(tr))
+            trajs.append(np.stack(tr))
         else:
             o, ret, traj = obs, 0.0, [obs]
             for a in seq:
-                o2 = jnp.mean(jnp.stack([step(p, o, a) for p in mems]), 0)
-                ret += float(reward_fn(o, a, o2))
+                o2 = np.mean([np.asarray(step(p, o, a)) for p in mems], 0)
+                ret += float(_reward(o, a, o2))
                 o = o2
                 traj.append(o)
             returns.append(ret)
-            trajs.append(jnp.stack(traj)[None])
+            trajs.append(np.stack(traj)[None])
     return np.array(returns), np.stack(trajs)
 
 
 def test_all_and_noise_free_tsinf_match_a_plain_loop():
-    model, params = gaussian(members=2)
-    obs, actions = inputs(n=3, h=4)
+    model, params = gaussian()
+    obs, actions = inputs()
     ref_ret, ref_obs = reference(model, params, obs, actions, "all")
     assert np.ptp(ref_ret) > 1e-2  # candidates differ, so a mix-up of candidates would show
+    assert np.abs(ref_obs[:, 0] - ref_obs[:, 1]).max() > 1e-2  # and so do the members
 
-    r = propagate(
-        model,
-        params,
-        jax.random.PRNGKey(0),
-        obs,
-        actions,
-        reward_fn=reward_fn,
-        method="all",
-        return_obs=True,
-    )
+    kw = dict(reward_fn=reward_fn, constraints_fn=limit, particles=4, return_obs=True)
+    r = prop(model, params, KEY, obs, actions, method="all", **kw)
     np.testing.assert_allclose(r.returns, ref_ret, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(r.obs, ref_obs, rtol=1e-5, atol=1e-5)
 
     # tsinf without sampling: particle p keeps member p % 2 throughout
-    r = propagate(
-        model,
-        params,
-        jax.random.PRNGKey(3),
-        obs,
-        actions,
-        reward_fn=reward_fn,
-        method="tsinf",
-        particles=4,
-        sample=False,
-        return_obs=True,
-    )
+    r = prop(model, params, KEY, obs, actions, method="tsinf", sample=False, **kw)
     np.testing.assert_allclose(r.returns, ref_ret, rtol=1e-5, atol=1e-5)
     for p in range(4):
         np.testing.assert_allclose(r.obs[:, p], ref_obs[:, p % 2], rtol=1e-5, atol=1e-5)
 
 
 def test_mean_matches_a_plain_loop_over_the_members_average():
-    model, params = gaussian(members=2)
-    obs, actions = inputs(n=3, h=4)
+    model, params = gaussian()
+    obs, actions = inputs()
     ref_ret, ref_obs = reference(model, params, obs, actions, "mean")
     all_ret, _ = reference(model, params, obs, actions, "all")
     assert np.max(np.abs(ref_ret - all_ret)) > 1e-3  # 'mean' is not the same as 'all' here
-    r = propagate(
+    r = prop(
         model,
         params,
-        jax.random.PRNGKey(0),
+        KEY,
         obs,
         actions,
         reward_fn=reward_fn,
+        constraints_fn=limit,
         method="mean",
+        particles=4,
         return_obs=True,
     )
     np.testing.assert_allclose(r.returns, ref_ret, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(r.obs, ref_obs, rtol=1e-5, atol=1e-5)
 
 
-def increments(method, h=10, particles=4):
-    """obs[0] increments of each particle, with member 0 adding 0 and member 1 adding 1."""
-    model, params = constant_delta([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    obs, actions = inputs(h=h)
-    r = propagate(
+# The known-prediction tests share one set of functions. Only obs[0] moves (obs[1:] stay
+# constant), so the termination window (obs[1], obs[2]) is set by the initial observation.
+def ones(o, a, o2):
+    return jnp.ones(())
+
+
+def in_window(o):
+    return (o[0] > o[1]) & (o[0] < o[2])
+
+
+NEVER = jnp.array([0.0, 1e9, 1e9])
+
+
+def known(method, deltas, obs=NEVER, members=None):
+    model, params = constant_delta(deltas)
+    return prop(
         model,
         params,
-        jax.random.PRNGKey(0),
+        KEY,
         obs,
-        actions,
-        reward_fn=reward_fn,
+        jnp.zeros((N, H, A)),
+        reward_fn=ones,
+        terminated_fn=in_window,
+        constraints_fn=limit,
         method=method,
-        particles=particles,
+        particles=4,
+        members=members,
         sample=False,
         return_obs=True,
     )
-    return np.diff(np.asarray(r.obs[..., 0]), axis=-1)  # [N, P, h]
+
+
+def increments(method):
+    """obs[0] increments [N, P, H] of each particle; member 0 adds 0 and member 1 adds 1."""
+    r = known(method, [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    return np.diff(np.asarray(r.obs[..., 0]), axis=-1)
 
 
 def test_ts1_mixes_members_within_a_particle():
@@ -230,20 +278,16 @@ def test_ts1_mixes_members_within_a_particle():
     # the permutation sends exactly half of all states to each member at every step
     np.testing.assert_array_equal(inc.sum((0, 1)), N * 4 / 2)
     mixed = (inc.min(-1) == 0.0) & (inc.max(-1) == 1.0)  # [N, P]
-    # a particle stays with one member for 10 steps with probability 2 / 2**10
-    assert mixed.sum() >= N * 4 - 2
-    # and the members drawn differ between particles (not one shared member schedule)
-    assert len({tuple(row) for row in inc.reshape(-1, inc.shape[-1])}) > 10
+    # a particle stays with one member for 6 steps with probability 1 / 32
+    assert mixed.sum() >= N * 4 - 4
+    # and the draws differ between particles (not one member schedule shared by all)
+    assert len({tuple(row) for row in inc.reshape(-1, H)}) > 10
 
 
 def test_tsinf_keeps_each_particle_on_one_member():
     inc = increments("tsinf")
     for p in range(4):
         np.testing.assert_array_equal(inc[:, p], float(p % 2))
-
-
-def ones(o, a, o2):
-    return jnp.ones(())
 
 
 # member 0 adds 0.25 to obs[0] per step, member 1 adds 0.5; their average adds 0.375
@@ -253,94 +297,52 @@ DELTAS = [[0.25, 0.0, 0.0], [0.5, 0.0, 0.0]]
 @pytest.mark.parametrize(
     ("method", "expected"),
     [
-        # obs[0] > 1.1 first at step 5 (1.25) for member 0, step 3 (1.5) for member 1
+        # obs[0] > 1.1 first at step 5 (1.25) for member 0, at step 3 (1.5) for member 1
         ("all", 4.0),
         ("tsinf", 4.0),
         ("mean", 3.0),  # 1.125 at step 3
     ],
 )
 def test_termination_stops_the_reward_after_the_terminating_step(method, expected):
-    model, params = constant_delta(DELTAS)
-    obs, actions = jnp.zeros(D), jnp.zeros((N, H, A))
-    kw = dict(reward_fn=ones, method=method, particles=4, sample=False)
-    r = propagate(model, params, jax.random.PRNGKey(0), obs, actions, **kw)
-    np.testing.assert_array_equal(r.returns, H)  # no termination: every step counts
-    r = propagate(
-        model, params, jax.random.PRNGKey(0), obs, actions, terminated_fn=lambda o: o[0] > 1.1, **kw
-    )
+    np.testing.assert_array_equal(known(method, DELTAS).returns, H)  # never terminates
+    r = known(method, DELTAS, obs=jnp.array([0.0, 1.1, 1e9]))
     np.testing.assert_array_equal(r.returns, expected)
-    # a termination that holds only at one step still ends the rollout there (sticky)
-    window = lambda o: (o[0] > 1.1) & (o[0] < 1.6)
-    r = propagate(model, params, jax.random.PRNGKey(0), obs, actions, terminated_fn=window, **kw)
+    # a termination that holds at one step only still ends the rollout there (sticky)
+    r = known(method, DELTAS, obs=jnp.array([0.0, 1.1, 1.6]))
     np.testing.assert_array_equal(r.returns, expected)
     # terminating at the first step keeps exactly that step's reward
-    r = propagate(
-        model, params, jax.random.PRNGKey(0), obs, actions, terminated_fn=lambda o: o[0] > 0.0, **kw
-    )
+    r = known(method, DELTAS, obs=jnp.array([0.0, 0.0, 1e9]))
     np.testing.assert_array_equal(r.returns, 1.0)
 
 
 def test_ts1_termination_lies_between_the_members():
-    model, params = constant_delta(DELTAS)
-    r = propagate(
-        model,
-        params,
-        jax.random.PRNGKey(0),
-        jnp.zeros(D),
-        jnp.zeros((N, H, A)),
-        reward_fn=ones,
-        terminated_fn=lambda o: o[0] > 1.1,
-        method="ts1",
-        particles=4,
-        sample=False,
-    )
+    r = known("ts1", DELTAS, obs=jnp.array([0.0, 1.1, 1e9]))
     assert np.all(r.returns >= 3.0) and np.all(r.returns <= 5.0)
+    assert np.any(r.returns != 4.0)  # particles do switch members
     np.testing.assert_array_equal(np.asarray(r.returns) * 4 % 1, 0.0)  # mean of 4 particles
 
 
 def test_violations_count_steps_past_the_constraint():
-    model, params = constant_delta(DELTAS)
-    obs, actions = jnp.zeros(D), jnp.zeros((N, H, A))
-    h_fn = lambda o: jnp.array([1.0 - o[0], 1.0])
-    kw = dict(reward_fn=ones, constraints_fn=h_fn, particles=4, sample=False)
-    # member 0: obs[0] = 0.25 t > 1 at t = 5, 6 (h = 0 at t = 4 is safe); member 1: t = 3..6
+    # member 0: obs[0] = 0.25 t > 1 at t = 5, 6 (h = 0 at t = 4 is safe); member 1: t = 3..6;
+    # their average: 0.375 t > 1 at t = 3..6
     for method, expected in [("all", 3.0), ("tsinf", 3.0), ("mean", 4.0)]:
-        r = propagate(model, params, jax.random.PRNGKey(0), obs, actions, method=method, **kw)
-        np.testing.assert_array_equal(r.violations, expected, err_msg=method)
-    # only member 0 (the elites): two violating steps
-    r = propagate(
-        model,
-        params,
-        jax.random.PRNGKey(0),
-        obs,
-        actions,
-        method="all",
-        members=jnp.array([0]),
-        **kw,
-    )
+        np.testing.assert_array_equal(known(method, DELTAS).violations, expected, method)
+    # the elites: member 0 only, two violating steps
+    r = known("all", DELTAS, members=jnp.array([0]))
     np.testing.assert_array_equal(r.violations, 2.0)
+    np.testing.assert_array_equal(r.returns, H)
     # violations after a predicted termination are not counted (member 0 ends at t = 5)
-    r = propagate(
-        model,
-        params,
-        jax.random.PRNGKey(0),
-        obs,
-        actions,
-        method="all",
-        members=jnp.array([0]),
-        terminated_fn=lambda o: o[0] > 1.1,
-        **kw,
-    )
+    r = known("all", DELTAS, obs=jnp.array([0.0, 1.1, 1e9]), members=jnp.array([0]))
     np.testing.assert_array_equal(r.violations, 1.0)
     np.testing.assert_array_equal(r.returns, 5.0)
 
 
 def test_learned_reward_head_is_used_without_a_reward_fn():
     model, params = constant_delta(DELTAS, learn_reward=True, reward=2.0)
-    r = propagate(
+    r = prop(
         model,
         params,
-        jax.random.PRNGKey(0),
+        KEY,
         jnp.zeros(D),
         jnp.zeros((N, H, A)),
         reward_fn=None,
@@ -349,24 +351,27 @@ def test_learned_reward_head_is_used_without_a_reward_fn():
         sample=False,
     )
     np.testing.assert_allclose(r.returns, 2.0 * H)
+    assert r.obs is None  # predicted observations only when asked for
 
 
 def test_oracle_objective_matches_a_loop_over_the_true_dynamics():
     task = tasks.make("pendulum-swingup")
     x = jnp.array([2.5, 1.0])
-    actions = jax.random.uniform(jax.random.PRNGKey(0), (3, 8, 1), minval=-1.0, maxval=1.0)
-    h_fn = lambda o: jnp.array([2.0 - jnp.abs(o[2])])  # |omega| <= 2
-    ret, viol = oracle_objective(
+    actions = jnp.asarray(np.random.default_rng(0).uniform(-1.0, 1.0, (3, 8, 1)), jnp.float32)
+    h_fn = lambda o: jnp.array([0.6 - jnp.abs(o[2])])  # |omega| <= 0.6
+    objective = oracle_objective(
         task.dynamics, task.observe, x, reward_fn=task.reward, constraints_fn=h_fn
-    )(jax.random.PRNGKey(1), actions)
+    )
+    ret, viol = jax.jit(objective)(jax.random.PRNGKey(1), actions)
     dyn = jax.jit(task.dynamics)
+    rew = jax.jit(lambda s, a, s2: task.reward(task.observe(s), a, task.observe(s2)))
     ref_ret, ref_viol = [], []
     for seq in actions:
         s, total, count = x, 0.0, 0
         for a in seq:
             s2 = dyn(s, a)
-            total += float(task.reward(task.observe(s), a, task.observe(s2)))
-            count += int(abs(float(s2[1])) > 2.0)
+            total += float(rew(s, a, s2))
+            count += int(abs(float(s2[1])) > 0.6)
             s = s2
         ref_ret.append(total)
         ref_viol.append(count)
@@ -376,34 +381,39 @@ def test_oracle_objective_matches_a_loop_over_the_true_dynamics():
 
 
 def test_model_objective_is_propagate():
-    model, params = gaussian(members=2)
+    model, params = gaussian()
     obs, actions = inputs()
-    h_fn = lambda o: jnp.array([0.5 - o[0]])
-    kw = dict(reward_fn=reward_fn, constraints_fn=h_fn, method="ts1", particles=4)
+    kw = dict(reward_fn=reward_fn, constraints_fn=limit, method="ts1", particles=4)
     key = jax.random.PRNGKey(5)
-    ret, viol = model_objective(model, params, obs, **kw)(key, actions)
-    ref = propagate(model, params, key, obs, actions, **kw)
-    np.testing.assert_allclose(ret, ref.returns, rtol=1e-6, atol=1e-6)
+    # built inside a jitted call from params passed as an argument, as its docstring says
+    objective = jax.jit(lambda p, k, acts: model_objective(model, p, obs, **kw)(k, acts))
+    ret, viol = objective(params, key, actions)
+    ref = prop(model, params, key, obs, actions, return_obs=True, **kw)
+    np.testing.assert_allclose(ret, ref.returns, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(viol, ref.violations)
     assert np.any(ref.violations > 0)  # the constraint is active, so violations are compared
-    # built inside a jitted call from params passed as an argument
-    jitted = jax.jit(lambda p, k, acts: model_objective(model, p, obs, **kw)(k, acts))
-    ret_j, viol_j = jitted(params, key, actions)
-    np.testing.assert_allclose(ret_j, ref.returns, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(viol_j, ref.violations)
 
 
 def test_bad_inputs_raise():
-    model, params = gaussian(members=2)
-    obs, actions = inputs(n=2, h=2)
-    key = jax.random.PRNGKey(0)
+    model, params = gaussian()
+    obs, actions = inputs()
     with pytest.raises(ValueError, match="unknown propagation 'bogus'"):
-        propagate(model, params, key, obs, actions, reward_fn=reward_fn, method="bogus")
-    with pytest.raises(ValueError, match="multiple"):
-        propagate(model, params, key, obs, actions, reward_fn=reward_fn, method="ts1", particles=3)
-    with pytest.raises(ValueError, match="multiple"):
+        propagate(model, params, KEY, obs, actions, reward_fn=reward_fn, method="bogus")
+    for method in ("ts1", "tsinf"):
+        with pytest.raises(ValueError, match="multiple of the members"):
+            propagate(
+                model, params, KEY, obs, actions, reward_fn=reward_fn, method=method, particles=3
+            )
+    with pytest.raises(ValueError, match="multiple of the members"):  # 4 particles, 3 elites
         propagate(
-            model, params, key, obs, actions, reward_fn=reward_fn, method="tsinf", particles=5
+            model,
+            params,
+            KEY,
+            obs,
+            actions,
+            reward_fn=reward_fn,
+            particles=4,
+            members=jnp.array([0, 1, 0]),
         )
     with pytest.raises(ValueError, match="reward head"):
-        propagate(model, params, key, obs, actions, reward_fn=None)
+        propagate(model, params, KEY, obs, actions, reward_fn=None, particles=4)

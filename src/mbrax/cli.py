@@ -9,7 +9,9 @@ Errors a user can cause print one line and exit with status 2; nothing saved is 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
+import json
 import re
 import sys
 import time
@@ -68,6 +70,9 @@ class TrainArgs:
     obs_noise: float = 0.0
     quiet: bool = False
     """no progress bar"""
+    resume: Path | None = None
+    """continue the run saved in this directory (its own config is used; other flags are
+    ignored)"""
 
 
 def _make_task(args: TrainArgs):
@@ -121,44 +126,79 @@ def _pets_config(args: TrainArgs):
         raise UsageError(str(err)) from None
 
 
-def train(algo: str, args: TrainArgs) -> Path:
-    """Run one experiment; returns the run directory."""
-    if algo not in ALGOS:
-        raise UsageError(f"unknown algorithm '{algo}'; choose one of: {', '.join(ALGOS)}")
-    cfg = _pets_config(args)
-    task = _make_task(args)
-    out = args.out or Path("runs") / f"{algo}-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
+def _resumed_args(run_dir: Path) -> TrainArgs:
+    path = run_dir / "config.json"
+    if not path.exists():
+        raise UsageError(f"cannot resume: {path} not found")
+    try:
+        stored = json.loads(path.read_text())["args"]
+        fields = {f.name for f in dataclasses.fields(TrainArgs)}
+        kw = {k: v for k, v in stored.items() if k in fields}
+        kw["hidden"] = tuple(kw.get("hidden", DEFAULT_ENSEMBLE.hidden))
+        kw["out"] = run_dir
+        kw["resume"] = None
+        return TrainArgs(**kw)
+    except (KeyError, TypeError, json.JSONDecodeError) as err:
+        raise UsageError(f"cannot resume: {path} is not an mbrax run config ({err})") from None
 
+
+def train(algo: str, args: TrainArgs) -> Path:
+    """Run one experiment (or continue one with ``--resume``); returns the run directory."""
     from mbrax.algos.pets import PETS, NonFiniteObservation
-    from mbrax.planners import make_planner  # noqa: F401  (validates planner names early)
+    from mbrax.data.buffer import save_buffer
+    from mbrax.runs.checkpoint import CheckpointError, config_hash, load_latest, save_checkpoint
     from mbrax.runs.rundir import (
         RunDirError,
         append_metrics,
         plot_learning_curve,
         prepare_run_dir,
+        rewrite_metrics,
         save_model,
         to_jsonable,
     )
 
+    if algo not in ALGOS:
+        raise UsageError(f"unknown algorithm '{algo}'; choose one of: {', '.join(ALGOS)}")
+    resume_dir = args.resume
+    if resume_dir is not None:
+        args = _resumed_args(resume_dir)
+    cfg = _pets_config(args)
+    task = _make_task(args)
+    out = args.out or Path("runs") / f"{algo}-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
     try:
         pets = PETS(task, cfg, seed=args.seed)
     except (ValueError, TypeError) as err:
         raise UsageError(str(err)) from None
+    stored_args = dataclasses.replace(args, out=None, resume=None)
     resolved = {"algo": algo, "task": args.task, "task_spec": to_jsonable(task.spec._asdict()),
-                "seed": args.seed, "args": to_jsonable(args), "pets": to_jsonable(cfg)}  # fmt: skip
-    try:
-        prepare_run_dir(out, resolved)
-    except RunDirError as err:
-        raise UsageError(str(err)) from None
+                "seed": args.seed, "args": to_jsonable(stored_args),
+                "pets": to_jsonable(cfg)}  # fmt: skip
+    run_hash = config_hash(resolved)
+    rows: list[dict] = []
+    if resume_dir is not None:
+        try:
+            stored = json.loads((out / "config.json").read_text())
+            if config_hash(stored) != run_hash:
+                raise UsageError(f"cannot resume {out}: its config.json does not match its run")
+            arrays, header, _ = load_latest(out, run_hash, warn=lambda m: print(m,
+                                            file=sys.stderr))  # fmt: skip
+            pets.load_state_arrays(arrays)
+        except (CheckpointError, ValueError) as err:
+            raise UsageError(f"cannot resume: {err}") from None
+        rows = header["rows"]
+        rewrite_metrics(out, rows)  # drops a row of an episode whose checkpoint never landed
+    else:
+        try:
+            prepare_run_dir(out, resolved)
+        except RunDirError as err:
+            raise UsageError(str(err)) from None
 
-    from mbrax.data.buffer import save_buffer
-
-    t_start = time.perf_counter()
-    rows = []
+    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
     progress = _progress(args.quiet)
     with progress:
-        bar = progress.add_task(f"{algo} on {args.task}", total=cfg.episodes, ret="-", loss="-")
-        for _ in range(cfg.episodes):
+        bar = progress.add_task(f"{algo} on {args.task}", total=cfg.episodes,
+                                completed=len(rows), ret="-", loss="-")  # fmt: skip
+        while pets.episode < cfg.episodes:
             try:
                 row = pets.run_episode()
             except NonFiniteObservation as err:
@@ -167,6 +207,13 @@ def train(algo: str, args: TrainArgs) -> Path:
             row["wall_s"] = time.perf_counter() - t_start
             rows.append(row)
             append_metrics(out, row)
+            save_checkpoint(out, pets.state_arrays(), {"config_hash": run_hash,
+                            "task": args.task, "episode": pets.episode, "rows": rows})  # fmt: skip
+            if row.get("fit_diverged"):
+                progress.console.print(
+                    f"mbrax: warning: the model fit of episode {row['episode']} turned "
+                    "non-finite; its params were rolled back to the last good ones"
+                )
             loss = row["model_holdout_loss"]
             progress.update(bar, advance=1, ret=f"{row['return']:.1f}",
                             loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
@@ -177,7 +224,8 @@ def train(algo: str, args: TrainArgs) -> Path:
     best = max(r["return"] for r in rows)
     print(f"done in {time.perf_counter() - t_start:.0f} s; last return {rows[-1]['return']:.1f}, "
           f"best {best:.1f}")  # fmt: skip
-    for name in ("config.json", "metrics.csv", "learning_curve.png", "model.npz", "buffer.npz"):
+    for name in ("config.json", "metrics.csv", "learning_curve.png", "model.npz", "buffer.npz",
+                 "checkpoint.npz"):  # fmt: skip
         if (out / name).exists():
             print(f"  {out / name}")
     return out

@@ -296,6 +296,37 @@ class PETS:
         if trs.obs.shape[0]:
             self.buffer = buffer_add(self.buffer, trs)
 
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """Everything the loop carries between episodes, as named arrays (for checkpoints).
+
+        The optimiser and planner states are rebuilt at every fit and every episode, so the
+        params, the elites, the buffer, the key and the episode count are the whole state.
+        """
+        arrays = {f"param_{i:03d}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(
+            self.params))}  # fmt: skip
+        for name, x in self.buffer.data._asdict().items():
+            arrays[f"buffer_{name}"] = np.asarray(x)
+        arrays["buffer_size"] = np.asarray(self.buffer.size)
+        arrays["buffer_ptr"] = np.asarray(self.buffer.ptr)
+        arrays["key"] = np.asarray(self.key)
+        arrays["elites"] = np.asarray(self.elites)
+        arrays["episode"] = np.asarray(self.episode)
+        return arrays
+
+    def load_state_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Restore what :meth:`state_arrays` saved (shapes must match this run's config)."""
+        leaves = jax.tree.leaves(self.params)
+        new = [jnp.asarray(arrays[f"param_{i:03d}"]) for i in range(len(leaves))]
+        if any(a.shape != b.shape for a, b in zip(leaves, new, strict=True)):
+            raise ValueError("checkpoint params do not match this run's model")
+        self.params = jax.tree.unflatten(jax.tree.structure(self.params), new)
+        data = Transition(**{k: jnp.asarray(arrays[f"buffer_{k}"]) for k in Transition._fields})
+        self.buffer = ReplayBuffer(data, jnp.asarray(arrays["buffer_size"]),
+                                   jnp.asarray(arrays["buffer_ptr"]))  # fmt: skip
+        self.key = jnp.asarray(arrays["key"], jnp.uint32)
+        self.elites = jnp.asarray(arrays["elites"], jnp.int32)
+        self.episode = int(arrays["episode"])
+
     def add(self, trs: Transition) -> None:
         self.buffer = buffer_add(self.buffer, jax.tree.map(jnp.asarray, trs))
 
@@ -311,11 +342,12 @@ class PETS:
         metrics row of the episode."""
         t0 = time.perf_counter()
         random_actions = self.episode < self.cfg.seed_episodes
-        fit_s, loss, epochs = 0.0, float("nan"), 0
+        fit_s, loss, epochs, diverged = 0.0, float("nan"), 0, False
         if not random_actions and self.cfg.model == "learned":
             t_fit = time.perf_counter()
             res = self.fit_model()
             fit_s, loss, epochs = time.perf_counter() - t_fit, res.elite_mse, res.epochs
+            diverged = res.diverged
         ep = self.collect(random_actions)
         self.add(ep.transitions)
         self.episode += 1
@@ -327,5 +359,6 @@ class PETS:
             "plan_ms": float("nan") if random_actions else ep.plan_ms,
             "fit_s": fit_s,
             "fit_epochs": epochs,
+            "fit_diverged": diverged,
             "episode_s": time.perf_counter() - t0,
         }

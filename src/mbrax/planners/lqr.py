@@ -1,0 +1,213 @@
+"""Linear-quadratic regulators: infinite-horizon DLQR, linearisation and time-varying LQR.
+
+Conventions (shapes: ``S`` state size, ``A`` action size, ``H`` horizon):
+
+* dynamics ``x_{t+1} = A x_t + B u_t``; stage cost ``x'Q x + 2 x'N u + u'R u`` (no factor 1/2),
+  so the cost-to-go is ``V_t(x) = x'P_t x``;
+* feedback ``u = -K x`` (``K`` is [A, S]).
+
+Functions:
+
+* :func:`dlqr` solves the discrete algebraic Riccati equation (DARE) by the structure-preserving
+  doubling algorithm (SDA; Chu, Fan & Lin 2005, "A structure-preserving doubling algorithm for
+  continuous-time algebraic Riccati equations", whose discrete-time form is Lin & Xu 2006,
+  "Convergence analysis of structure-preserving doubling algorithms for Riccati-type matrix
+  equations"): iteration ``k`` equals ``2^k`` steps of the Riccati recursion, so it converges
+  quadratically and a fixed budget of 64 iterations covers any stabilisable problem in practice.
+* :func:`linearize` takes Jacobians of any JAX dynamics with ``jax.jacfwd``.
+* :func:`tvlqr` runs the finite-horizon, time-varying Riccati recursion backwards with
+  ``lax.scan``, e.g. to track a reference ``(x_ref, u_ref)`` with
+  ``u_t = u_ref_t - K_t (x_t - x_ref_t)`` on ``As, Bs, _ = vmap(linearize)(...)`` about it.
+
+Precision: the infinite-horizon DARE can be ill-conditioned (closed-loop poles near the unit
+circle), so :func:`dlqr` on concrete inputs always runs in float64 (under ``jax.enable_x64``,
+whatever the caller's global setting) and returns numpy float64 arrays. Inside ``jit`` (traced
+inputs) it runs in the inputs' dtype: float32 unless the caller enables x64. :func:`tvlqr` is a
+finite recursion, well conditioned for moderate horizons, and runs in the inputs' dtype.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from mbrax.types import Array
+
+
+def _sym(m: Array) -> Array:
+    return 0.5 * (m + jnp.swapaxes(m, -1, -2))
+
+
+def _dare_sda(A, B, Q, R, N, tol, max_iterations):
+    """Stabilising solution ``P`` of the DARE and the gain ``K`` by doubling (working dtype).
+
+    With the cross term removed (``A0 = A - B R^-1 N'``, ``H0 = Q - N R^-1 N'``) and
+    ``G0 = B R^-1 B'``, the SDA iterates
+
+        W_k = I + G_k H_k
+        A_{k+1} = A_k W_k^-1 A_k
+        G_{k+1} = G_k + A_k W_k^-1 G_k A_k'
+        H_{k+1} = H_k + A_k' H_k W_k^-1 A_k
+
+    and ``H_k -> P`` quadratically (``A_k -> 0`` like the closed loop's ``2^k``-th power).
+    """
+    s = A.shape[0]
+    eye = jnp.eye(s, dtype=A.dtype)
+    r_inv_bt = jnp.linalg.solve(R, B.T)  # [A, S]
+    if N is None:
+        a0, h0 = A, Q
+    else:
+        r_inv_nt = jnp.linalg.solve(R, N.T)
+        a0, h0 = A - B @ r_inv_nt, Q - N @ r_inv_nt
+    g0 = _sym(B @ r_inv_bt)
+    h0 = _sym(h0)
+
+    def cond(carry):
+        _, _, _, i, err = carry
+        return (i < max_iterations) & (err > tol)
+
+    def body(carry):
+        ak, gk, hk, i, _ = carry
+        w = eye + gk @ hk
+        w_inv_a = jnp.linalg.solve(w, ak)
+        w_inv_g = jnp.linalg.solve(w, gk)
+        a1 = ak @ w_inv_a
+        g1 = _sym(gk + ak @ w_inv_g @ ak.T)
+        h1 = _sym(hk + ak.T @ hk @ w_inv_a)
+        err = jnp.linalg.norm(h1 - hk) / jnp.maximum(jnp.linalg.norm(h1), 1e-30)
+        return a1, g1, h1, i + 1, err
+
+    inf = jnp.asarray(jnp.inf, A.dtype)
+    _, _, p, _, _ = lax.while_loop(cond, body, (a0, g0, h0, jnp.int32(0), inf))
+    gain_rhs = B.T @ p @ A if N is None else B.T @ p @ A + N.T
+    k = jnp.linalg.solve(R + B.T @ p @ B, gain_rhs)
+    return k, p
+
+
+def dlqr(
+    A: Array,
+    B: Array,
+    Q: Array,
+    R: Array,
+    N: Array | None = None,
+    *,
+    tol: float | None = None,
+    max_iterations: int = 64,
+) -> tuple[Array, Array]:
+    """Infinite-horizon discrete-time LQR: the gain ``K`` of ``u = -K x`` and the DARE solution.
+
+    Minimises ``sum_t x_t'Q x_t + 2 x_t'N u_t + u_t'R u_t`` subject to ``x_{t+1} = A x_t + B u_t``.
+    ``P`` solves ``P = A'PA - (A'PB + N)(R + B'PB)^-1 (B'PA + N') + Q`` (the same equation as
+    ``scipy.linalg.solve_discrete_are(A, B, Q, R, s=N)``) and ``K = (R + B'PB)^-1 (B'PA + N')``.
+
+    Args:
+      A: [S, S]; B: [S, A]; Q: [S, S] symmetric positive semi-definite; R: [A, A] symmetric
+        positive definite; N: [S, A] cross term or ``None``. ``(A, B)`` must be stabilisable and
+        ``(A - B R^-1 N', Q - N R^-1 N')`` detectable, so that a stabilising solution exists.
+      tol: relative change of ``P`` (Frobenius) at which the doubling stops; default 1e-14 in
+        float64 and 1e-6 in float32.
+      max_iterations: cap on doubling steps (each doubles the horizon; 64 is plenty).
+
+    Returns:
+      ``(K[A, S], P[S, S])``. Concrete inputs are solved in float64 and come back as numpy
+      float64 arrays; traced inputs (inside ``jit``) are solved in their own dtype and come back
+      as JAX arrays. The closed loop ``A - B K`` has spectral radius < 1.
+    """
+    mats = (A, B, Q, R) + (() if N is None else (N,))
+    if any(isinstance(m, jax.core.Tracer) for m in mats):
+        dtype = jnp.result_type(*mats, jnp.float32)
+        args = [jnp.asarray(m, dtype) for m in mats]
+        n = args[4] if N is not None else None
+        eps_tol = 1e-6 if jnp.finfo(dtype).bits <= 32 else 1e-14
+        return _dare_sda(*args[:4], n, eps_tol if tol is None else tol, max_iterations)
+    with jax.enable_x64(True):
+        args = [jnp.asarray(np.asarray(m, np.float64)) for m in mats]
+        n = args[4] if N is not None else None
+        k, p = _dare_sda_jit(*args[:4], n, 1e-14 if tol is None else float(tol), max_iterations)
+        return np.asarray(k), np.asarray(p)
+
+
+_dare_sda_jit = jax.jit(_dare_sda, static_argnums=(5, 6))
+
+
+def linearize(
+    dynamics: Callable[[Array, Array], Array], x: Array, u: Array
+) -> tuple[Array, Array, Array]:
+    """Affine model of ``dynamics`` about ``(x, u)``: ``f(x', u') ≈ A x' + B u' + c``.
+
+    ``A = df/dx`` [S, S] and ``B = df/du`` [S, A] come from ``jax.jacfwd``; ``c`` [S] is the
+    affine offset ``f(x, u) - A x - B u`` (not ``f(x, u)`` itself), so equivalently
+    ``f(x + dx, u + du) ≈ f(x, u) + A dx + B du``. At an equilibrium ``f(x*, u*) = x*`` the
+    deviation model is ``dx' = A dx + B du``. Jit- and vmap-able (vmap over a trajectory to get
+    ``As[H, S, S], Bs[H, S, A], cs[H, S]`` for :func:`tvlqr`).
+    """
+
+    def f2(x, u):
+        y = dynamics(x, u)
+        return y, y
+
+    (a, b), fx = jax.jacfwd(f2, argnums=(0, 1), has_aux=True)(x, u)
+    c = fx - a @ x - b @ u
+    return a, b, c
+
+
+def tvlqr(
+    As: Array,
+    Bs: Array,
+    Qs: Array,
+    Rs: Array,
+    Qf: Array,
+    Ns: Array | None = None,
+) -> tuple[Array, Array]:
+    """Finite-horizon, time-varying LQR: the backward Riccati recursion with ``lax.scan``.
+
+    Minimises ``sum_{t<H} x_t'Q_t x_t + 2 x_t'N_t u_t + u_t'R_t u_t + x_H'Qf x_H`` subject to
+    ``x_{t+1} = A_t x_t + B_t u_t``; the optimal control is ``u_t = -K_t x_t`` with
+
+        K_t = (R_t + B_t'P_{t+1}B_t)^-1 (B_t'P_{t+1}A_t + N_t')
+        P_t = Q_t + A_t'P_{t+1}(A_t - B_t K_t) - N_t K_t,   P_H = Qf
+
+    (``P_t`` is computed in the equivalent symmetric form
+    ``Q + K'RK - NK - K'N' + (A - BK)'P(A - BK)``, which keeps it positive semi-definite).
+
+    For tracking a reference ``(x_ref[H+1], u_ref[H])`` of nonlinear dynamics, take ``As, Bs``
+    from :func:`linearize` along it and apply ``u_t = u_ref_t - K_t (x_t - x_ref_t)``.
+
+    Args:
+      As: [H, S, S]; Bs: [H, S, A]; Qs: [H, S, S] or [S, S] (shared); Rs: [H, A, A] or [A, A];
+        Qf: [S, S]; Ns: [H, S, A], [S, A] or ``None``.
+
+    Returns:
+      ``(Ks[H, A, S], Ps[H + 1, S, S])`` with ``Ps[H] = Qf``; runs in the inputs' dtype.
+    """
+    h, s, _ = As.shape
+    a = Bs.shape[-1]
+    dtype = jnp.result_type(As, Bs, Qs, Rs, Qf, jnp.float32)
+    As, Bs = jnp.asarray(As, dtype), jnp.asarray(Bs, dtype)
+    Qs = jnp.broadcast_to(jnp.asarray(Qs, dtype), (h, s, s))
+    Rs = jnp.broadcast_to(jnp.asarray(Rs, dtype), (h, a, a))
+    Qf = _sym(jnp.asarray(Qf, dtype))
+    cross = Ns is not None
+    Ns = jnp.broadcast_to(jnp.asarray(0.0 if Ns is None else Ns, dtype), (h, s, a))
+
+    def step(p, inp):
+        at, bt, qt, rt, nt = inp
+        btp = bt.T @ p
+        rhs = btp @ at + nt.T if cross else btp @ at
+        kt = jnp.linalg.solve(_sym(rt + btp @ bt), rhs)
+        acl = at - bt @ kt
+        p_new = qt + kt.T @ rt @ kt + acl.T @ p @ acl
+        if cross:
+            p_new = p_new - nt @ kt - kt.T @ nt.T
+        p_new = _sym(p_new)
+        return p_new, (kt, p_new)
+
+    _, (ks, ps) = lax.scan(step, Qf, (As, Bs, Qs, Rs, Ns), reverse=True)
+    return ks, jnp.concatenate([ps, Qf[None]], axis=0)
+
+
+__all__ = ["dlqr", "linearize", "tvlqr"]

@@ -1,0 +1,129 @@
+"""Atomic checkpoints of a run, and their checks on the way back in.
+
+A checkpoint is one ``.npz`` file holding named arrays (model params, replay buffer, PRNG key,
+...) and a JSON header: the run's config hash, the episode count, the metrics rows so far and
+a SHA-256 digest of every array. It is written to a temporary file, fsynced and renamed over
+``checkpoint.npz``; the checkpoint it replaces is kept as ``checkpoint.prev.npz``. A SIGKILL at
+any moment therefore leaves at least one complete checkpoint, and never a half-written one
+under either name.
+
+On load a checkpoint is refused, with a one-line reason, when it is unreadable (truncated,
+bytes flipped: the zip CRC or the digest disagrees) or when it belongs to another run (its
+config hash differs). :func:`load_latest` then falls back to the previous checkpoint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+LATEST = "checkpoint.npz"
+PREVIOUS = "checkpoint.prev.npz"
+FORMAT = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used (the message says why, in one line)."""
+
+
+def config_hash(config: dict) -> str:
+    """A stable digest of a resolved config (what makes two runs the same run)."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _digest(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode())
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def save_checkpoint(run_dir: Path, arrays: dict[str, np.ndarray], header: dict) -> Path:
+    """Write a checkpoint atomically; the one it replaces becomes ``checkpoint.prev.npz``."""
+    run_dir = Path(run_dir)
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    header = {**header, "format": FORMAT, "digest": _digest(arrays)}
+    payload = {**arrays, "__header__": np.frombuffer(json.dumps(header).encode(), np.uint8)}
+    tmp = run_dir / (LATEST + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **payload)
+        f.flush()
+        os.fsync(f.fileno())
+    latest = run_dir / LATEST
+    if latest.exists():
+        os.replace(latest, run_dir / PREVIOUS)
+    os.replace(tmp, latest)
+    _fsync_dir(run_dir)
+    return latest
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def load_checkpoint(path: Path, expected_hash: str) -> tuple[dict[str, np.ndarray], dict]:
+    """Read and check one checkpoint file; raises :class:`CheckpointError`."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise CheckpointError(f"no checkpoint at {path}") from None
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as err:
+        raise CheckpointError(f"checkpoint {path} is corrupt ({type(err).__name__})") from None
+    raw = arrays.pop("__header__", None)
+    if raw is None:
+        raise CheckpointError(f"checkpoint {path} is corrupt (no header)")
+    try:
+        header = json.loads(raw.tobytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise CheckpointError(f"checkpoint {path} is corrupt (unreadable header)") from None
+    if header.get("digest") != _digest(arrays):
+        raise CheckpointError(f"checkpoint {path} is corrupt (digest mismatch)")
+    if header.get("config_hash") != expected_hash:
+        raise CheckpointError(
+            f"checkpoint {path} belongs to another run (task '{header.get('task')}', config "
+            f"{header.get('config_hash')}; this run is {expected_hash})"
+        )
+    return arrays, header
+
+
+def load_latest(run_dir: Path, expected_hash: str, warn=print):
+    """The newest usable checkpoint of ``run_dir``: the latest, else the previous one.
+
+    Returns ``(arrays, header, path)``. A refused latest checkpoint is reported through
+    ``warn`` and left on disk untouched.
+    """
+    run_dir = Path(run_dir)
+    errors = []
+    for name in (LATEST, PREVIOUS):
+        path = run_dir / name
+        if not path.exists():
+            continue
+        try:
+            arrays, header = load_checkpoint(path, expected_hash)
+        except CheckpointError as err:
+            errors.append(str(err))
+            continue
+        for e in errors:
+            warn(f"mbrax: warning: {e}; resuming from {path.name} instead")
+        return arrays, header, path
+    if errors:
+        raise CheckpointError("; ".join(errors))
+    raise CheckpointError(f"no checkpoint in {run_dir} to resume from")

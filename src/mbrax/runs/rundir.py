@@ -1,0 +1,179 @@
+"""The run directory: resolved config, metrics, learning curve, saved model and data.
+
+Layout of ``DIR``:
+
+    config.json          everything the run was started with, resolved (defaults included)
+    metrics.csv          one row per real episode, appended and flushed as the run goes
+    learning_curve.png   return per episode
+    model.npz            final model params (normalisers included) and the elite members
+    model.json           what is needed to rebuild the model functions around model.npz
+    buffer.npz           every real transition
+
+Files are written atomically (a temporary file, fsync, rename), so a crash never leaves a
+half-written file behind.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mbrax.models.ensemble import DynamicsModel, EnsembleParams, ModelConfig, make_model
+
+METRIC_FIELDS = (
+    "episode",
+    "env_steps",
+    "return",
+    "model_holdout_loss",
+    "plan_ms",
+    "wall_s",
+    "fit_s",
+    "fit_epochs",
+)
+
+
+class RunDirError(ValueError):
+    """The output directory cannot take this run."""
+
+
+def to_jsonable(obj):
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {k: to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+
+
+def prepare_run_dir(out: Path, config: dict) -> None:
+    """Create ``out`` and write ``config.json``, refusing a directory that holds a run.
+
+    Nothing already on disk is touched when the directory is refused.
+    """
+    cfg_path = out / "config.json"
+    if cfg_path.exists():
+        try:
+            old = json.loads(cfg_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            old = None
+        what = "this run already" if old == config else "a different run"
+        raise RunDirError(f"output directory {out} already holds {what}; choose another --out")
+    if out.exists() and not out.is_dir():
+        raise RunDirError(f"output path {out} exists and is not a directory")
+    if out.exists() and any(p.name in ("metrics.csv", "model.npz") for p in out.iterdir()):
+        raise RunDirError(f"output directory {out} already holds run files; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_write(cfg_path, (json.dumps(config, indent=2, sort_keys=True) + "\n").encode())
+
+
+def append_metrics(out: Path, row: dict) -> None:
+    path = out / "metrics.csv"
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRIC_FIELDS, extrasaction="ignore")
+        if new:
+            w.writeheader()
+        w.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def rewrite_metrics(out: Path, rows: list[dict]) -> None:
+    """Replace ``metrics.csv`` atomically with exactly ``rows``."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=METRIC_FIELDS, extrasaction="ignore", lineterminator="\r\n")
+    w.writeheader()
+    for row in rows:
+        w.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
+    _atomic_write(out / "metrics.csv", buf.getvalue().encode())
+
+
+def read_metrics(out: Path) -> list[dict]:
+    with open(Path(out) / "metrics.csv", newline="") as f:
+        return [{k: float(v) if v not in ("", None) else float("nan") for k, v in r.items()}
+                for r in csv.DictReader(f)]  # fmt: skip
+
+
+def plot_learning_curve(out: Path, title: str, reference: float | None = None) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_metrics(out)
+    ep = [r["episode"] for r in rows]
+    ret = [r["return"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+    ax.plot(ep, ret, "o-", label="return")
+    if reference is not None:
+        ax.axhline(reference, color="gray", ls="--", label="reference")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    path = out / "learning_curve.png"
+    tmp = out / "learning_curve.tmp.png"
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def save_model(
+    out: Path, model: DynamicsModel, params: EnsembleParams, elites: np.ndarray
+) -> Path:
+    """Write ``model.npz`` (params leaves in order, elites) and ``model.json`` (the config)."""
+    leaves = jax.tree.leaves(params)
+    arrays = {f"leaf_{i:03d}": np.asarray(x) for i, x in enumerate(leaves)}
+    arrays["elites"] = np.asarray(elites)
+    tmp = out / "model.tmp.npz"
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(out / "model.npz")
+    meta = {"config": to_jsonable(model.config), "obs_dim": model.obs_dim,
+            "act_dim": model.act_dim, "n_leaves": len(leaves)}  # fmt: skip
+    _atomic_write(out / "model.json", (json.dumps(meta, indent=2) + "\n").encode())
+    return out / "model.npz"
+
+
+def load_model(run_dir: str | Path) -> tuple[DynamicsModel, EnsembleParams, np.ndarray]:
+    """Load a saved model: ``(model, params, elites)``; ``model.predict`` works on members of
+    ``params`` (see :func:`mbrax.models.member`)."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "model.json").exists():
+        raise FileNotFoundError(f"no saved model in {run_dir} (model.json missing)")
+    meta = json.loads((run_dir / "model.json").read_text())
+    c = meta["config"]
+    config = ModelConfig(**{**c, "hidden": tuple(c["hidden"])})
+    model = make_model(config, meta["obs_dim"], meta["act_dim"])
+    template = jax.eval_shape(model.init, jax.random.PRNGKey(0))
+    treedef = jax.tree.structure(template)
+    with np.load(run_dir / "model.npz") as z:
+        leaves = [jnp.asarray(z[f"leaf_{i:03d}"]) for i in range(meta["n_leaves"])]
+        elites = np.asarray(z["elites"])
+    params = jax.tree.unflatten(treedef, leaves)
+    return model, params, elites

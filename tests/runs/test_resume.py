@@ -1,0 +1,121 @@
+"""Runs survive: SIGKILL in the middle of an episode, resume, and get the uninterrupted run."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mbrax.cli import main
+from mbrax.runs.checkpoint import LATEST, PREVIOUS
+
+TINY = ["--task", "pendulum-swingup", "--episodes", "4", "--population", "16", "--elites", "4",
+        "--horizon", "5", "--iterations", "1", "--hidden", "8", "--members", "1",
+        "--particles", "1", "--max-epochs", "3", "--quiet"]  # fmt: skip
+COMPARED = ("episode", "env_steps", "return", "model_holdout_loss", "fit_epochs")
+
+
+def metrics(run_dir: Path) -> list[dict]:
+    with open(run_dir / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def same_rows(a, b):
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b, strict=True):
+        for k in COMPARED:
+            assert ra[k] == rb[k], (k, ra[k], rb[k])
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "run"
+    assert main(["train", "pets", *TINY, "--out", str(out)]) == 0
+    return out
+
+
+def test_sigkill_mid_episode_then_resume_equals_uninterrupted(tmp_path, reference):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "mbrax.cli", "train", "pets", *TINY, "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline:
+            if (out / PREVIOUS).exists():  # two episodes checkpointed, the third under way
+                break
+            assert proc.poll() is None, "the run ended before it could be killed"
+            time.sleep(0.05)
+        else:
+            pytest.fail("no checkpoint appeared")
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    saved = len(metrics(out))
+    assert 2 <= saved < 4
+    assert main(["train", "pets", "--resume", str(out)]) == 0
+    same_rows(metrics(out), metrics(reference))
+
+
+def flip_bytes(path: Path, where: float):
+    data = bytearray(path.read_bytes())
+    i = int(len(data) * where)
+    data[i : i + 16] = bytes(b ^ 0xFF for b in data[i : i + 16])
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate"])
+def test_corrupt_latest_checkpoint_falls_back_to_the_previous(tmp_path, reference, damage,
+                                                               capsys):  # fmt: skip
+    out = tmp_path / "run"
+    # a copy of the finished reference run, with one episode fewer in its metrics
+    out.mkdir()
+    for p in reference.iterdir():
+        (out / p.name).write_bytes(p.read_bytes())
+    latest = out / LATEST
+    if damage == "flip":
+        flip_bytes(latest, 0.5)
+    else:
+        latest.write_bytes(latest.read_bytes()[: len(latest.read_bytes()) // 2])
+    capsys.readouterr()
+    assert main(["train", "pets", "--resume", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "corrupt" in err and "checkpoint.prev.npz" in err
+    # it redid episode 4 from the episode-3 checkpoint, and got the same numbers
+    same_rows(metrics(out), metrics(reference))
+
+
+def test_checkpoint_of_another_run_is_refused(tmp_path, reference, capsys):
+    other = tmp_path / "other"
+    assert main(["train", "pets", *TINY, "--episodes", "2", "--seed", "5", "--out",
+                 str(other)]) == 0  # fmt: skip
+    out = tmp_path / "run"
+    out.mkdir()
+    for p in reference.iterdir():
+        (out / p.name).write_bytes(p.read_bytes())
+    for name in (LATEST, PREVIOUS):
+        (out / name).write_bytes((other / name).read_bytes())
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    assert main(["train", "pets", "--resume", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "belongs to another run" in err[0]
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing touched
+
+
+def test_resume_without_a_run_is_a_usage_error(tmp_path, capsys):
+    assert main(["train", "pets", "--resume", str(tmp_path / "nothing")]) == 2
+    assert "cannot resume" in capsys.readouterr().err
+
+
+def test_checkpoint_header_records_the_rows(reference):
+    with np.load(reference / LATEST) as z:
+        header = json.loads(z["__header__"].tobytes().decode())
+    assert header["episode"] == 4 and len(header["rows"]) == 4

@@ -1,0 +1,1 @@
+"""Run directories: config, metrics, plots, saved models, checkpoints and resume."""

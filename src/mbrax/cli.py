@@ -231,6 +231,56 @@ def train(algo: str, args: TrainArgs) -> Path:
     return out
 
 
+@dataclass(frozen=True)
+class DiagnoseArgs:
+    """Diagnose a run's final model on the trajectory collected after its last fit."""
+
+    run_dir: tyro.conf.Positional[Path]
+    horizon: int | None = None
+    """longest k for the k-step error (default: the run's planning horizon)"""
+
+
+def diagnose_run(args: DiagnoseArgs) -> dict:
+    from mbrax.data.buffer import load_buffer
+    from mbrax.runs.diagnose import diagnose, plot_diagnosis, split_episodes, write_summary
+    from mbrax.runs.rundir import load_model
+
+    run_dir = args.run_dir
+    for name in ("config.json", "model.json", "model.npz", "buffer.npz"):
+        if not (run_dir / name).exists():
+            raise UsageError(
+                f"{run_dir} is not a finished run with a learned model ({name} missing)"
+            )
+    config = json.loads((run_dir / "config.json").read_text())
+    horizon = args.horizon or config["pets"]["planner"]["horizon"]
+    if horizon <= 0:
+        raise UsageError(f"horizon must be positive, got {horizon}")
+    model, params, elites = load_model(run_dir)
+    buf = load_buffer(run_dir / "buffer.npz")
+    size = int(buf.size)
+    last = int(np.max(np.asarray(buf.data.episode[:size])))
+    # the final model was fitted before the last episode, which it then controlled: that
+    # episode is the data collected after the last fit
+    held = split_episodes(buf.data, size, [last])
+    d = diagnose(model, params, elites, held, horizon)
+    paths = plot_diagnosis(d, run_dir)
+    summary = write_summary(run_dir, d, {"held_out_episodes": [last + 1], "horizon": horizon})
+    print(f"held-out episode {last + 1} ({d.true_next.shape[0]} transitions)")
+    ks = [1, 5, 10, horizon]
+    print(
+        "k-step RMSE / state std: "
+        + ", ".join(
+            f"k={k}: {d.k_step_rmse[k - 1]:.4f}" for k in sorted(set(ks)) if k <= len(d.k_step_rmse)
+        )
+    )
+    print("expected calibration error per dim: " + ", ".join(f"{e:.3f}" for e in d.ece)
+          + f" (mean {d.ece.mean():.3f})")  # fmt: skip
+    print(f"disagreement vs error (Spearman): {d.disagreement_error_corr:.2f}")
+    for p in [*paths, summary]:
+        print(f"  {p}")
+    return d.summary()
+
+
 def _progress(quiet: bool):
     from rich.console import Console
     from rich.progress import (
@@ -269,6 +319,7 @@ def list_tasks() -> None:
 
 USAGE = (
     "usage: mbrax train ALGO [--task TASK] [--seed N] [--episodes N] [--out DIR] ...\n"
+    "       mbrax diagnose DIR\n"
     "       mbrax tasks\n"
     "algorithms: " + ", ".join(ALGOS) + "; `mbrax train pets --help` lists every flag"
 )
@@ -301,6 +352,9 @@ def main(argv: list[str] | None = None) -> int:
         if verb == "tasks":
             list_tasks()
             return 0
+        if verb == "diagnose":
+            diagnose_run(_parse(DiagnoseArgs, rest, prog="mbrax diagnose"))
+            return 0
         if verb == "train":
             if not rest or rest[0].startswith("-"):
                 raise UsageError(f"train needs an algorithm: one of {', '.join(ALGOS)}")
@@ -310,7 +364,7 @@ def main(argv: list[str] | None = None) -> int:
             args = _parse(TrainArgs, rest[1:], prog=f"mbrax train {algo}")
             train(algo, args)
             return 0
-        raise UsageError(f"unknown command '{verb}'; choose train or tasks")
+        raise UsageError(f"unknown command '{verb}'; choose train, diagnose or tasks")
     except UsageError as err:
         print(f"mbrax: error: {err}", file=sys.stderr)
         return 2

@@ -20,6 +20,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Literal
 
+import jax.numpy as jnp
 import numpy as np
 import tyro
 
@@ -126,10 +127,10 @@ def _pets_config(args: TrainArgs):
         raise UsageError(str(err)) from None
 
 
-def _resumed_args(run_dir: Path) -> TrainArgs:
+def _stored_args(run_dir: Path, what: str = "resume") -> TrainArgs:
     path = run_dir / "config.json"
     if not path.exists():
-        raise UsageError(f"cannot resume: {path} not found")
+        raise UsageError(f"cannot {what}: {path} not found")
     try:
         stored = json.loads(path.read_text())["args"]
         fields = {f.name for f in dataclasses.fields(TrainArgs)}
@@ -139,7 +140,7 @@ def _resumed_args(run_dir: Path) -> TrainArgs:
         kw["resume"] = None
         return TrainArgs(**kw)
     except (KeyError, TypeError, json.JSONDecodeError) as err:
-        raise UsageError(f"cannot resume: {path} is not an mbrax run config ({err})") from None
+        raise UsageError(f"cannot {what}: {path} is not an mbrax run config ({err})") from None
 
 
 def train(algo: str, args: TrainArgs) -> Path:
@@ -161,7 +162,7 @@ def train(algo: str, args: TrainArgs) -> Path:
         raise UsageError(f"unknown algorithm '{algo}'; choose one of: {', '.join(ALGOS)}")
     resume_dir = args.resume
     if resume_dir is not None:
-        args = _resumed_args(resume_dir)
+        args = _stored_args(resume_dir)
     cfg = _pets_config(args)
     task = _make_task(args)
     out = args.out or Path("runs") / f"{algo}-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
@@ -281,6 +282,78 @@ def diagnose_run(args: DiagnoseArgs) -> dict:
     return d.summary()
 
 
+@dataclass(frozen=True)
+class EvalArgs:
+    """Run a saved run's controller (its final model and planner) without learning."""
+
+    run_dir: tyro.conf.Positional[Path]
+    episodes: int = 5
+    seed: int = 1000
+    video: bool = False
+    """write the first episode as eval.gif (built-in tasks: the pure-JAX renderer; Gymnasium
+    envs: their rgb_array renderer, where an OpenGL backend exists)"""
+
+
+def eval_run(args: EvalArgs) -> dict:
+    from mbrax import tasks
+    from mbrax.algos.pets import PETS
+    from mbrax.runs.rundir import load_model
+
+    if args.episodes <= 0:
+        raise UsageError(f"episodes must be positive, got {args.episodes}")
+    stored = _stored_args(args.run_dir, "evaluate")
+    cfg = _pets_config(stored)
+    if args.video and stored.task not in tasks.BUILTIN_TASKS:
+        try:
+            task = tasks.make_gym_task(stored.task, render_mode="rgb_array")
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+    else:
+        task = _make_task(stored)
+    pets = PETS(task, cfg, seed=args.seed)
+    if cfg.model == "learned":
+        if not (args.run_dir / "model.npz").exists():
+            raise UsageError(f"{args.run_dir} has no saved model (model.npz missing)")
+        model, params, elites = load_model(args.run_dir)
+        if model.config != pets.model.config:
+            raise UsageError(f"the saved model in {args.run_dir} does not match its config")
+        pets.params, pets.elites = params, jnp.asarray(np.sort(elites), jnp.int32)
+    if args.video and pets.is_jax is False:
+        pets.frames = []
+    t0 = time.perf_counter()
+    try:
+        results = pets.evaluate(args.episodes)
+    except Exception as err:  # a renderer without an OpenGL backend fails here
+        if pets.frames is not None:
+            raise UsageError(f"cannot render {stored.task}: {err} (MuJoCo needs an OpenGL "
+                             "backend: set MUJOCO_GL=egl or osmesa)") from None  # fmt: skip
+        raise
+    returns = np.array([r.ret for r in results])
+    summary = {"episodes": args.episodes, "seed": args.seed, "returns": returns.tolist(),
+               "mean": float(returns.mean()), "std": float(returns.std()),
+               "plan_ms": float(np.mean([r.plan_ms for r in results])),
+               "wall_s": time.perf_counter() - t0}  # fmt: skip
+    print(
+        f"{stored.task}: return {returns.mean():.1f} +- {returns.std():.1f} over "
+        f"{args.episodes} episodes (min {returns.min():.1f}, max {returns.max():.1f})"
+    )
+    (args.run_dir / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"  {args.run_dir / 'eval.json'}")
+    if args.video:
+        import imageio.v2 as imageio
+
+        from mbrax.tasks.render import render_episode
+
+        if pets.is_jax:
+            frames = np.asarray(render_episode(stored.task, results[0].transitions.obs))
+        else:
+            frames = np.asarray(pets.frames[: results[0].transitions.obs.shape[0]])
+        path = args.run_dir / "eval.gif"
+        imageio.mimsave(path, list(frames[::2]), duration=2 * task.spec.dt, loop=0)
+        print(f"  {path}")
+    return summary
+
+
 def _progress(quiet: bool):
     from rich.console import Console
     from rich.progress import (
@@ -319,6 +392,7 @@ def list_tasks() -> None:
 
 USAGE = (
     "usage: mbrax train ALGO [--task TASK] [--seed N] [--episodes N] [--out DIR] ...\n"
+    "       mbrax eval DIR [--episodes N] [--video]\n"
     "       mbrax diagnose DIR\n"
     "       mbrax tasks\n"
     "algorithms: " + ", ".join(ALGOS) + "; `mbrax train pets --help` lists every flag"
@@ -352,6 +426,9 @@ def main(argv: list[str] | None = None) -> int:
         if verb == "tasks":
             list_tasks()
             return 0
+        if verb == "eval":
+            eval_run(_parse(EvalArgs, rest, prog="mbrax eval"))
+            return 0
         if verb == "diagnose":
             diagnose_run(_parse(DiagnoseArgs, rest, prog="mbrax diagnose"))
             return 0
@@ -364,7 +441,7 @@ def main(argv: list[str] | None = None) -> int:
             args = _parse(TrainArgs, rest[1:], prog=f"mbrax train {algo}")
             train(algo, args)
             return 0
-        raise UsageError(f"unknown command '{verb}'; choose train, diagnose or tasks")
+        raise UsageError(f"unknown command '{verb}'; choose train, eval, diagnose or tasks")
     except UsageError as err:
         print(f"mbrax: error: {err}", file=sys.stderr)
         return 2

@@ -23,14 +23,8 @@ def test_calibration_of_a_correct_gaussian_is_near_zero_and_overconfidence_shows
     assert np.all(cov_over <= LEVELS[:, None] + 1e-9)  # overconfident: intervals cover too little
 
 
-def test_diagnose_cli_writes_plots_and_summary(tmp_path, capsys):
-    out = tmp_path / "run"
-    args = ["train", "pets", "--task", "pendulum-swingup", "--episodes", "2", "--population",
-            "16", "--elites", "4", "--horizon", "8", "--iterations", "1", "--hidden", "16",
-            "--members", "2", "--particles", "2", "--max-epochs", "5", "--quiet", "--out",
-            str(out)]  # fmt: skip
-    assert main(args) == 0
-    capsys.readouterr()
+def test_diagnose_cli_writes_plots_and_summary(tiny_run_copy, capsys):
+    out = tiny_run_copy
     assert main(["diagnose", str(out)]) == 0
     text = capsys.readouterr().out
     assert "held-out episode 2" in text and "calibration" in text

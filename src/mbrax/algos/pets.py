@@ -155,6 +155,7 @@ class PETS:
         )
         self.last_fit: FitResult | None = None
         self.episode = 0
+        self.frames: list | None = None  # set to a list to record Gymnasium render() frames
         self._compiled: dict[str, Callable] = {}
 
     # -- pieces ------------------------------------------------------------------------------
@@ -253,6 +254,8 @@ class PETS:
                 action, pstate = plan(self.params, self.elites, pstate, k, jnp.asarray(obs))
                 action = np.asarray(action)
             obs2, r, term, trunc = env.step(action)
+            if self.frames is not None:
+                self.frames.append(env.env.render())
             trunc = trunc or t == spec.episode_len - 1
             if not np.all(np.isfinite(obs2)):
                 self._save_partial(rows)
@@ -295,6 +298,10 @@ class PETS:
     def _save_partial_transitions(self, trs: Transition):
         if trs.obs.shape[0]:
             self.buffer = buffer_add(self.buffer, trs)
+
+    def evaluate(self, episodes: int) -> list[EpisodeResult]:
+        """Run ``episodes`` MPC episodes with the current model, learning nothing."""
+        return [self.collect(random_actions=False) for _ in range(episodes)]
 
     def state_arrays(self) -> dict[str, np.ndarray]:
         """Everything the loop carries between episodes, as named arrays (for checkpoints).

@@ -1,0 +1,35 @@
+"""`mbrax eval`: the saved controller runs without learning, and writes a video."""
+
+import json
+
+import imageio.v2 as imageio
+import numpy as np
+
+from mbrax.cli import main
+
+
+def test_eval_reports_returns_and_writes_a_gif(tiny_run_copy, capsys):
+    out = tiny_run_copy
+    buffer_before = (out / "buffer.npz").read_bytes()
+    assert main(["eval", str(out), "--episodes", "2", "--video"]) == 0
+    text = capsys.readouterr().out
+    assert "over 2 episodes" in text
+    summary = json.loads((out / "eval.json").read_text())
+    assert len(summary["returns"]) == 2 and np.isfinite(summary["mean"])
+    frames = imageio.mimread(out / "eval.gif")
+    assert len(frames) == 100 and frames[0].shape[:2] == (240, 240)
+    assert len({f.tobytes() for f in frames}) > 10  # the pendulum moves
+    assert (out / "buffer.npz").read_bytes() == buffer_before  # nothing learned or added
+
+
+def test_eval_same_seed_same_returns(tiny_run_copy, capsys):
+    assert main(["eval", str(tiny_run_copy), "--episodes", "1", "--seed", "7"]) == 0
+    first = json.loads((tiny_run_copy / "eval.json").read_text())["returns"]
+    assert main(["eval", str(tiny_run_copy), "--episodes", "1", "--seed", "7"]) == 0
+    assert json.loads((tiny_run_copy / "eval.json").read_text())["returns"] == first
+
+
+def test_eval_of_a_missing_run_is_one_line(tmp_path, capsys):
+    assert main(["eval", str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot evaluate" in err[0]

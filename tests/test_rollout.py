@@ -13,7 +13,7 @@ import pytest
 
 from mbrax import tasks
 from mbrax.models import ModelConfig, make_model, member
-from mbrax.rollout import METHODS, model_objective, oracle_objective, propagate
+from mbrax.rollout import model_objective, oracle_objective, propagate
 
 D, A = 3, 1
 N, H = 7, 6
@@ -126,7 +126,9 @@ def test_shapes(method, n_particles):
     assert np.all((r.violations >= 0) & (r.violations <= H))
 
 
-def test_same_key_same_returns_and_aleatoric_sampling_uses_the_key():
+def test_aleatoric_sampling_uses_the_key():
+    # (that the same key gives the same returns from a separate trace is checked by
+    # test_model_objective_is_propagate)
     model, params = gaussian()
     obs, actions = inputs()
 
@@ -144,8 +146,6 @@ def test_same_key_same_returns_and_aleatoric_sampling_uses_the_key():
             return_obs=True,
         ).returns
 
-    for method in METHODS:
-        np.testing.assert_array_equal(returns(method, 0), returns(method, 0))
     for method in ("ts1", "tsinf"):
         diff = np.abs(np.asarray(returns(method, 0) - returns(method, 1)))
         assert np.all(diff > 1e-4), method  # every candidate's sampled return moves
@@ -385,7 +385,8 @@ def test_model_objective_is_propagate():
     obs, actions = inputs()
     kw = dict(reward_fn=reward_fn, constraints_fn=limit, method="ts1", particles=4)
     key = jax.random.PRNGKey(5)
-    # built inside a jitted call from params passed as an argument, as its docstring says
+    # built inside a jitted call from params passed as an argument, as its docstring says; a
+    # separate trace from `prop`, so this also checks that the same key gives the same returns
     objective = jax.jit(lambda p, k, acts: model_objective(model, p, obs, **kw)(k, acts))
     ret, viol = objective(params, key, actions)
     ref = prop(model, params, key, obs, actions, return_obs=True, **kw)

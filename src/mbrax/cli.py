@@ -71,6 +71,9 @@ class TrainArgs:
     obs_noise: float = 0.0
     quiet: bool = False
     """no progress bar"""
+    init_model: Path | None = None
+    """start from the model saved in this directory (a run or `mbrax fit-model`); its
+    architecture replaces --model-kind/--members/--hidden"""
     resume: Path | None = None
     """continue the run saved in this directory (its own config is used; other flags are
     ignored)"""
@@ -89,6 +92,30 @@ def _make_task(args: TrainArgs):
         return tasks.make_gym_task(args.task)
     except ValueError as err:
         raise UsageError(str(err)) from None
+
+
+def _init_model_config(path: Path):
+    """The ModelConfig saved in ``path/model.json``."""
+    from mbrax.models import ModelConfig
+
+    meta = path / "model.json"
+    if not meta.exists():
+        raise UsageError(f"no saved model in {path} (model.json missing)")
+    c = json.loads(meta.read_text())["config"]
+    return ModelConfig(**{**c, "hidden": tuple(c["hidden"])}), json.loads(meta.read_text())
+
+
+def _load_init_model(pets, path: Path) -> None:
+    from mbrax.runs.rundir import load_model
+
+    model, params, elites = load_model(path)
+    if (model.obs_dim, model.act_dim) != (pets.spec.obs_dim, pets.spec.act_dim):
+        raise UsageError(
+            f"the model in {path} has obs/action sizes {model.obs_dim}/"
+            f"{model.act_dim}, the task {pets.spec.obs_dim}/{pets.spec.act_dim}"
+        )
+    pets.params = params
+    pets.elites = jnp.asarray(np.sort(elites), jnp.int32)
 
 
 def _pets_config(args: TrainArgs):
@@ -113,8 +140,12 @@ def _pets_config(args: TrainArgs):
                 temperature=args.temperature,
                 noise_std=args.noise_std,
             ),
-            ensemble=ModelConfig(
-                kind=args.model_kind, members=args.members, hidden=tuple(args.hidden)
+            ensemble=(
+                _init_model_config(args.init_model)[0]
+                if args.init_model is not None
+                else ModelConfig(
+                    kind=args.model_kind, members=args.members, hidden=tuple(args.hidden)
+                )  # fmt: skip
             ),
             fitting=FitConfig(
                 max_epochs=args.max_epochs,
@@ -170,6 +201,8 @@ def train(algo: str, args: TrainArgs) -> Path:
         pets = PETS(task, cfg, seed=args.seed)
     except (ValueError, TypeError) as err:
         raise UsageError(str(err)) from None
+    if args.init_model is not None and resume_dir is None:
+        _load_init_model(pets, args.init_model)
     stored_args = dataclasses.replace(args, out=None, resume=None)
     resolved = {"algo": algo, "task": args.task, "task_spec": to_jsonable(task.spec._asdict()),
                 "seed": args.seed, "args": to_jsonable(stored_args),
@@ -354,6 +387,113 @@ def eval_run(args: EvalArgs) -> dict:
     return summary
 
 
+@dataclass(frozen=True)
+class ExportArgs:
+    """Export a run's transitions as a Minari dataset."""
+
+    run_dir: tyro.conf.Positional[Path]
+    dataset_id: str
+    """Minari id, e.g. mbrax/cartpole-swingup/pets-v0"""
+
+
+def export_run(args: ExportArgs) -> None:
+    from mbrax import tasks
+    from mbrax.data.buffer import load_buffer
+    from mbrax.data.datasets import export_minari
+
+    stored = _stored_args(args.run_dir, "export")
+    if not (args.run_dir / "buffer.npz").exists():
+        raise UsageError(f"{args.run_dir} holds no transitions (buffer.npz missing)")
+    buf = load_buffer(args.run_dir / "buffer.npz")
+    if stored.task in tasks.BUILTIN_TASKS:
+        tasks.register_jax_tasks_with_gymnasium()
+        env_id = f"mbrax/{stored.task}-v0"
+        spec = tasks.make(stored.task).spec
+    else:
+        env_id = stored.task
+        spec = tasks.make_gym_task(stored.task).spec
+    try:
+        ds = export_minari(buf, args.dataset_id, env_id=env_id, act_low=spec.act_low,
+                           act_high=spec.act_high, algorithm_name="mbrax-pets")  # fmt: skip
+    except ValueError as err:
+        raise UsageError(str(err).splitlines()[0]) from None
+    print(f"exported {ds.total_episodes} episodes ({ds.total_steps} steps) of {stored.task} as "
+          f"Minari dataset '{args.dataset_id}'")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class FitModelArgs:
+    """Fit a dynamics-model ensemble offline on a Minari dataset."""
+
+    dataset: str
+    """a local Minari dataset id"""
+    out: Path
+    task: str | None = None
+    """the task the model is for (default: from the dataset's environment)"""
+    seed: int = 0
+    model_kind: Literal["gaussian", "deterministic"] = DEFAULT_ENSEMBLE.kind
+    members: int = DEFAULT_ENSEMBLE.members
+    hidden: tuple[int, ...] = DEFAULT_ENSEMBLE.hidden
+    max_epochs: int = 200
+    patience: int = 20
+    batch_size: int = DEFAULT_FITTING.batch_size
+    learning_rate: float = DEFAULT_FITTING.learning_rate
+
+
+def fit_model_cmd(args: FitModelArgs) -> Path:
+    import jax
+
+    from mbrax import tasks
+    from mbrax.data.datasets import import_minari
+    from mbrax.models import FitConfig, ModelConfig, fit, make_model
+    from mbrax.runs.rundir import RunDirError, prepare_run_dir, save_model, to_jsonable
+
+    try:
+        buf, info = import_minari(args.dataset)
+        model_cfg = ModelConfig(kind=args.model_kind, members=args.members,
+                                hidden=tuple(args.hidden))  # fmt: skip
+        fit_cfg = FitConfig(
+            max_epochs=args.max_epochs,
+            patience=args.patience,
+            batch_size=args.batch_size,
+            learning_rate=args.learning_rate,
+        )
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    task = args.task
+    if task is None:
+        env_id = info["env_id"] or ""
+        prefix = "mbrax/"
+        task = env_id[len(prefix) : -3] if env_id.startswith(prefix) else env_id
+        if not task:
+            raise UsageError(f"dataset '{args.dataset}' names no environment; pass --task")
+    if task not in tasks.BUILTIN_TASKS and task not in tasks.GYM_REWARDS:
+        raise UsageError(f"unknown task '{task}'")
+    train_args = TrainArgs(task=task, seed=args.seed, model_kind=args.model_kind,
+                           members=args.members, hidden=tuple(args.hidden),
+                           particles=args.members, max_epochs=args.max_epochs,
+                           patience=args.patience)  # fmt: skip
+    config = {"algo": "fit-model", "task": task, "dataset": args.dataset, "dataset_info": info,
+              "args": to_jsonable(train_args), "fitting": to_jsonable(fit_cfg),
+              "pets": to_jsonable(_pets_config(train_args))}  # fmt: skip
+    try:
+        prepare_run_dir(args.out, config)
+    except RunDirError as err:
+        raise UsageError(str(err)) from None
+    model = make_model(model_cfg, info["obs_dim"], info["act_dim"])
+    key = jax.random.PRNGKey(args.seed)
+    params, res = fit(model, model.init(key), buf, jax.random.fold_in(key, 1), fit_cfg)
+    save_model(args.out, model, params, res.elites)
+    summary = {"holdout_score": res.holdout_mse.tolist(), "elite_score": res.elite_mse,
+               "epochs": res.epochs, "diverged": res.diverged, "steps": info["steps"]}  # fmt: skip
+    (args.out / "fit.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"fitted on {info['steps']} transitions of '{args.dataset}' in {res.epochs} epochs; "
+          f"holdout score {res.elite_mse:.4f}")  # fmt: skip
+    for name in ("config.json", "model.npz", "fit.json"):
+        print(f"  {args.out / name}")
+    return args.out
+
+
 def _progress(quiet: bool):
     from rich.console import Console
     from rich.progress import (
@@ -394,6 +534,7 @@ USAGE = (
     "usage: mbrax train ALGO [--task TASK] [--seed N] [--episodes N] [--out DIR] ...\n"
     "       mbrax eval DIR [--episodes N] [--video]\n"
     "       mbrax diagnose DIR\n"
+    "       mbrax export DIR --dataset-id ID;  mbrax fit-model --dataset ID --out DIR\n"
     "       mbrax tasks\n"
     "algorithms: " + ", ".join(ALGOS) + "; `mbrax train pets --help` lists every flag"
 )
@@ -426,6 +567,12 @@ def main(argv: list[str] | None = None) -> int:
         if verb == "tasks":
             list_tasks()
             return 0
+        if verb == "export":
+            export_run(_parse(ExportArgs, rest, prog="mbrax export"))
+            return 0
+        if verb == "fit-model":
+            fit_model_cmd(_parse(FitModelArgs, rest, prog="mbrax fit-model"))
+            return 0
         if verb == "eval":
             eval_run(_parse(EvalArgs, rest, prog="mbrax eval"))
             return 0
@@ -441,7 +588,9 @@ def main(argv: list[str] | None = None) -> int:
             args = _parse(TrainArgs, rest[1:], prog=f"mbrax train {algo}")
             train(algo, args)
             return 0
-        raise UsageError(f"unknown command '{verb}'; choose train, eval, diagnose or tasks")
+        raise UsageError(
+            f"unknown command '{verb}'; choose train, eval, diagnose, export, fit-model or tasks"
+        )
     except UsageError as err:
         print(f"mbrax: error: {err}", file=sys.stderr)
         return 2

@@ -350,7 +350,8 @@ class PETS:
         t0 = time.perf_counter()
         random_actions = self.episode < self.cfg.seed_episodes
         fit_s, loss, epochs, diverged = 0.0, float("nan"), 0, False
-        if not random_actions and self.cfg.model == "learned":
+        # with no data yet (no seed episodes, a model given to start from) plan with it as it is
+        if not random_actions and self.cfg.model == "learned" and int(self.buffer.size) > 0:
             t_fit = time.perf_counter()
             res = self.fit_model()
             fit_s, loss, epochs = time.perf_counter() - t_fit, res.elite_mse, res.epochs

@@ -69,6 +69,8 @@ class TrainArgs:
     learning_rate: float = DEFAULT_FITTING.learning_rate
     process_noise: float = 0.0
     obs_noise: float = 0.0
+    heteroskedastic: bool = False
+    """process noise on the velocities that grows with the angular speed (built-in tasks)"""
     quiet: bool = False
     """no progress bar"""
     init_model: Path | None = None
@@ -83,7 +85,8 @@ def _make_task(args: TrainArgs):
     from mbrax import tasks
 
     if args.task in tasks.BUILTIN_TASKS:
-        return tasks.make(args.task, process_noise=args.process_noise, obs_noise=args.obs_noise)
+        return tasks.make(args.task, process_noise=args.process_noise, obs_noise=args.obs_noise,
+                          heteroskedastic=args.heteroskedastic)  # fmt: skip
     if args.process_noise or args.obs_noise:
         raise UsageError("--process-noise/--obs-noise apply to built-in tasks only")
     if args.model == "oracle":

@@ -246,3 +246,27 @@ def test_make_unknown_task_names_the_builtin_ones():
         tasks.make("nope")
     for name in NAMES:
         assert name in str(info.value)
+
+
+def test_heteroskedastic_noise_grows_with_angular_speed_and_spares_positions():
+    import jax
+    import jax.numpy as jnp
+
+    from mbrax import tasks
+
+    task = tasks.make("cartpole-swingup", process_noise=0.5, heteroskedastic=True)
+    clean = tasks.make("cartpole-swingup")
+
+    def residual_std(omega):
+        x = jnp.array([0.0, 0.0, 1.0, omega])
+
+        def one(key):
+            state = task.reset(key)[0]._replace(x=x)
+            return task.step(state, jnp.zeros(1))[0].x - clean.dynamics(x, jnp.zeros(1))
+
+        return jnp.std(jax.vmap(one)(jax.random.split(jax.random.PRNGKey(0), 2000)), axis=0)
+
+    slow, fast = residual_std(0.5), residual_std(4.0)
+    assert float(slow[0]) == 0.0 and float(slow[2]) == 0.0  # no noise on the positions
+    ratio = fast[[1, 3]] / slow[[1, 3]]
+    assert jnp.allclose(ratio, 8.0, rtol=0.1), ratio  # proportional to |omega|

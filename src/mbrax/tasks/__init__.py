@@ -6,20 +6,29 @@ from mbrax.tasks.base import Task, TaskState, make_task, rk4
 from mbrax.tasks.cartpole import cartpole_swingup
 from mbrax.tasks.pendulum import pendulum_swingup
 
-# name -> factory(**options) -> Task. Options every factory takes: process_noise, obs_noise.
+# name -> factory(**options) -> Task. Options every factory takes: process_noise, obs_noise and
+# heteroskedastic (process noise on the velocities, proportional to the angular speed).
 BUILTIN_TASKS = {
     "cartpole-swingup": cartpole_swingup,
     "pendulum-swingup": pendulum_swingup,
 }
 
 
-def make(name: str, *, process_noise: float = 0.0, obs_noise: float = 0.0) -> Task:
+def make(
+    name: str,
+    *,
+    process_noise: float = 0.0,
+    obs_noise: float = 0.0,
+    heteroskedastic: bool = False,
+) -> Task:
     """Build a built-in pure-JAX task by name (see :data:`BUILTIN_TASKS`)."""
     if name not in BUILTIN_TASKS:
         raise ValueError(
             f"unknown task '{name}'; built-in tasks: {', '.join(sorted(BUILTIN_TASKS))}"
         )
-    return BUILTIN_TASKS[name](process_noise=process_noise, obs_noise=obs_noise)
+    return BUILTIN_TASKS[name](
+        process_noise=process_noise, obs_noise=obs_noise, heteroskedastic=heteroskedastic
+    )
 
 
 __all__ = [

@@ -67,13 +67,16 @@ def make_task(
     terminated: TerminationFn,
     process_noise: float = 0.0,
     obs_noise: float = 0.0,
+    noise_scale: Callable[[Array], Array] | None = None,
     constraints: Callable[[Array], Array] | None = None,
 ) -> Task:
     """Assemble a :class:`Task` from its physics.
 
     Process noise adds ``process_noise * sqrt(dt) * N(0, I)`` to the state after each step
     (a Brownian increment, so its size does not depend on dt); observation noise adds
-    ``obs_noise * N(0, I)`` to each observation. Both are off by default.
+    ``obs_noise * N(0, I)`` to each observation. Both are off by default. ``noise_scale(x)``
+    (an [S] array, or None for ones) multiplies the process noise per state dimension, which
+    makes it state dependent (heteroskedastic).
     """
     low = jnp.asarray(spec.act_low, jnp.float32)
     high = jnp.asarray(spec.act_high, jnp.float32)
@@ -95,7 +98,8 @@ def make_task(
         k_next, k_proc, k_obs = jax.random.split(state.key, 3)
         x_next = dynamics(state.x, action)
         if process_noise > 0.0:
-            x_next = x_next + process_noise * jnp.sqrt(spec.dt) * jax.random.normal(
+            scale = 1.0 if noise_scale is None else noise_scale(state.x)
+            x_next = x_next + process_noise * scale * jnp.sqrt(spec.dt) * jax.random.normal(
                 k_proc, x_next.shape, x_next.dtype
             )
         # The reward is the true one, computed on noise-free observations.

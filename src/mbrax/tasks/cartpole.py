@@ -65,12 +65,18 @@ def cartpole_reward(obs, action, next_obs):
     return jnp.exp(-d2 / POLE_LENGTH**2) - 0.01 * jnp.sum(action**2)
 
 
+def _velocity_noise(x):
+    """Heteroskedastic process noise: on the velocities only, growing with the angular speed."""
+    return jnp.array([0.0, 1.0, 0.0, 1.0]) * jnp.abs(x[3])
+
+
 def cartpole_swingup(
     *,
     dt: float = 0.05,
     episode_len: int = 200,
     process_noise: float = 0.0,
     obs_noise: float = 0.0,
+    heteroskedastic: bool = False,
     init_noise: float = 0.02,
     substeps: int = 4,
 ) -> Task:
@@ -92,4 +98,5 @@ def cartpole_swingup(
         terminated=lambda next_obs: jnp.zeros((), bool),
         process_noise=process_noise,
         obs_noise=obs_noise,
+        noise_scale=_velocity_noise if heteroskedastic else None,
     )

@@ -42,12 +42,18 @@ def pendulum_reward(obs, action, next_obs):
     return jnp.exp(-d2 / LENGTH**2) - 0.01 * jnp.sum(action**2)
 
 
+def _velocity_noise(x):
+    """Heteroskedastic process noise: on the velocities only, growing with the angular speed."""
+    return jnp.array([0.0, 1.0]) * jnp.abs(x[1])
+
+
 def pendulum_swingup(
     *,
     dt: float = 0.05,
     episode_len: int = 200,
     process_noise: float = 0.0,
     obs_noise: float = 0.0,
+    heteroskedastic: bool = False,
     init_noise: float = 0.02,
     substeps: int = 2,
 ) -> Task:
@@ -69,4 +75,5 @@ def pendulum_swingup(
         terminated=lambda next_obs: jnp.zeros((), bool),
         process_noise=process_noise,
         obs_noise=obs_noise,
+        noise_scale=_velocity_noise if heteroskedastic else None,
     )

@@ -268,5 +268,5 @@ def test_heteroskedastic_noise_grows_with_angular_speed_and_spares_positions():
 
     slow, fast = residual_std(0.5), residual_std(4.0)
     assert float(slow[0]) == 0.0 and float(slow[2]) == 0.0  # no noise on the positions
-    ratio = fast[[1, 3]] / slow[[1, 3]]
+    ratio = fast[jnp.array([1, 3])] / slow[jnp.array([1, 3])]
     assert jnp.allclose(ratio, 8.0, rtol=0.1), ratio  # proportional to |omega|

@@ -141,9 +141,7 @@ def plot_learning_curve(out: Path, title: str, reference: float | None = None) -
     return path
 
 
-def save_model(
-    out: Path, model: DynamicsModel, params: EnsembleParams, elites: np.ndarray
-) -> Path:
+def save_model(out: Path, model: DynamicsModel, params: EnsembleParams, elites: np.ndarray) -> Path:
     """Write ``model.npz`` (params leaves in order, elites) and ``model.json`` (the config)."""
     leaves = jax.tree.leaves(params)
     arrays = {f"leaf_{i:03d}": np.asarray(x) for i, x in enumerate(leaves)}

@@ -73,6 +73,8 @@ class TrainArgs:
     """process noise on the velocities that grows with the angular speed (built-in tasks)"""
     quiet: bool = False
     """no progress bar"""
+    tensorboard: bool = False
+    """also write TensorBoard event files to DIR/tensorboard (needs mbrax[tensorboard])"""
     init_model: Path | None = None
     """start from the model saved in this directory (a run or `mbrax fit-model`); its
     architecture replaces --model-kind/--members/--hidden"""
@@ -177,6 +179,16 @@ def _stored_args(run_dir: Path, what: str = "resume") -> TrainArgs:
         raise UsageError(f"cannot {what}: {path} is not an mbrax run config ({err})") from None
 
 
+def _tensorboard_writer(out: Path):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        raise UsageError(
+            "--tensorboard needs tensorboardX: pip install 'mbrax[tensorboard]'"
+        ) from None
+    return SummaryWriter(logdir=str(out / "tensorboard"))
+
+
 def train(algo: str, args: TrainArgs) -> Path:
     """Run one experiment (or continue one with ``--resume``); returns the run directory."""
     from mbrax.algos.pets import PETS, NonFiniteObservation
@@ -230,6 +242,7 @@ def train(algo: str, args: TrainArgs) -> Path:
         except RunDirError as err:
             raise UsageError(str(err)) from None
 
+    writer = _tensorboard_writer(out) if args.tensorboard else None
     t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
     progress = _progress(args.quiet)
     with progress:
@@ -244,6 +257,11 @@ def train(algo: str, args: TrainArgs) -> Path:
             row["wall_s"] = time.perf_counter() - t_start
             rows.append(row)
             append_metrics(out, row)
+            if writer is not None:
+                for k, v in row.items():
+                    if isinstance(v, (int, float)) and k != "episode":
+                        writer.add_scalar(k, float(v), global_step=row["episode"])
+                writer.flush()
             save_checkpoint(out, pets.state_arrays(), {"config_hash": run_hash,
                             "task": args.task, "episode": pets.episode, "rows": rows})  # fmt: skip
             if row.get("fit_diverged"):
@@ -254,6 +272,8 @@ def train(algo: str, args: TrainArgs) -> Path:
             loss = row["model_holdout_loss"]
             progress.update(bar, advance=1, ret=f"{row['return']:.1f}",
                             loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
+    if writer is not None:
+        writer.close()
     save_buffer(pets.buffer, out / "buffer.npz")
     if cfg.model == "learned":
         save_model(out, pets.model, pets.params, np.asarray(pets.elites))

@@ -33,3 +33,15 @@ def test_eval_of_a_missing_run_is_one_line(tmp_path, capsys):
     assert main(["eval", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cannot evaluate" in err[0]
+
+
+def test_tensorboard_event_files_beside_metrics(tmp_path):
+    from tensorboardX.event_file_writer import EventFileWriter  # noqa: F401  (installed)
+
+    from conftest import TINY_RUN
+
+    out = tmp_path / "tb-run"
+    assert main([*TINY_RUN, "--episodes", "1", "--tensorboard", "--out", str(out)]) == 0
+    events = list((out / "tensorboard").glob("events.out.tfevents.*"))
+    assert len(events) == 1 and events[0].stat().st_size > 100
+    assert b"return" in events[0].read_bytes()

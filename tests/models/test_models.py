@@ -223,3 +223,17 @@ def test_bad_configs_raise():
     model = make_model(ModelConfig(members=1, hidden=(4,)), 2, 1)
     with pytest.raises(ValueError, match="empty"):
         fit(model, model.init(jax.random.PRNGKey(0)), buffer_init(4, 2, 1), jax.random.PRNGKey(0))
+
+
+def test_a_fit_that_turns_non_finite_is_rolled_back_and_reported():
+    buf = cartpole_random_buffer(2, seed=4)
+    model = make_model(ModelConfig(kind="gaussian", members=2, hidden=(16,)), 5, 1)
+    params0 = model.init(jax.random.PRNGKey(0))
+    # an absurd learning rate blows the weights up within an epoch or two
+    cfg = FitConfig(max_epochs=20, patience=20, learning_rate=1e12)
+    params, res = fit(model, params0, buf, jax.random.PRNGKey(1), cfg)
+    assert res.diverged
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(params))
+    assert np.all(np.isfinite(res.holdout_mse))
+    mean, var = model.predict(member(params, 0), jnp.zeros(5), jnp.zeros(1))
+    assert np.all(np.isfinite(np.asarray(mean))) and np.all(np.isfinite(np.asarray(var)))

@@ -21,7 +21,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check src tests benchmarks
 
 test: $(STAMP) lint
-	$(VENV)/bin/pytest tests
+	$(VENV)/bin/pytest -n 2 --dist loadfile tests
 
 bench: $(STAMP)
 	$(PY) benchmarks/pets_cartpole.py

@@ -55,11 +55,14 @@ def random_steps(
         raise ValueError(f"need 1 <= min_hold <= max_hold, got {min_hold}, {max_hold}")
     n_seg = length // min_hold + 1
     k_hold, k_level = jax.random.split(key)
-    holds = jax.random.randint(k_hold, (act_dim, n_seg), min_hold, max_hold + 1)
+    span = max_hold - min_hold + 1  # hold ~ uniform on {min_hold, ..., max_hold}
+    draw = jax.random.uniform(k_hold, (act_dim, n_seg))
+    holds = min_hold + jnp.minimum(jnp.floor(draw * span).astype(jnp.int32), span - 1)
     levels = jax.random.uniform(k_level, (act_dim, n_seg), minval=-amplitude, maxval=amplitude)
     ends = jnp.cumsum(holds, axis=1)  # [A, n_seg]: the step at which each segment ends
-    t = jnp.arange(length)
-    seg = jax.vmap(lambda e: jnp.searchsorted(e, t, side="right"))(ends)  # [A, T]
+    # segment index at step t = number of segment ends <= t (a scatter and a cumsum)
+    marks = jax.vmap(lambda e: jnp.zeros((length,), jnp.int32).at[e].add(1, mode="drop"))(ends)
+    seg = jnp.cumsum(marks, axis=1)  # [A, T]
     return jnp.take_along_axis(levels, seg, axis=1).T
 
 

@@ -1,0 +1,752 @@
+"""System identification of physical parameters by Levenberg-Marquardt least squares.
+
+Given measured trajectories of the physical state and a parametric step function
+``step_fn(params, x, u) -> x'`` (e.g. :func:`mbrax.models.physics.make_step`), find the free
+parameters theta minimising
+
+    sum_windows sum_{j=1..k} 1/2 |w * (x_{t+j} - f^j(x_t, u_t..u_{t+j-1}; theta))|^2,
+
+the one-step prediction error for k = 1 (equation error: the maximum-likelihood fit under
+process noise) or the error of k-step rollouts from the measured x_t (``horizon=k``). With
+``free_initial_states=True`` the data are cut into segments of k steps whose initial states
+are decision variables too (multiple shooting; the output-error fit, right under observation
+noise): residuals are then the measured minus predicted states at every point of a segment,
+its first included.
+
+Free parameters are optimised in log space (theta = exp(phi), so they stay positive); the
+Jacobians come from ``jax.jacfwd`` and the whole iteration is jitted; everything runs in
+float64. Afterwards the information matrix F = J^T J (in log parameters; for multiple
+shooting, its Schur complement over the initial states) gives:
+
+* standard errors from sigma^2 F^-1 with sigma^2 = |r|^2 / (m - n) (dof-corrected); in
+  physical units by the delta method (se_theta = theta * se_phi);
+* the condition numbers of F and of its column-scaled (correlation) form;
+* warnings when a parameter has no effect on the predictions (not excited: a zero or
+  constant input, a state that never moves), when it is poorly determined (relative standard
+  error above ``poor_rel_se``), when F is ill-conditioned, and when F is singular: then the
+  directions of its (numerical) null space are unidentifiable and the report lists the
+  identifiable combinations, monomials prod theta_i^w_i with w orthogonal to the null space
+  (for a pendulum with mass, damping and gear free: only gear/mass and damping/mass).
+
+The standard errors assume independent, equal-variance residuals (after the weights): exact
+for one-step residuals under isotropic process noise, approximate for k-step residuals, which
+are correlated along a window.
+"""
+
+from __future__ import annotations
+
+import warnings as _warnings
+from collections.abc import Callable, Sequence
+from fractions import Fraction
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mbrax.tasks.base import Task
+from mbrax.types import Array, PRNGKey
+
+
+class SysIdWarning(UserWarning):
+    """The data do not identify some parameters (see :attr:`SysIdResult.warnings`)."""
+
+
+class Dataset(NamedTuple):
+    """Windows of measured data: start states, the actions of each window and the states
+    measured after each of its steps."""
+
+    x0: Array  # [W, S]
+    us: Array  # [W, K, A]
+    targets: Array  # [W, K, S]
+
+
+class Combination(NamedTuple):
+    """An identifiable combination prod_i theta_i ** exponents[i] of the free parameters."""
+
+    label: str
+    exponents: dict[str, float]
+    value: float
+    std_error: float
+
+
+class SysIdResult(NamedTuple):
+    params: Any  # the full params NamedTuple, free fields at their estimates
+    names: tuple[str, ...]  # the free parameters, in order
+    estimates: np.ndarray  # [n]
+    std_errors: np.ndarray  # [n] physical units; inf where the data do not identify it
+    log_std_errors: np.ndarray  # [n] of log theta (~ relative standard errors)
+    covariance: np.ndarray  # [n, n] of log theta (pseudo-inverse on identifiable directions)
+    condition_number: float  # of J^T J in log parameters
+    condition_number_scaled: float  # of the column-scaled J^T J (the correlation form)
+    singular_values: np.ndarray  # of the column-scaled J, descending, excited parameters
+    excitation: np.ndarray  # [n] RMS change of the residuals per unit change of log theta
+    identifiable: tuple[Combination, ...]  # combinations, when some directions are not
+    null_directions: np.ndarray  # [k, n] unidentifiable directions in log theta
+    warnings: tuple[str, ...]
+    residual_rms: float
+    sigma2: float  # residual variance, dof-corrected
+    cost: float  # 1/2 |r|^2 at the estimate
+    n_residuals: int
+    iterations: int
+    converged: bool
+    initial_states: np.ndarray | None  # [W, S] estimated segment starts (multiple shooting)
+
+
+# ---------------------------------------------------------------------------------------------
+# Data
+
+
+def collect(
+    task: Task, key: PRNGKey, actions: Array, x0: Array | None = None
+) -> tuple[Array, Array]:
+    """Run a task's own simulator under ``actions[T, A]`` and record its physical state.
+
+    Returns (xs[T + 1, S], us[T, A]) with xs the task's state ``state.x`` (in the task's
+    layout, process noise included if the task has it) and us the actions as applied
+    (clipped to the task's bounds). ``x0`` overrides the reset state.
+    """
+    return _collect(task, key, jnp.asarray(actions, jnp.float32), x0)
+
+
+@jax.jit(static_argnums=0)
+def _collect(task, key, actions, x0):
+    state, _ = task.reset(key)
+    if x0 is not None:
+        state = state._replace(x=jnp.asarray(x0, state.x.dtype))
+    low = jnp.asarray(task.spec.act_low, jnp.float32)
+    high = jnp.asarray(task.spec.act_high, jnp.float32)
+    actions = jnp.clip(actions, low, high)
+
+    def one(s, a):
+        s, *_ = task.step(s, a)
+        return s, s.x
+
+    _, xs = jax.lax.scan(one, state, actions)
+    return jnp.concatenate([state.x[None], xs], axis=0), actions
+
+
+def make_dataset(xs: Array, us: Array, horizon: int = 1, stride: int | None = None) -> Dataset:
+    """Windows of ``horizon`` steps from trajectories xs[(N,) T + 1, S], us[(N,) T, A].
+
+    Windows start every ``stride`` steps (default 1: every step); a window never crosses from
+    one trajectory into the next.
+    """
+    xs, us = np.asarray(xs), np.asarray(us)
+    if xs.ndim == 2:
+        xs, us = xs[None], us[None]
+    if xs.shape[1] != us.shape[1] + 1:
+        raise ValueError(f"need xs[T + 1] for us[T], got {xs.shape} and {us.shape}")
+    t_len = us.shape[1]
+    if horizon < 1 or horizon > t_len:
+        raise ValueError(f"horizon must be in 1..{t_len}, got {horizon}")
+    starts = np.arange(0, t_len - horizon + 1, stride or 1)
+    j = starts[:, None] + np.arange(horizon)[None]  # [W, K]
+    x0 = xs[:, starts].reshape(-1, xs.shape[-1])
+    u = us[:, j].reshape(-1, horizon, us.shape[-1])
+    tgt = xs[:, j + 1].reshape(-1, horizon, xs.shape[-1])
+    return Dataset(x0=x0, us=u, targets=tgt)
+
+
+def transitions_dataset(x: Array, u: Array, x_next: Array) -> Dataset:
+    """A one-step dataset from transitions x[N, S], u[N, A] -> x_next[N, S]."""
+    x, u, x_next = np.asarray(x), np.asarray(u), np.asarray(x_next)
+    return Dataset(x0=x, us=u[:, None], targets=x_next[:, None])
+
+
+# ---------------------------------------------------------------------------------------------
+# Levenberg-Marquardt
+
+
+class _LMState(NamedTuple):
+    cand: Array  # the candidate point to evaluate next
+    predicted: Array  # the decrease of the cost the linear model predicts for it
+    p: Array  # the best point so far, its residual, Jacobian and cost
+    r: Array
+    jac: Array
+    cost: Array
+    lam: Array
+    nu: Array
+    it: Array
+    done: Array
+    converged: Array
+
+
+def levenberg_marquardt(
+    residual: Callable[[Array], Array],
+    p0: Array,
+    *,
+    max_iter: int = 100,
+    xtol: float = 1e-10,
+    ftol: float = 1e-12,
+    gtol: float = 1e-14,
+    lam0: float = 1e-3,
+) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """Minimise 1/2 |residual(p)|^2, jitted, with Marquardt's diagonal scaling and Nielsen's
+    damping update. Returns (p, residual, Jacobian, cost, iterations, converged) at the end.
+
+    Converged when the step is below ``xtol * (|p| + xtol)``, the relative decrease of the
+    cost below ``ftol``, or the gradient's largest entry below ``gtol * (1 + cost)``. The model
+    is traced once: each iteration evaluates residual and Jacobian at one candidate point.
+    """
+
+    return jax.jit(
+        partial(_lm_loop, residual, max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=gtol, lam0=lam0)
+    )(p0)
+
+
+def _lm_loop(residual, p0, *, max_iter, xtol, ftol, gtol, lam0):
+    """The Levenberg-Marquardt iteration (to be called under jit)."""
+
+    def lin(p):
+        r = residual(p)
+        return r, r
+
+    jac_aux = jax.jacfwd(lin, has_aux=True)
+    dtype = p0.dtype
+    m = jax.eval_shape(residual, p0).shape[0]
+    inf = jnp.asarray(jnp.inf, dtype)
+    tiny = jnp.finfo(dtype).tiny
+    s0 = _LMState(
+        cand=p0,
+        predicted=inf,
+        p=p0,
+        r=jnp.zeros((m,), dtype),
+        jac=jnp.zeros((m, p0.shape[0]), dtype),
+        cost=inf,
+        lam=jnp.asarray(lam0, dtype),
+        nu=jnp.asarray(2.0, dtype),
+        it=jnp.zeros((), jnp.int32),
+        done=jnp.zeros((), bool),
+        converged=jnp.zeros((), bool),
+    )
+
+    def cond(s):
+        return (~s.done) & (s.it <= max_iter)
+
+    def body(s):
+        jac_c, r_c = jac_aux(s.cand)
+        cost_c = 0.5 * r_c @ r_c
+        first = s.it == 0
+        accept = first | (jnp.isfinite(cost_c) & (cost_c < s.cost))
+        rho = (s.cost - cost_c) / jnp.maximum(s.predicted, tiny)
+        shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        lam = jnp.where(first, s.lam, jnp.where(accept, s.lam * shrink, s.lam * s.nu))
+        nu = jnp.where(accept, 2.0, 2.0 * s.nu)
+        p = jnp.where(accept, s.cand, s.p)
+        r = jnp.where(accept, r_c, s.r)
+        jac = jnp.where(accept, jac_c, s.jac)
+        cost = jnp.where(accept, cost_c, s.cost)
+        step = jnp.linalg.norm(s.cand - s.p)
+        small_step = ~first & (step <= xtol * (jnp.linalg.norm(s.p) + xtol))
+        small_df = ~first & accept & (s.cost - cost_c <= ftol * s.cost)
+        g = jac.T @ r
+        small_g = jnp.max(jnp.abs(g)) <= gtol * (1.0 + cost)
+        converged = small_step | small_df | small_g
+        a = jac.T @ jac
+        dg = jnp.diag(a)
+        dg = jnp.maximum(dg, 1e-12 * jnp.max(dg) + tiny)
+        delta = -jnp.linalg.solve(a + lam * jnp.diag(dg), g)
+        predicted = -(delta @ g + 0.5 * delta @ (a @ delta))
+        return _LMState(
+            cand=p + delta,
+            predicted=predicted,
+            p=p,
+            r=r,
+            jac=jac,
+            cost=cost,
+            lam=lam,
+            nu=nu,
+            it=s.it + 1,
+            done=converged | (lam > 1e20),
+            converged=converged,
+        )
+
+    s = jax.lax.while_loop(cond, body, s0)
+    return s.p, s.r, s.jac, s.cost, s.it - 1, s.converged
+
+
+# ---------------------------------------------------------------------------------------------
+# Identification
+
+
+def identify(
+    step_fn: Callable[[Any, Array, Array], Array],
+    data: Dataset | tuple[Array, Array],
+    init: Any,
+    free: Sequence[str],
+    *,
+    horizon: int = 1,
+    stride: int | None = None,
+    free_initial_states: bool = False,
+    weights: Array | None = None,
+    max_iter: int = 100,
+    xtol: float = 1e-10,
+    ftol: float = 1e-12,
+    rcond: float = 1e-10,
+    ill_conditioned: float = 1e6,
+    poor_rel_se: float = 0.5,
+    warn: bool = True,
+) -> SysIdResult:
+    """Identify the ``free`` fields of the params NamedTuple ``init`` (their initial guesses;
+    the other fields stay fixed) from ``data``: a :class:`Dataset`, or trajectories
+    (xs[(N,) T + 1, S], us[(N,) T, A]) cut into windows of ``horizon`` steps every ``stride``
+    steps (default: every step; with ``free_initial_states``, non-overlapping segments).
+
+    ``weights[S]`` scale the residual of each state component (e.g. 1 / typical size); the
+    standard errors assume the weighted residuals independent with equal variance.
+    ``rcond``: eigenvalues of the scaled J^T J below rcond times the largest are treated as
+    zero (unidentifiable); ``ill_conditioned``: a scaled condition number above it is warned
+    about; ``poor_rel_se``: a relative standard error above it is warned about. With ``warn``
+    the warnings are also issued as :class:`SysIdWarning`.
+    """
+    free = tuple(free)
+    fields = getattr(type(init), "_fields", None)
+    if fields is None:
+        raise TypeError("init must be a NamedTuple of parameters")
+    unknown = [f for f in free if f not in fields]
+    if unknown or not free or len(set(free)) != len(free):
+        raise ValueError(f"free must name fields of {type(init).__name__}: {unknown or free}")
+    theta0 = np.array([float(getattr(init, f)) for f in free])
+    if np.any(theta0 <= 0):
+        bad = [f for f, v in zip(free, theta0, strict=True) if v <= 0]
+        raise ValueError(f"free parameters need positive initial guesses (log space): {bad}")
+    if not isinstance(data, Dataset):
+        xs, us = data
+        if stride is None and free_initial_states:
+            stride = horizon
+        data = make_dataset(xs, us, horizon, stride)
+
+    with jax.enable_x64(True):
+        return _identify64(
+            step_fn,
+            data,
+            init,
+            free,
+            theta0,
+            free_initial_states,
+            weights,
+            max_iter,
+            xtol,
+            ftol,
+            rcond,
+            ill_conditioned,
+            poor_rel_se,
+            warn,
+        )
+
+
+def _identify64(
+    step_fn,
+    data,
+    init,
+    free,
+    theta0,
+    free_initial_states,
+    weights,
+    max_iter,
+    xtol,
+    ftol,
+    rcond,
+    ill_conditioned,
+    poor_rel_se,
+    warn,
+):
+    x0 = np.asarray(data.x0, np.float64)
+    us = np.asarray(data.us, np.float64)
+    targets = np.asarray(data.targets, np.float64)
+    n_win, horizon, s_dim = targets.shape
+    w = np.ones((s_dim,)) if weights is None else np.asarray(weights, np.float64)
+    n = len(free)
+    base = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), init)
+    p0 = np.log(theta0)
+    if free_initial_states:
+        p0 = np.concatenate([p0, x0.reshape(-1)])
+    free_idx = jnp.asarray([init._fields.index(f) for f in free], jnp.int32)
+    fit = partial(
+        _fit,
+        free_idx=free_idx,
+        base=base,
+        x0=x0,
+        us=us,
+        targets=targets,
+        w=w,
+        step_fn=step_fn,
+        free_initial_states=free_initial_states,
+    )
+    p, r, jac, cost, iters, converged = fit(
+        jnp.asarray(p0, jnp.float64), max_iter=max_iter, xtol=xtol, ftol=ftol
+    )
+    p, r, jac = np.asarray(p), np.asarray(r), np.asarray(jac)
+
+    m, n_total = jac.shape
+    info = jac.T @ jac
+    fisher = info[:n, :n]
+    if free_initial_states:  # the information on theta with the initial states eliminated
+        fxx = info[n:, n:]
+        ftx = info[:n, n:]
+        fisher = fisher - ftx @ np.linalg.solve(fxx, ftx.T)
+    dof = max(m - n_total, 1)
+    sigma2 = float(r @ r) / dof
+
+    phi = p[:n]
+    theta = np.exp(phi)
+    msgs: list[str] = []
+    if not bool(converged):
+        msgs.append(
+            f"Levenberg-Marquardt did not converge in {int(iters)} iterations; "
+            "the estimates and their errors are unreliable"
+        )
+    msgs += _data_warnings(np.asarray(data.x0), np.asarray(data.us), np.asarray(data.targets))
+
+    def exact_symmetry(directions: np.ndarray) -> np.ndarray:
+        """Whether moving along each log-direction (by 0.3, in a ball where a merely local
+        null direction changes the predictions) leaves the residuals unchanged."""
+        rs = []
+        for d in directions:
+            q = p.copy()
+            q[:n] += 0.3 * d
+            rs.append(np.asarray(fit(jnp.asarray(q), max_iter=0, xtol=xtol, ftol=ftol)[1]))
+        rs = np.stack(rs)
+        change = np.sqrt(np.mean((rs - r[None]) ** 2, axis=1))
+        return change <= 1e-9 * (np.sqrt(np.mean((targets * w) ** 2)) + 1e-12)
+
+    analysis = _analyse(
+        fisher, free, phi, sigma2, m, rcond, ill_conditioned, poor_rel_se, exact_symmetry
+    )
+    msgs += analysis["warnings"]
+
+    estimates = dict(zip(free, theta.tolist(), strict=True))
+    params = init._replace(**estimates)
+    result = SysIdResult(
+        params=params,
+        names=free,
+        estimates=theta,
+        std_errors=theta * analysis["log_se"],
+        log_std_errors=analysis["log_se"],
+        covariance=analysis["cov"],
+        condition_number=analysis["cond"],
+        condition_number_scaled=analysis["cond_scaled"],
+        singular_values=analysis["sv"],
+        excitation=analysis["excitation"],
+        identifiable=analysis["combinations"],
+        null_directions=analysis["null"],
+        warnings=tuple(msgs),
+        residual_rms=float(np.sqrt(np.mean(r**2))),
+        sigma2=sigma2,
+        cost=float(cost),
+        n_residuals=int(m),
+        iterations=int(iters),
+        converged=bool(converged),
+        initial_states=p[n:].reshape(n_win, s_dim) if free_initial_states else None,
+    )
+    if warn:
+        for msg in msgs:
+            _warnings.warn(msg, SysIdWarning, stacklevel=3)
+    return result
+
+
+def _make_residual(step_fn, free_idx, free_initial_states, base, x0, us, targets, w):
+    """residual(p) for p = [log theta_free, (segment starts)]: measured minus predicted.
+
+    ``free_idx`` (traced) picks the free fields of the params NamedTuple ``base``, so one
+    compilation serves every free set of the same size."""
+    n = free_idx.shape[0]
+    n_win, _, s_dim = targets.shape
+    values = jnp.stack([jnp.asarray(v) for v in base])
+
+    def rollout(params, x, u_seq):
+        def one(x, u):
+            x = step_fn(params, x, u)
+            return x, x
+
+        return jax.lax.scan(one, x, u_seq)[1]  # [K, S]
+
+    def residual(p):
+        new = values.at[free_idx].set(jnp.exp(p[:n]))
+        params = type(base)(*(new[i] for i in range(len(base))))
+        starts = p[n:].reshape(n_win, s_dim) if free_initial_states else x0
+        pred = jax.vmap(rollout, (None, 0, 0))(params, starts, us)
+        r = ((targets - pred) * w).reshape(-1)
+        if free_initial_states:
+            r = jnp.concatenate([((x0 - starts) * w).reshape(-1), r])
+        return r
+
+    return residual
+
+
+@partial(jax.jit, static_argnames=("step_fn", "free_initial_states"))
+def _fit(p0, free_idx, base, x0, us, targets, w, max_iter, xtol, ftol, *, step_fn,
+         free_initial_states):  # fmt: skip
+    """Jitted identification. The compiled code is reused for the same step function, params
+    type, number of free parameters and data shapes (``max_iter`` 0: just evaluate at p0)."""
+    residual = _make_residual(step_fn, free_idx, free_initial_states, base, x0, us, targets, w)
+    return _lm_loop(residual, p0, max_iter=max_iter, xtol=xtol, ftol=ftol, gtol=1e-14, lam0=1e-3)
+
+
+def _data_warnings(x0, us, targets) -> list[str]:
+    msgs = []
+    u = us.reshape(-1, us.shape[-1])
+    if np.all(np.ptp(u, axis=0) <= 1e-9 * (1.0 + np.max(np.abs(u)))):
+        level = "zero" if np.max(np.abs(u)) <= 1e-12 else "constant"
+        msgs.append(
+            f"the input is {level} throughout the data: parameters acting through the input "
+            "(e.g. the actuator gear) are not excited; use an excitation signal "
+            "(random steps, chirp, PRBS)"
+        )
+    x = np.concatenate([x0, targets.reshape(-1, targets.shape[-1])], axis=0)
+    still = np.flatnonzero(np.ptp(x, axis=0) <= 1e-9 * (1.0 + np.max(np.abs(x), axis=0)))
+    if still.size:
+        msgs.append(
+            f"state component(s) {still.tolist()} never move in the data: parameters that act "
+            "through them are not excited"
+        )
+    return msgs
+
+
+def _analyse(
+    fisher, names, phi, sigma2, m, rcond, ill_conditioned, poor_rel_se, exact_symmetry
+) -> dict:
+    """Excitation, conditioning, null space and standard errors from the information
+    matrix ``fisher`` [n, n] of the log parameters. ``exact_symmetry(directions[k, n])`` says
+    which null directions are exact (global) scaling symmetries of the predictions."""
+    n = len(names)
+    msgs = []
+    d = np.sqrt(np.maximum(np.diag(fisher), 0.0))
+    excitation = d / np.sqrt(m)
+    excited = d > max(1e-12 * np.sqrt(m), 1e-8 * (d.max() if n else 0.0))
+    for i in np.flatnonzero(~excited):
+        msgs.append(
+            f"parameter '{names[i]}' is not excited by the data: it has no effect on the "
+            "predictions (e.g. zero or constant input, or a state that never moves), so it "
+            "cannot be identified"
+        )
+    ev_all = np.linalg.eigvalsh(fisher) if n else np.zeros(0)
+    cond = float(ev_all[-1] / ev_all[0]) if n and ev_all[0] > 0 else float("inf")
+
+    e = np.flatnonzero(excited)
+    null = [np.eye(n)[i] for i in np.flatnonzero(~excited)]
+    cov = np.zeros((n, n))
+    sv = np.zeros(0)
+    cond_scaled = float("inf") if e.size < n else 1.0
+    weak_dirs = []
+    if e.size:
+        de = d[e]
+        fn = fisher[np.ix_(e, e)] / np.outer(de, de)
+        ev, vecs = np.linalg.eigh(fn)
+        ev = np.maximum(ev, 0.0)
+        sv = np.sqrt(ev[::-1])
+        keep = ev > rcond * ev[-1]
+        if e.size == n:
+            cond_scaled = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+        for k in np.flatnonzero(~keep):
+            dirn = np.zeros(n)
+            dirn[e] = vecs[:, k] / de
+            null.append(dirn / np.linalg.norm(dirn))
+        for k in np.flatnonzero(keep):
+            if ev[k] * ill_conditioned < ev[-1]:
+                dirn = np.zeros(n)
+                dirn[e] = vecs[:, k] / de
+                weak_dirs.append(dirn / np.linalg.norm(dirn))
+        inv = (vecs[:, keep] / ev[keep]) @ vecs[:, keep].T
+        cov[np.ix_(e, e)] = sigma2 * inv / np.outer(de, de)
+    null_arr = np.array(null).reshape(-1, n)
+    log_se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    involved = np.any(np.abs(null_arr) > 1e-6, axis=0) if null_arr.size else np.zeros(n, bool)
+    log_se = np.where(involved, np.inf, log_se)
+
+    combinations: tuple[Combination, ...] = ()
+    structural = [v for v in null if np.count_nonzero(np.abs(v) > 1e-6) > 1]
+    for v in structural:
+        which = [names[i] for i in np.flatnonzero(np.abs(v) > 1e-6)]
+        msgs.append(
+            "J^T J is singular: the parameters "
+            + ", ".join(f"'{s}'" for s in which)
+            + " are not identifiable separately (changing them along log-direction "
+            + _direction(v, names)
+            + " leaves the predictions unchanged)"
+        )
+    if structural:
+        combos, simple = _combinations(null_arr)
+        simple = simple and bool(np.all(exact_symmetry(np.array(structural))))
+        if simple:
+            combinations = tuple(
+                Combination(
+                    label=_label(w, names),
+                    exponents={names[i]: float(w[i]) for i in np.flatnonzero(w)},
+                    value=float(np.exp(w @ phi)),
+                    std_error=float(np.exp(w @ phi) * np.sqrt(max(w @ cov @ w, 0.0))),
+                )
+                for w in combos
+            )
+            nontrivial = [c.label for c in combinations if len(c.exponents) > 1]
+            single = [c.label for c in combinations if len(c.exponents) == 1]
+            msg = "only the combination(s) " + ", ".join(nontrivial) + " are identifiable"
+            if single:
+                msg += " (and, separately, " + ", ".join(single) + ")"
+        else:
+            involved_names = [names[i] for i in np.flatnonzero(involved)]
+            msg = (
+                f"only {len(combos) - (n - len(involved_names))} independent combination(s) of "
+                + ", ".join(involved_names)
+                + " are identifiable, and they are not simple products of powers (rather sums"
+                " such as I + m l^2; the null directions are local): fix some of these"
+                " parameters, or identify base parameters"
+            )
+        msgs.append(msg)
+    for v in weak_dirs:
+        msgs.append(
+            f"J^T J is ill-conditioned (scaled condition number above {ill_conditioned:.0e}): "
+            "the data barely separate the parameters along log-direction " + _direction(v, names)
+        )
+    for i in range(n):
+        if excited[i] and np.isfinite(log_se[i]) and log_se[i] > poor_rel_se:
+            msgs.append(
+                f"parameter '{names[i]}' is poorly determined: relative standard error "
+                f"{100 * log_se[i]:.0f}% (the data barely excite it)"
+            )
+    return dict(
+        warnings=msgs,
+        excitation=excitation,
+        cond=cond,
+        cond_scaled=cond_scaled,
+        sv=sv,
+        cov=cov,
+        log_se=log_se,
+        null=null_arr,
+        combinations=combinations,
+    )
+
+
+def _combinations(null: np.ndarray) -> tuple[list[np.ndarray], bool]:
+    """Exponent vectors w spanning the complement of the null space (as sparse as the reduced
+    row echelon form of the null directions makes them), and whether they are simple (small
+    rational exponents, as an exact scaling symmetry gives)."""
+    rr = null.astype(float).copy()
+    k, n = rr.shape
+    pivots = []
+    row = 0
+    for col in range(n):
+        if row >= k:
+            break
+        mags = np.abs(rr[row:, col])
+        if mags.max() < 1e-8:
+            continue
+        piv = row + int(np.argmax(mags))
+        rr[[row, piv]] = rr[[piv, row]]
+        rr[row] /= rr[row, col]
+        for r2 in range(k):
+            if r2 != row:
+                rr[r2] -= rr[r2, col] * rr[row]
+        pivots.append(col)
+        row += 1
+    rr[np.abs(rr) < 1e-8] = 0.0
+    simple = bool(np.all(np.abs(rr) <= 6.0)) and all(
+        abs(float(Fraction(v).limit_denominator(6)) - v) < 1e-3 for v in rr.ravel()
+    )
+    out = []
+    for j in range(n):
+        if j in pivots:
+            continue
+        wv = np.zeros(n)
+        wv[j] = 1.0
+        for r_i, pc in enumerate(pivots):
+            wv[pc] = -rr[r_i, j]
+        wv = np.array([_nice(v) for v in wv])
+        if not np.any(wv > 0):
+            wv = -wv
+        out.append(wv)
+    return out, simple
+
+
+def _nice(v: float) -> float:
+    """Round an exponent to a simple fraction when it is close to one."""
+    frac = Fraction(v).limit_denominator(6)
+    return float(frac) if abs(float(frac) - v) < 1e-3 else float(v)
+
+
+def _power(name: str, e: float) -> str:
+    if e == 1:
+        return name
+    frac = Fraction(e).limit_denominator(6)
+    txt = str(frac) if abs(float(frac) - e) < 1e-9 else f"{e:.3g}"
+    return f"{name}^{txt}" if "/" not in txt else f"{name}^({txt})"
+
+
+def _label(w: np.ndarray, names: Sequence[str]) -> str:
+    num = [_power(names[i], w[i]) for i in range(len(w)) if w[i] > 0]
+    den = [_power(names[i], -w[i]) for i in range(len(w)) if w[i] < 0]
+    top = " * ".join(num) if num else "1"
+    if not den:
+        return top
+    bottom = den[0] if len(den) == 1 else "(" + " * ".join(den) + ")"
+    return f"{top} / {bottom}"
+
+
+def _direction(v: np.ndarray, names: Sequence[str]) -> str:
+    scale = np.max(np.abs(v))
+    parts = [f"{v[i] / scale:+.2g} {names[i]}" for i in range(len(v)) if abs(v[i]) > 1e-6 * scale]
+    return "(" + ", ".join(parts) + ")"
+
+
+# ---------------------------------------------------------------------------------------------
+# Report
+
+
+def format_table(result: SysIdResult, true: Any = None) -> str:
+    """A plain-text parameter table (name, estimate, std error, and with ``true`` — a params
+    NamedTuple or a dict — the true value and the % error), then the fit diagnostics,
+    identifiable combinations and warnings."""
+    if true is not None and not isinstance(true, dict):
+        true = true._asdict()
+    head = f"{'parameter':<16} {'estimate':>12} {'std error':>11} {'rel. s.e.':>9}"
+    if true is not None:
+        head += f" {'true':>12} {'error':>9}"
+    lines = [head, "-" * len(head)]
+    for i, name in enumerate(result.names):
+        est, se = result.estimates[i], result.std_errors[i]
+        rel = f"{100 * se / est:8.3f}%" if np.isfinite(se) else f"{'n/a':>9}"
+        se_txt = f"{se:11.4g}" if np.isfinite(se) else f"{'unident.':>11}"
+        line = f"{name:<16} {est:12.6g} {se_txt} {rel}"
+        if true is not None and name in true:
+            tv = float(true[name])
+            err = f"{100 * (est - tv) / tv:+8.3f}%" if tv != 0 else f"{'':>9}"
+            line += f" {tv:12.6g} {err}"
+        lines.append(line)
+    lines.append("")
+    lines.append(
+        f"residual RMS {result.residual_rms:.4g} over {result.n_residuals} residuals "
+        f"(sigma^2 {result.sigma2:.3g}); {result.iterations} iterations, "
+        + ("converged" if result.converged else "NOT converged")
+    )
+    lines.append(
+        f"condition number of J^T J: {result.condition_number:.3g} (log parameters), "
+        f"{result.condition_number_scaled:.3g} (scaled)"
+    )
+    if result.identifiable:
+        lines.append("identifiable combinations:")
+        for c in result.identifiable:
+            txt = f"  {c.label} = {c.value:.6g} +- {c.std_error:.3g}"
+            if true is not None and all(k in true for k in c.exponents):
+                tv = float(np.prod([float(true[k]) ** e for k, e in c.exponents.items()]))
+                txt += f"  (true {tv:.6g}, {100 * (c.value - tv) / tv:+.3f}%)"
+            lines.append(txt)
+    if result.warnings:
+        lines.append("warnings:")
+        lines += [f"  - {msg}" for msg in result.warnings]
+    return "\n".join(lines)
+
+
+__all__ = [
+    "Combination",
+    "Dataset",
+    "SysIdResult",
+    "SysIdWarning",
+    "collect",
+    "format_table",
+    "identify",
+    "levenberg_marquardt",
+    "make_dataset",
+    "transitions_dataset",
+]

@@ -104,3 +104,25 @@ def test_console_script_parse_error_is_one_line():
     assert proc.returncode == 2
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "--seed" in lines[0], proc.stderr
+
+
+def test_sysid_prints_the_parameter_table_and_warns_on_unexciting_data(tmp_path, capsys):
+    out = tmp_path / "sysid.json"
+    code, text, _ = run_cli(["sysid", "--task", "pendulum-swingup", "--steps", "200", "--out",
+                             str(out)], capsys)  # fmt: skip
+    assert code == 0
+    for name in ("mass", "length", "damping", "std error", "true"):
+        assert name in text
+    result = json.loads(out.read_text())
+    assert result["converged"] and not result["warnings"]
+    for name, est in result["estimates"].items():
+        assert abs(est / result["true"][name] - 1) < 5e-3, name
+    code, text, _ = run_cli(["sysid", "--task", "pendulum-swingup", "--signal", "zero"], capsys)
+    assert code == 0 and "not identifiable" in text and "input is zero" in text
+
+
+def test_sysid_bad_input_is_one_line(capsys):
+    code, _, err = run_cli(["sysid", "--task", "HalfCheetah-v5"], capsys)
+    assert_one_line_error(code, err, "sysid supports")
+    code, _, err = run_cli(["sysid", "--free", "mass", "wings"], capsys)
+    assert_one_line_error(code, err, "unknown parameter(s) mass, wings")

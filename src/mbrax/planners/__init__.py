@@ -18,6 +18,8 @@ from collections.abc import Callable, Sequence
 
 from mbrax.planners.cem import CEMState, cem
 from mbrax.planners.icem import ICEMState, colored_noise, icem
+from mbrax.planners.ilqr import ILQRMPC, ILQRInfo, ILQRMPCState, ilqr, ilqr_mpc
+from mbrax.planners.lqr import dlqr, linearize, tvlqr
 from mbrax.planners.mppi import MPPIState, mppi
 from mbrax.planners.random_shooting import RandomShootingState, random_shooting
 from mbrax.types import Array, Planner
@@ -59,12 +61,20 @@ __all__ = [
     "PLANNERS",
     "CEMState",
     "ICEMState",
+    "ILQRInfo",
+    "ILQRMPC",
+    "ILQRMPCState",
     "MPPIState",
     "RandomShootingState",
     "cem",
     "colored_noise",
+    "dlqr",
     "icem",
+    "ilqr",
+    "ilqr_mpc",
+    "linearize",
     "make_planner",
     "mppi",
     "random_shooting",
+    "tvlqr",
 ]

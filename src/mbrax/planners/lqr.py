@@ -9,20 +9,21 @@ Conventions (shapes: ``S`` state size, ``A`` action size, ``H`` horizon):
 Functions:
 
 * :func:`dlqr` solves the discrete algebraic Riccati equation (DARE) by the structure-preserving
-  doubling algorithm (SDA; Chu, Fan & Lin 2005, "A structure-preserving doubling algorithm for
-  continuous-time algebraic Riccati equations", whose discrete-time form is Lin & Xu 2006,
-  "Convergence analysis of structure-preserving doubling algorithms for Riccati-type matrix
-  equations"): iteration ``k`` equals ``2^k`` steps of the Riccati recursion, so it converges
-  quadratically and a fixed budget of 64 iterations covers any stabilisable problem in practice.
+  doubling algorithm (SDA; Chu, Fan, Lin & Wang 2004, "Structure-preserving algorithms for
+  periodic discrete-time algebraic Riccati equations"; convergence: Lin & Xu 2006, "Convergence
+  analysis of structure-preserving doubling algorithms for Riccati-type matrix equations"):
+  iteration ``k`` is worth ``2^k`` steps of the Riccati recursion, so it converges quadratically
+  and a budget of 64 iterations covers any problem with a stabilising solution in practice.
 * :func:`linearize` takes Jacobians of any JAX dynamics with ``jax.jacfwd``.
 * :func:`tvlqr` runs the finite-horizon, time-varying Riccati recursion backwards with
   ``lax.scan``, e.g. to track a reference ``(x_ref, u_ref)`` with
   ``u_t = u_ref_t - K_t (x_t - x_ref_t)`` on ``As, Bs, _ = vmap(linearize)(...)`` about it.
 
 Precision: the infinite-horizon DARE can be ill-conditioned (closed-loop poles near the unit
-circle), so :func:`dlqr` on concrete inputs always runs in float64 (under ``jax.enable_x64``,
-whatever the caller's global setting) and returns numpy float64 arrays. Inside ``jit`` (traced
-inputs) it runs in the inputs' dtype: float32 unless the caller enables x64. :func:`tvlqr` is a
+circle), so :func:`dlqr` on concrete inputs always runs in float64, in numpy (no compilation,
+independent of the JAX x64 setting), and returns numpy float64 arrays. Inside ``jit`` (traced
+inputs) the same doubling runs in JAX in the inputs' dtype: float32 unless the caller enables
+x64. :func:`tvlqr` is a
 finite recursion, well conditioned for moderate horizons, and runs in the inputs' dtype.
 """
 
@@ -38,54 +39,73 @@ from jax import lax
 from mbrax.types import Array
 
 
-def _sym(m: Array) -> Array:
-    return 0.5 * (m + jnp.swapaxes(m, -1, -2))
+def _sym(m):
+    return 0.5 * (m + m.swapaxes(-1, -2))
 
 
-def _dare_sda(A, B, Q, R, N, tol, max_iterations):
-    """Stabilising solution ``P`` of the DARE and the gain ``K`` by doubling (working dtype).
-
-    With the cross term removed (``A0 = A - B R^-1 N'``, ``H0 = Q - N R^-1 N'``) and
-    ``G0 = B R^-1 B'``, the SDA iterates
-
-        W_k = I + G_k H_k
-        A_{k+1} = A_k W_k^-1 A_k
-        G_{k+1} = G_k + A_k W_k^-1 G_k A_k'
-        H_{k+1} = H_k + A_k' H_k W_k^-1 A_k
-
-    and ``H_k -> P`` quadratically (``A_k -> 0`` like the closed loop's ``2^k``-th power).
-    """
-    s = A.shape[0]
-    eye = jnp.eye(s, dtype=A.dtype)
-    r_inv_bt = jnp.linalg.solve(R, B.T)  # [A, S]
+def _sda_init(xp, A, B, Q, R, N):
+    """Starting matrices of the doubling: cross term removed, ``G0 = B R^-1 B'``, ``H0 = Q``."""
     if N is None:
         a0, h0 = A, Q
     else:
-        r_inv_nt = jnp.linalg.solve(R, N.T)
+        r_inv_nt = xp.linalg.solve(R, N.T)
         a0, h0 = A - B @ r_inv_nt, Q - N @ r_inv_nt
-    g0 = _sym(B @ r_inv_bt)
-    h0 = _sym(h0)
+    return a0, _sym(B @ xp.linalg.solve(R, B.T)), _sym(h0)
 
+
+def _sda_step(xp, ak, gk, hk):
+    """One doubling step (numpy or jax.numpy) and the relative change of ``H``.
+
+    ``W = I + G H``, ``A' = A W^-1 A``, ``G' = G + A W^-1 G A'``, ``H' = H + A'H W^-1 A``;
+    ``H_k -> P`` quadratically, ``A_k -> 0`` like the ``2^k``-th power of the closed loop.
+    """
+    w = xp.eye(ak.shape[0], dtype=ak.dtype) + gk @ hk
+    w_inv_a = xp.linalg.solve(w, ak)
+    w_inv_g = xp.linalg.solve(w, gk)
+    a1 = ak @ w_inv_a
+    g1 = _sym(gk + ak @ w_inv_g @ ak.T)
+    h1 = _sym(hk + ak.T @ hk @ w_inv_a)
+    err = xp.linalg.norm(h1 - hk) / xp.maximum(xp.linalg.norm(h1), 1e-30)
+    return a1, g1, h1, err
+
+
+def _gain(xp, A, B, R, N, P):
+    rhs = B.T @ P @ A if N is None else B.T @ P @ A + N.T
+    return xp.linalg.solve(R + B.T @ P @ B, rhs)
+
+
+def _dare_numpy(A, B, Q, R, N, tol, max_iterations):
+    a, g, h = _sda_init(np, A, B, Q, R, N)
+    err = np.inf
+    with np.errstate(all="ignore"):  # a diverging iteration is reported below
+        for _ in range(max_iterations):
+            try:
+                a, g, h, err = _sda_step(np, a, g, h)
+            except np.linalg.LinAlgError:
+                err = np.nan
+            if not np.isfinite(err) or err <= tol:
+                break
+    if not (np.isfinite(err) and err <= tol and np.all(np.isfinite(h))):
+        raise ValueError(
+            "the doubling iteration for the DARE did not converge: is (A, B) stabilisable and "
+            "(A, Q) detectable, and R positive definite?"
+        )
+    return _gain(np, A, B, R, N, h), h
+
+
+def _dare_jax(A, B, Q, R, N, tol, max_iterations):
     def cond(carry):
-        _, _, _, i, err = carry
-        return (i < max_iterations) & (err > tol)
+        return (carry[3] < max_iterations) & (carry[4] > tol)
 
     def body(carry):
-        ak, gk, hk, i, _ = carry
-        w = eye + gk @ hk
-        w_inv_a = jnp.linalg.solve(w, ak)
-        w_inv_g = jnp.linalg.solve(w, gk)
-        a1 = ak @ w_inv_a
-        g1 = _sym(gk + ak @ w_inv_g @ ak.T)
-        h1 = _sym(hk + ak.T @ hk @ w_inv_a)
-        err = jnp.linalg.norm(h1 - hk) / jnp.maximum(jnp.linalg.norm(h1), 1e-30)
-        return a1, g1, h1, i + 1, err
+        a, g, h, i, _ = carry
+        a, g, h, err = _sda_step(jnp, a, g, h)
+        return a, g, h, i + 1, err
 
+    a0, g0, h0 = _sda_init(jnp, A, B, Q, R, N)
     inf = jnp.asarray(jnp.inf, A.dtype)
     _, _, p, _, _ = lax.while_loop(cond, body, (a0, g0, h0, jnp.int32(0), inf))
-    gain_rhs = B.T @ p @ A if N is None else B.T @ p @ A + N.T
-    k = jnp.linalg.solve(R + B.T @ p @ B, gain_rhs)
-    return k, p
+    return _gain(jnp, A, B, R, N, p), p
 
 
 def dlqr(
@@ -113,25 +133,21 @@ def dlqr(
       max_iterations: cap on doubling steps (each doubles the horizon; 64 is plenty).
 
     Returns:
-      ``(K[A, S], P[S, S])``. Concrete inputs are solved in float64 and come back as numpy
-      float64 arrays; traced inputs (inside ``jit``) are solved in their own dtype and come back
-      as JAX arrays. The closed loop ``A - B K`` has spectral radius < 1.
+      ``(K[A, S], P[S, S])``, with the closed loop ``A - B K`` stable (spectral radius < 1).
+      Concrete inputs (numpy or JAX arrays) are solved with numpy in float64 and come back as
+      numpy float64 arrays, whatever the JAX x64 setting; ``ValueError`` if the iteration does
+      not converge. Traced inputs (inside ``jit``/``vmap``) are solved with ``lax.while_loop``
+      in their own dtype (float32 unless x64 is enabled) and come back as JAX arrays; there a
+      problem without a stabilising solution shows up as NaN or a non-stabilising ``K``.
     """
     mats = (A, B, Q, R) + (() if N is None else (N,))
     if any(isinstance(m, jax.core.Tracer) for m in mats):
         dtype = jnp.result_type(*mats, jnp.float32)
-        args = [jnp.asarray(m, dtype) for m in mats]
-        n = args[4] if N is not None else None
+        args = [jnp.asarray(m, dtype) for m in mats] + ([] if N is not None else [None])
         eps_tol = 1e-6 if jnp.finfo(dtype).bits <= 32 else 1e-14
-        return _dare_sda(*args[:4], n, eps_tol if tol is None else tol, max_iterations)
-    with jax.enable_x64(True):
-        args = [jnp.asarray(np.asarray(m, np.float64)) for m in mats]
-        n = args[4] if N is not None else None
-        k, p = _dare_sda_jit(*args[:4], n, 1e-14 if tol is None else float(tol), max_iterations)
-        return np.asarray(k), np.asarray(p)
-
-
-_dare_sda_jit = jax.jit(_dare_sda, static_argnums=(5, 6))
+        return _dare_jax(*args, eps_tol if tol is None else tol, max_iterations)
+    args = [np.asarray(m, np.float64) for m in mats] + ([] if N is not None else [None])
+    return _dare_numpy(*args, 1e-14 if tol is None else float(tol), max_iterations)
 
 
 def linearize(

@@ -26,6 +26,9 @@ test: $(STAMP) lint
 bench: $(STAMP)
 	$(PY) benchmarks/pets_cartpole.py
 	$(PY) benchmarks/pets_pendulum_gym.py
+	$(PY) benchmarks/calibration.py
+	$(PY) benchmarks/ilqr_sysid.py
+	$(PY) benchmarks/ilqr_cartpole.py --write
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

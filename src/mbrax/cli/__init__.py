@@ -1,0 +1,120 @@
+"""The ``mbrax`` command.
+
+    mbrax train pets --task cartpole-swingup --seed 0 --episodes 15 --out DIR   (cli/train.py)
+    mbrax train ilqr --task cartpole-swingup --out DIR
+    mbrax eval DIR --video;  mbrax diagnose DIR                           (cli/evaluate.py)
+    mbrax export DIR --dataset-id ID;  mbrax fit-model --dataset ID ...   (cli/datasets.py)
+    mbrax sysid --task cartpole-swingup                                   (cli/sysid.py)
+    mbrax tasks
+
+Errors a user can cause print one line and exit with status 2; nothing saved is lost.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from mbrax.cli.common import UsageError, _parse
+from mbrax.cli.datasets import ExportArgs, FitModelArgs, export_run, fit_model_cmd
+from mbrax.cli.evaluate import DiagnoseArgs, EvalArgs, diagnose_run, eval_run
+from mbrax.cli.sysid import SysidArgs, sysid_cmd
+from mbrax.cli.train import ALGOS, ILQRArgs, TrainArgs, train, train_ilqr
+
+
+def list_tasks() -> None:
+    from mbrax import tasks
+
+    print("built-in tasks (pure JAX):")
+    for name in sorted(tasks.BUILTIN_TASKS):
+        spec = tasks.make(name).spec
+        print(f"  {name:26s} obs {spec.obs_dim}, action {spec.act_dim}, "
+              f"{spec.episode_len} steps of {spec.dt} s")  # fmt: skip
+    print("Gymnasium ids with a registered JAX reward (use as --task):")
+    for env_id, entry in sorted(tasks.GYM_REWARDS.items()):
+        print(f"  {env_id:26s} {'exact' if entry.exact else 'approximate'} reward")
+
+
+USAGE = (
+    "usage: mbrax train ALGO [--task TASK] [--seed N] [--episodes N] [--out DIR] ...\n"
+    "       mbrax eval DIR [--episodes N] [--video]\n"
+    "       mbrax diagnose DIR\n"
+    "       mbrax sysid --task cartpole-swingup [--signal chirp] [--steps N]\n"
+    "       mbrax export DIR --dataset-id ID;  mbrax fit-model --dataset ID --out DIR\n"
+    "       mbrax tasks\n"
+    "algorithms: " + ", ".join(ALGOS) + "; `mbrax train pets --help` lists every flag"
+)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        if not argv or argv[0] in ("-h", "--help"):
+            print(USAGE)
+            return 0 if argv else 2
+        verb, rest = argv[0], argv[1:]
+        if verb == "tasks":
+            list_tasks()
+            return 0
+        if verb == "sysid":
+            sysid_cmd(_parse(SysidArgs, rest, prog="mbrax sysid"))
+            return 0
+        if verb == "export":
+            export_run(_parse(ExportArgs, rest, prog="mbrax export"))
+            return 0
+        if verb == "fit-model":
+            fit_model_cmd(_parse(FitModelArgs, rest, prog="mbrax fit-model"))
+            return 0
+        if verb == "eval":
+            eval_run(_parse(EvalArgs, rest, prog="mbrax eval"))
+            return 0
+        if verb == "diagnose":
+            diagnose_run(_parse(DiagnoseArgs, rest, prog="mbrax diagnose"))
+            return 0
+        if verb == "train":
+            if not rest or rest[0].startswith("-"):
+                raise UsageError(f"train needs an algorithm: one of {', '.join(ALGOS)}")
+            algo = rest[0]
+            if algo not in ALGOS:
+                raise UsageError(f"unknown algorithm '{algo}'; choose one of: {', '.join(ALGOS)}")
+            if algo == "ilqr":
+                train_ilqr(_parse(ILQRArgs, rest[1:], prog="mbrax train ilqr"))
+                return 0
+            args = _parse(TrainArgs, rest[1:], prog=f"mbrax train {algo}")
+            train(algo, args)
+            return 0
+        raise UsageError(
+            f"unknown command '{verb}'; choose train, eval, diagnose, export, fit-model or tasks"
+        )
+    except UsageError as err:
+        print(f"mbrax: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mbrax: interrupted; everything saved so far is kept", file=sys.stderr)
+        return 130
+
+
+def entrypoint() -> None:
+    sys.exit(main())
+
+
+__all__ = [
+    "ALGOS",
+    "DiagnoseArgs",
+    "EvalArgs",
+    "ExportArgs",
+    "FitModelArgs",
+    "ILQRArgs",
+    "SysidArgs",
+    "TrainArgs",
+    "UsageError",
+    "diagnose_run",
+    "entrypoint",
+    "eval_run",
+    "export_run",
+    "fit_model_cmd",
+    "list_tasks",
+    "main",
+    "sysid_cmd",
+    "train",
+    "train_ilqr",
+]

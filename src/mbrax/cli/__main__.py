@@ -1,0 +1,5 @@
+"""`python -m mbrax.cli`."""
+
+from mbrax.cli import entrypoint
+
+entrypoint()

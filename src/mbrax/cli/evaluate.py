@@ -1,0 +1,137 @@
+"""`mbrax eval` and `mbrax diagnose`: look at a finished run without changing it."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import tyro
+
+from mbrax.cli.common import UsageError
+from mbrax.cli.train import _make_task, _pets_config, _stored_args
+
+
+@dataclass(frozen=True)
+class DiagnoseArgs:
+    """Diagnose a run's final model on the trajectory collected after its last fit."""
+
+    run_dir: tyro.conf.Positional[Path]
+    horizon: int | None = None
+    """longest k for the k-step error (default: the run's planning horizon)"""
+
+
+def diagnose_run(args: DiagnoseArgs) -> dict:
+    from mbrax.data.buffer import load_buffer
+    from mbrax.runs.diagnose import diagnose, plot_diagnosis, split_episodes, write_summary
+    from mbrax.runs.rundir import load_model
+
+    run_dir = args.run_dir
+    for name in ("config.json", "model.json", "model.npz", "buffer.npz"):
+        if not (run_dir / name).exists():
+            raise UsageError(
+                f"{run_dir} is not a finished run with a learned model ({name} missing)"
+            )
+    config = json.loads((run_dir / "config.json").read_text())
+    horizon = args.horizon or config["pets"]["planner"]["horizon"]
+    if horizon <= 0:
+        raise UsageError(f"horizon must be positive, got {horizon}")
+    model, params, elites = load_model(run_dir)
+    buf = load_buffer(run_dir / "buffer.npz")
+    size = int(buf.size)
+    last = int(np.max(np.asarray(buf.data.episode[:size])))
+    # the final model was fitted before the last episode, which it then controlled: that
+    # episode is the data collected after the last fit
+    held = split_episodes(buf.data, size, [last])
+    d = diagnose(model, params, elites, held, horizon)
+    paths = plot_diagnosis(d, run_dir)
+    summary = write_summary(run_dir, d, {"held_out_episodes": [last + 1], "horizon": horizon})
+    print(f"held-out episode {last + 1} ({d.true_next.shape[0]} transitions)")
+    ks = [1, 5, 10, horizon]
+    print(
+        "k-step RMSE / state std: "
+        + ", ".join(
+            f"k={k}: {d.k_step_rmse[k - 1]:.4f}" for k in sorted(set(ks)) if k <= len(d.k_step_rmse)
+        )
+    )
+    print("expected calibration error per dim: " + ", ".join(f"{e:.3f}" for e in d.ece)
+          + f" (mean {d.ece.mean():.3f})")  # fmt: skip
+    print(f"disagreement vs error (Spearman): {d.disagreement_error_corr:.2f}")
+    for p in [*paths, summary]:
+        print(f"  {p}")
+    return d.summary()
+
+
+@dataclass(frozen=True)
+class EvalArgs:
+    """Run a saved run's controller (its final model and planner) without learning."""
+
+    run_dir: tyro.conf.Positional[Path]
+    episodes: int = 5
+    seed: int = 1000
+    video: bool = False
+    """write the first episode as eval.gif (built-in tasks: the pure-JAX renderer; Gymnasium
+    envs: their rgb_array renderer, where an OpenGL backend exists)"""
+
+
+def eval_run(args: EvalArgs) -> dict:
+    from mbrax import tasks
+    from mbrax.algos.pets import PETS
+    from mbrax.runs.rundir import load_model
+
+    if args.episodes <= 0:
+        raise UsageError(f"episodes must be positive, got {args.episodes}")
+    stored = _stored_args(args.run_dir, "evaluate")
+    cfg = _pets_config(stored)
+    if args.video and stored.task not in tasks.BUILTIN_TASKS:
+        try:
+            task = tasks.make_gym_task(stored.task, render_mode="rgb_array")
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+    else:
+        task = _make_task(stored)
+    pets = PETS(task, cfg, seed=args.seed)
+    if cfg.model == "learned":
+        if not (args.run_dir / "model.npz").exists():
+            raise UsageError(f"{args.run_dir} has no saved model (model.npz missing)")
+        model, params, elites = load_model(args.run_dir)
+        if model.config != pets.model.config:
+            raise UsageError(f"the saved model in {args.run_dir} does not match its config")
+        pets.params, pets.elites = params, jnp.asarray(np.sort(elites), jnp.int32)
+    if args.video and pets.is_jax is False:
+        pets.frames = []
+    t0 = time.perf_counter()
+    try:
+        results = pets.evaluate(args.episodes)
+    except Exception as err:  # a renderer without an OpenGL backend fails here
+        if pets.frames is not None:
+            raise UsageError(f"cannot render {stored.task}: {err} (MuJoCo needs an OpenGL "
+                             "backend: set MUJOCO_GL=egl or osmesa)") from None  # fmt: skip
+        raise
+    returns = np.array([r.ret for r in results])
+    summary = {"episodes": args.episodes, "seed": args.seed, "returns": returns.tolist(),
+               "mean": float(returns.mean()), "std": float(returns.std()),
+               "plan_ms": float(np.mean([r.plan_ms for r in results])),
+               "wall_s": time.perf_counter() - t0}  # fmt: skip
+    print(
+        f"{stored.task}: return {returns.mean():.1f} +- {returns.std():.1f} over "
+        f"{args.episodes} episodes (min {returns.min():.1f}, max {returns.max():.1f})"
+    )
+    (args.run_dir / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"  {args.run_dir / 'eval.json'}")
+    if args.video:
+        import imageio.v2 as imageio
+
+        from mbrax.tasks.render import render_episode
+
+        if pets.is_jax:
+            frames = np.asarray(render_episode(stored.task, results[0].transitions.obs))
+        else:
+            frames = np.asarray(pets.frames[: results[0].transitions.obs.shape[0]])
+        path = args.run_dir / "eval.gif"
+        imageio.mimsave(path, list(frames[::2]), duration=2 * task.spec.dt, loop=0)
+        print(f"  {path}")
+    return summary

@@ -1,0 +1,349 @@
+"""`mbrax train pets|ilqr`: one experiment in a run directory, resumable."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Literal
+
+import jax.numpy as jnp
+import numpy as np
+
+from mbrax.algos.pets import DEFAULT_ENSEMBLE, DEFAULT_FITTING, PETSConfig, PlannerConfig
+from mbrax.cli.common import UsageError, _progress
+
+ALGOS = ("pets", "ilqr")
+
+
+@dataclass(frozen=True)
+class TrainArgs:
+    """Train with PETS: fit an ensemble, plan through it, act, repeat."""
+
+    task: str = "cartpole-swingup"
+    """built-in task (see `mbrax tasks`) or a Gymnasium id with a registered reward"""
+    seed: int = 0
+    episodes: int = PETSConfig.episodes
+    """real episodes, the random seed episodes included"""
+    seed_episodes: int = PETSConfig.seed_episodes
+    out: Path | None = None
+    """run directory (default: runs/<algo>-<task>-<time>)"""
+    model: Literal["learned", "oracle"] = "learned"
+    """'oracle' plans with the task's true dynamics (pure-JAX tasks only)"""
+    planner: str = PlannerConfig.name
+    """cem, icem, mppi or random"""
+    horizon: int = PlannerConfig.horizon
+    population: int = PlannerConfig.population
+    iterations: int = PlannerConfig.iterations
+    elites: int = PlannerConfig.elites
+    momentum: float = PlannerConfig.momentum
+    beta: float = PlannerConfig.beta
+    temperature: float = PlannerConfig.temperature
+    noise_std: float = PlannerConfig.noise_std
+    propagation: str = PETSConfig.propagation
+    """ts1, tsinf, mean or all"""
+    particles: int = PETSConfig.particles
+    model_kind: Literal["gaussian", "deterministic"] = DEFAULT_ENSEMBLE.kind
+    members: int = DEFAULT_ENSEMBLE.members
+    hidden: tuple[int, ...] = DEFAULT_ENSEMBLE.hidden
+    max_epochs: int = DEFAULT_FITTING.max_epochs
+    patience: int = DEFAULT_FITTING.patience
+    batch_size: int = DEFAULT_FITTING.batch_size
+    learning_rate: float = DEFAULT_FITTING.learning_rate
+    process_noise: float = 0.0
+    obs_noise: float = 0.0
+    heteroskedastic: bool = False
+    """process noise on the velocities that grows with the angular speed (built-in tasks)"""
+    quiet: bool = False
+    """no progress bar"""
+    tensorboard: bool = False
+    """also write TensorBoard event files to DIR/tensorboard (needs mbrax[tensorboard])"""
+    init_model: Path | None = None
+    """start from the model saved in this directory (a run or `mbrax fit-model`); its
+    architecture replaces --model-kind/--members/--hidden"""
+    resume: Path | None = None
+    """continue the run saved in this directory (its own config is used; other flags are
+    ignored)"""
+
+
+def _make_task(args: TrainArgs):
+    from mbrax import tasks
+
+    if args.task in tasks.BUILTIN_TASKS:
+        return tasks.make(args.task, process_noise=args.process_noise, obs_noise=args.obs_noise,
+                          heteroskedastic=args.heteroskedastic)  # fmt: skip
+    if args.process_noise or args.obs_noise:
+        raise UsageError("--process-noise/--obs-noise apply to built-in tasks only")
+    if args.model == "oracle":
+        raise UsageError(f"--model oracle needs a pure-JAX task; '{args.task}' is a Gymnasium id")
+    try:
+        return tasks.make_gym_task(args.task)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _init_model_config(path: Path):
+    """The ModelConfig saved in ``path/model.json``."""
+    from mbrax.models import ModelConfig
+
+    meta = path / "model.json"
+    if not meta.exists():
+        raise UsageError(f"no saved model in {path} (model.json missing)")
+    c = json.loads(meta.read_text())["config"]
+    return ModelConfig(**{**c, "hidden": tuple(c["hidden"])}), json.loads(meta.read_text())
+
+
+def _load_init_model(pets, path: Path) -> None:
+    from mbrax.runs.rundir import load_model
+
+    model, params, elites = load_model(path)
+    if (model.obs_dim, model.act_dim) != (pets.spec.obs_dim, pets.spec.act_dim):
+        raise UsageError(
+            f"the model in {path} has obs/action sizes {model.obs_dim}/"
+            f"{model.act_dim}, the task {pets.spec.obs_dim}/{pets.spec.act_dim}"
+        )
+    pets.params = params
+    pets.elites = jnp.asarray(np.sort(elites), jnp.int32)
+
+
+def _pets_config(args: TrainArgs):
+    from mbrax.algos.pets import PETSConfig, PlannerConfig
+    from mbrax.models import FitConfig, ModelConfig
+
+    try:
+        return PETSConfig(
+            episodes=args.episodes,
+            seed_episodes=args.seed_episodes,
+            model=args.model,
+            propagation=args.propagation,
+            particles=args.particles,
+            planner=PlannerConfig(
+                name=args.planner,
+                horizon=args.horizon,
+                population=args.population,
+                iterations=args.iterations,
+                elites=args.elites,
+                momentum=args.momentum,
+                beta=args.beta,
+                temperature=args.temperature,
+                noise_std=args.noise_std,
+            ),
+            ensemble=(
+                _init_model_config(args.init_model)[0]
+                if args.init_model is not None
+                else ModelConfig(
+                    kind=args.model_kind, members=args.members, hidden=tuple(args.hidden)
+                )  # fmt: skip
+            ),
+            fitting=FitConfig(
+                max_epochs=args.max_epochs,
+                patience=args.patience,
+                batch_size=args.batch_size,
+                learning_rate=args.learning_rate,
+            ),
+        )
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+@dataclass(frozen=True)
+class ILQRArgs:
+    """Train with iLQR-MPC: identify the physical parameters, plan with iLQR, act, refit."""
+
+    task: str = "cartpole-swingup"
+    """cartpole-swingup or pendulum-swingup"""
+    seed: int = 0
+    episodes: int = 3
+    """MPC episodes (the random-step excitation run comes first with --model identified)"""
+    out: Path | None = None
+    model: Literal["true", "identified"] = "identified"
+    horizon: int = 40
+    iterations: int = 5
+    excitation_steps: int = 300
+    refit: bool = True
+    """identify again on all data after every episode (data aggregation)"""
+    quiet: bool = False
+
+
+def train_ilqr(args: ILQRArgs) -> Path:
+    from mbrax import tasks
+    from mbrax.algos.ilqr_mpc import ILQRMPC, ILQRConfig
+    from mbrax.runs.rundir import (
+        RunDirError,
+        append_metrics,
+        plot_learning_curve,
+        prepare_run_dir,
+        to_jsonable,
+    )
+
+    if args.task not in tasks.BUILTIN_TASKS:
+        raise UsageError(f"ilqr needs a built-in task with a physical model; got '{args.task}'")
+    try:
+        cfg = ILQRConfig(episodes=args.episodes, model=args.model, horizon=args.horizon,
+                         iterations=args.iterations, excitation_steps=args.excitation_steps,
+                         refit=args.refit)  # fmt: skip
+        agent = ILQRMPC(tasks.make(args.task), cfg, seed=args.seed)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    out = args.out or Path("runs") / f"ilqr-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
+    config = {"algo": "ilqr", "task": args.task, "seed": args.seed,
+              "args": to_jsonable(dataclasses.replace(args, out=None)),
+              "ilqr": to_jsonable(cfg)}  # fmt: skip
+    try:
+        prepare_run_dir(out, config)
+    except RunDirError as err:
+        raise UsageError(str(err)) from None
+    t0 = time.perf_counter()
+    rows = []
+    progress = _progress(args.quiet)
+    with progress:
+        bar = progress.add_task(f"ilqr on {args.task}", total=cfg.episodes, ret="-", loss="-")
+        for _ in range(cfg.episodes):
+            row = agent.run_episode()
+            row["wall_s"] = time.perf_counter() - t0
+            rows.append(row)
+            append_metrics(out, row)
+            loss = row["model_holdout_loss"]
+            progress.update(bar, advance=1, ret=f"{row['return']:.1f}",
+                            loss="-" if loss != loss else f"{loss:.2e}")  # fmt: skip
+    plot_learning_curve(out, f"ilqr ({cfg.model} model) on {args.task}, seed {args.seed}")
+    if agent.last_fit is not None:
+        from mbrax.algos import sysid
+
+        table = sysid.format_table(agent.last_fit, agent.true)
+        (out / "sysid.txt").write_text(table + "\n")
+        print(table)
+    print(f"done in {time.perf_counter() - t0:.0f} s; last return {rows[-1]['return']:.1f}")
+    for name in ("config.json", "metrics.csv", "learning_curve.png", "sysid.txt"):
+        if (out / name).exists():
+            print(f"  {out / name}")
+    return out
+
+
+def _stored_args(run_dir: Path, what: str = "resume") -> TrainArgs:
+    path = run_dir / "config.json"
+    if not path.exists():
+        raise UsageError(f"cannot {what}: {path} not found")
+    try:
+        stored = json.loads(path.read_text())["args"]
+        fields = {f.name for f in dataclasses.fields(TrainArgs)}
+        kw = {k: v for k, v in stored.items() if k in fields}
+        kw["hidden"] = tuple(kw.get("hidden", DEFAULT_ENSEMBLE.hidden))
+        kw["out"] = run_dir
+        kw["resume"] = None
+        return TrainArgs(**kw)
+    except (KeyError, TypeError, json.JSONDecodeError) as err:
+        raise UsageError(f"cannot {what}: {path} is not an mbrax run config ({err})") from None
+
+
+def _tensorboard_writer(out: Path):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        raise UsageError(
+            "--tensorboard needs tensorboardX: pip install 'mbrax[tensorboard]'"
+        ) from None
+    return SummaryWriter(logdir=str(out / "tensorboard"))
+
+
+def train(algo: str, args: TrainArgs) -> Path:
+    """Run one experiment (or continue one with ``--resume``); returns the run directory."""
+    from mbrax.algos.pets import PETS, NonFiniteObservation
+    from mbrax.data.buffer import save_buffer
+    from mbrax.runs.checkpoint import CheckpointError, config_hash, load_latest, save_checkpoint
+    from mbrax.runs.rundir import (
+        RunDirError,
+        append_metrics,
+        plot_learning_curve,
+        prepare_run_dir,
+        rewrite_metrics,
+        save_model,
+        to_jsonable,
+    )
+
+    if algo not in ALGOS:
+        raise UsageError(f"unknown algorithm '{algo}'; choose one of: {', '.join(ALGOS)}")
+    resume_dir = args.resume
+    if resume_dir is not None:
+        args = _stored_args(resume_dir)
+    cfg = _pets_config(args)
+    task = _make_task(args)
+    out = args.out or Path("runs") / f"{algo}-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
+    try:
+        pets = PETS(task, cfg, seed=args.seed)
+    except (ValueError, TypeError) as err:
+        raise UsageError(str(err)) from None
+    if args.init_model is not None and resume_dir is None:
+        _load_init_model(pets, args.init_model)
+    stored_args = dataclasses.replace(args, out=None, resume=None)
+    resolved = {"algo": algo, "task": args.task, "task_spec": to_jsonable(task.spec._asdict()),
+                "seed": args.seed, "args": to_jsonable(stored_args),
+                "pets": to_jsonable(cfg)}  # fmt: skip
+    run_hash = config_hash(resolved)
+    rows: list[dict] = []
+    if resume_dir is not None:
+        try:
+            stored = json.loads((out / "config.json").read_text())
+            if config_hash(stored) != run_hash:
+                raise UsageError(f"cannot resume {out}: its config.json does not match its run")
+            arrays, header, _ = load_latest(out, run_hash, warn=lambda m: print(m,
+                                            file=sys.stderr))  # fmt: skip
+            pets.load_state_arrays(arrays)
+        except (CheckpointError, ValueError) as err:
+            raise UsageError(f"cannot resume: {err}") from None
+        rows = header["rows"]
+        rewrite_metrics(out, rows)  # drops a row of an episode whose checkpoint never landed
+    else:
+        try:
+            prepare_run_dir(out, resolved)
+        except RunDirError as err:
+            raise UsageError(str(err)) from None
+
+    writer = _tensorboard_writer(out) if args.tensorboard else None
+    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
+    progress = _progress(args.quiet)
+    with progress:
+        bar = progress.add_task(f"{algo} on {args.task}", total=cfg.episodes,
+                                completed=len(rows), ret="-", loss="-")  # fmt: skip
+        while pets.episode < cfg.episodes:
+            try:
+                row = pets.run_episode()
+            except NonFiniteObservation as err:
+                save_buffer(pets.buffer, out / "buffer.npz")
+                raise UsageError(f"{err}; data so far saved in {out / 'buffer.npz'}") from None
+            row["wall_s"] = time.perf_counter() - t_start
+            rows.append(row)
+            append_metrics(out, row)
+            if writer is not None:
+                for k, v in row.items():
+                    if isinstance(v, (int, float)) and k != "episode":
+                        writer.add_scalar(k, float(v), global_step=row["episode"])
+                writer.flush()
+            save_checkpoint(out, pets.state_arrays(), {"config_hash": run_hash,
+                            "task": args.task, "episode": pets.episode, "rows": rows})  # fmt: skip
+            if row.get("fit_diverged"):
+                progress.console.print(
+                    f"mbrax: warning: the model fit of episode {row['episode']} turned "
+                    "non-finite; its params were rolled back to the last good ones"
+                )
+            loss = row["model_holdout_loss"]
+            progress.update(bar, advance=1, ret=f"{row['return']:.1f}",
+                            loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
+    if writer is not None:
+        writer.close()
+    save_buffer(pets.buffer, out / "buffer.npz")
+    if cfg.model == "learned":
+        save_model(out, pets.model, pets.params, np.asarray(pets.elites))
+    plot_learning_curve(out, f"{algo} ({cfg.model} model) on {args.task}, seed {args.seed}")
+    best = max(r["return"] for r in rows)
+    print(f"done in {time.perf_counter() - t_start:.0f} s; last return {rows[-1]['return']:.1f}, "
+          f"best {best:.1f}")  # fmt: skip
+    for name in ("config.json", "metrics.csv", "learning_curve.png", "model.npz", "buffer.npz",
+                 "checkpoint.npz"):  # fmt: skip
+        if (out / name).exists():
+            print(f"  {out / name}")
+    return out

@@ -108,8 +108,10 @@ def eval_run(args: EvalArgs) -> dict:
         results = pets.evaluate(args.episodes)
     except Exception as err:  # a renderer without an OpenGL backend fails here
         if pets.frames is not None:
-            raise UsageError(f"cannot render {stored.task}: {err} (MuJoCo needs an OpenGL "
-                             "backend: set MUJOCO_GL=egl or osmesa)") from None  # fmt: skip
+            msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+            if "gl" in msg.lower() or "mujoco" in msg.lower():
+                msg += " (MuJoCo's renderer needs an OpenGL backend: MUJOCO_GL=egl or osmesa)"
+            raise UsageError(f"cannot render {stored.task}: {msg}") from None
         raise
     returns = np.array([r.ret for r in results])
     summary = {"episodes": args.episodes, "seed": args.seed, "returns": returns.tolist(),

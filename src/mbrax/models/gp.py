@@ -1,0 +1,347 @@
+"""Gaussian-process dynamics with exact moment matching (the PILCO model).
+
+One independent GP per output dimension ``a = 1..E`` with the squared-exponential (SE) kernel
+with automatic relevance determination,
+
+    k_a(x, x') = sf_a^2 exp(-1/2 (x - x')^T L_a^-1 (x - x')),   L_a = diag(ell_a^2),
+
+a constant mean (the mean of the targets, or zero) and Gaussian observation noise sn_a^2. The
+targets are meant to be state differences ``x_{t+1} - x_t`` as in PILCO, the inputs the
+concatenated state and action.
+
+* :func:`make_gp`: the posterior (Cholesky factor, ``alpha``) for given hyperparameters.
+* :func:`fit_gp`: type-II maximum likelihood of the hyperparameters per output dimension
+  (L-BFGS or Adam, with PILCO-style soft penalties on lengthscales and signal-to-noise ratio).
+* :func:`gp_predict`: predictive mean and variance at a deterministic input.
+* :func:`moment_match`: the exact mean, covariance and input-output covariance of the GP
+  prediction at a Gaussian input ``x ~ N(m, S)`` (Deisenroth & Rasmussen 2011; Deisenroth,
+  Fox & Rasmussen 2015, appendix), including the cross-output covariances and the expected
+  predictive variance ``E_x[var_f(x)]``.
+
+Precision: the Cholesky factorisation and the moment-matching exponentials need float64.
+:func:`fit_gp` runs inside ``jax.enable_x64(True)`` itself and returns float64 parameters;
+:func:`make_gp`, :func:`gp_predict` and :func:`moment_match` are pure functions computed in the
+dtype of their arguments (so they can be jitted and differentiated): call them, and trace any
+jitted function or gradient using them, inside ``with jax.enable_x64(True):`` to get float64.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.scipy.linalg import cho_solve, solve_triangular
+
+from mbrax.types import Array
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+class GPParams(NamedTuple):
+    """E independent SE-kernel GPs (one per output dimension) sharing the inputs X.
+
+    Hyperparameters are stacked on a leading output axis E; ``L`` and ``alpha`` are cached from
+    them by :func:`make_gp` (``alpha_a = (K_a + sn_a^2 I)^-1 (y_a - y_mean_a)``).
+    """
+
+    log_ell: Array  # [E, D] log lengthscales (ARD)
+    log_sf: Array  # [E] log signal std
+    log_sn: Array  # [E] log noise std
+    X: Array  # [N, D] training inputs
+    Y: Array  # [N, E] training targets (uncentred)
+    y_mean: Array  # [E] constant prior mean (zero when fit without centring)
+    L: Array  # [E, N, N] lower Cholesky factor of K_a + sn_a^2 I
+    alpha: Array  # [E, N]
+
+
+# --------------------------------------------------------------------------------------------
+# Kernel and posterior
+
+
+def _se_kernel(log_ell: Array, log_sf: Array, A: Array, B: Array) -> Array:
+    """k(A_i, B_j) for one GP: [n, m]."""
+    a = A / jnp.exp(log_ell)
+    b = B / jnp.exp(log_ell)
+    d2 = (
+        jnp.sum(a * a, -1)[:, None] + jnp.sum(b * b, -1)[None, :] - 2.0 * a @ b.T
+    )  # squared scaled distances
+    return jnp.exp(2.0 * log_sf - 0.5 * jnp.maximum(d2, 0.0))
+
+
+def _gram(log_ell: Array, log_sf: Array, log_sn: Array, X: Array, jitter: float) -> Array:
+    n = X.shape[0]
+    K = _se_kernel(log_ell, log_sf, X, X)
+    return K + (jnp.exp(2.0 * log_sn) + jitter * jnp.exp(2.0 * log_sf)) * jnp.eye(n, dtype=X.dtype)
+
+
+def make_gp(
+    log_ell: Array,
+    log_sf: Array,
+    log_sn: Array,
+    X: Array,
+    Y: Array,
+    *,
+    center: bool = True,
+    jitter: float = 1e-9,
+) -> GPParams:
+    """The GP posterior for given hyperparameters ([E, D], [E], [E]) and data X[N, D], Y[N, E].
+
+    ``center``: use the target mean as the constant prior mean (else a zero-mean GP).
+    ``jitter`` (relative to sf^2) is added to the diagonal for a safe Cholesky factorisation.
+    """
+    y_mean = jnp.mean(Y, axis=0) if center else jnp.zeros(Y.shape[1], Y.dtype)
+    Yc = Y - y_mean
+
+    def one(le, lsf, lsn, y):
+        L = jnp.linalg.cholesky(_gram(le, lsf, lsn, X, jitter))
+        return L, cho_solve((L, True), y)
+
+    L, alpha = jax.vmap(one)(log_ell, log_sf, log_sn, Yc.T)
+    return GPParams(log_ell, log_sf, log_sn, X, Y, y_mean, L, alpha)
+
+
+# --------------------------------------------------------------------------------------------
+# Hyperparameter fitting
+
+
+def _neg_log_marginal_likelihood(theta: dict, X: Array, y: Array, jitter: float) -> Array:
+    """-log p(y | X, theta) for one zero-mean GP (y already centred)."""
+    n = X.shape[0]
+    L = jnp.linalg.cholesky(_gram(theta["log_ell"], theta["log_sf"], theta["log_sn"], X, jitter))
+    a = solve_triangular(L, y, lower=True)
+    return 0.5 * a @ a + jnp.sum(jnp.log(jnp.diag(L))) + 0.5 * n * _LOG_2PI
+
+
+def _penalty(
+    theta: dict,
+    log_std_x: Array,
+    log_std_y: Array,
+    max_ls_ratio: float,
+    max_snr: float,
+    min_noise_ratio: float,
+    power: int,
+) -> Array:
+    """Soft barriers (PILCO's ``hypCurb`` idea): ~0 inside the box, steep outside.
+
+    * lengthscales within ``[std_x / max_ls_ratio, std_x * max_ls_ratio]`` per input dim;
+    * signal-to-noise ratio ``sf / sn`` below ``max_snr``;
+    * noise std above ``std_y * min_noise_ratio`` (keeps the Gram matrix well conditioned).
+    """
+    ls = jnp.sum(((theta["log_ell"] - log_std_x) / np.log(max_ls_ratio)) ** power)
+    snr = ((theta["log_sf"] - theta["log_sn"]) / np.log(max_snr)) ** power
+    floor = np.log(min_noise_ratio)
+    noise = jax.nn.relu(floor - (theta["log_sn"] - log_std_y)) ** 2 * 1e3
+    return ls + snr + noise
+
+
+def fit_gp(
+    X: Array,
+    Y: Array,
+    *,
+    iterations: int = 100,
+    method: str = "lbfgs",
+    lr: float = 0.05,
+    center: bool = True,
+    max_ls_ratio: float = 100.0,
+    max_snr: float = 1e4,
+    min_noise_ratio: float = 1e-6,
+    penalty_power: int = 30,
+    jitter: float = 1e-9,
+    init: tuple[Array, Array, Array] | None = None,
+) -> GPParams:
+    """Maximise the (penalised) log marginal likelihood of one GP per column of Y.
+
+    Runs in float64 (inside ``jax.enable_x64(True)``) and returns float64 :class:`GPParams`.
+
+    Args:
+      X: [N, D] inputs (e.g. state-action pairs); Y: [N, E] targets (e.g. state differences).
+      iterations: optimiser steps (each L-BFGS step includes a line search).
+      method: ``"lbfgs"`` (``optax.lbfgs`` with a backtracking line search; ``lr`` unused) or
+        ``"adam"`` (``optax.adam(lr)``).
+      center: subtract the target mean (a constant-mean GP); else a zero-mean GP.
+      max_ls_ratio, max_snr, min_noise_ratio, penalty_power: the soft bounds of
+        :func:`_penalty` (PILCO uses a lengthscale ratio of 100, an SNR bound of 500-1000 and
+        power 30; 1e4 is a looser SNR bound for nearly noise-free simulated data).
+      init: optional initial ``(log_ell [E, D], log_sf [E], log_sn [E])``; by default
+        lengthscales = input stds, sf = target std, sn = target std / 10.
+    """
+    if method not in ("lbfgs", "adam"):
+        raise ValueError(f"unknown method {method!r}")
+    with jax.enable_x64(True):
+        X = jnp.asarray(X, jnp.float64)
+        Y = jnp.asarray(Y, jnp.float64)
+        if Y.ndim == 1:
+            Y = Y[:, None]
+        E, D = Y.shape[1], X.shape[1]
+        y_mean = jnp.mean(Y, axis=0) if center else jnp.zeros(E)
+        Yc = Y - y_mean
+        log_std_x = jnp.log(jnp.maximum(jnp.std(X, axis=0), 1e-6))
+        log_std_y = jnp.log(jnp.maximum(jnp.std(Y, axis=0), 1e-9))
+        if init is None:
+            theta0 = {
+                "log_ell": jnp.broadcast_to(log_std_x, (E, D)),
+                "log_sf": log_std_y,
+                "log_sn": log_std_y - np.log(10.0),
+            }
+        else:
+            theta0 = {k: jnp.asarray(v, jnp.float64) for k, v in zip(
+                ("log_ell", "log_sf", "log_sn"), init, strict=True)}  # fmt: skip
+        log_ell, log_sf, log_sn = _fit(
+            theta0, X, Yc.T, log_std_x, log_std_y,
+            iterations=iterations, method=method, lr=lr, max_ls_ratio=max_ls_ratio,
+            max_snr=max_snr, min_noise_ratio=min_noise_ratio, power=penalty_power,
+            jitter=jitter,
+        )  # fmt: skip
+        return make_gp(log_ell, log_sf, log_sn, X, Y, center=center, jitter=jitter)
+
+
+@partial(
+    jax.jit,
+    static_argnames=(
+        "iterations", "method", "lr", "max_ls_ratio", "max_snr", "min_noise_ratio", "power",
+        "jitter",
+    ),
+)  # fmt: skip
+def _fit(theta0, X, Yc_T, log_std_x, log_std_y, *, iterations, method, lr, max_ls_ratio,
+         max_snr, min_noise_ratio, power, jitter):  # fmt: skip
+    def fit_one(theta, y, lsy):
+        def loss(th):
+            nlml = _neg_log_marginal_likelihood(th, X, y, jitter)
+            pen = _penalty(th, log_std_x, lsy, max_ls_ratio, max_snr, min_noise_ratio, power)
+            return nlml + pen
+
+        if method == "adam":
+            opt = optax.adam(lr)
+            state = opt.init(theta)
+
+            def step(carry, _):
+                th, st = carry
+                val, g = jax.value_and_grad(loss)(th)
+                upd, st = opt.update(g, st, th)
+                return (optax.apply_updates(th, upd), st), val
+
+        else:
+            # A backtracking (Armijo) line search: compiles much faster than the default zoom.
+            ls = optax.scale_by_backtracking_linesearch(max_backtracking_steps=20, store_grad=True)
+            opt = optax.lbfgs(linesearch=ls)
+            state = opt.init(theta)
+            vg = optax.value_and_grad_from_state(loss)
+
+            def step(carry, _):
+                th, st = carry
+                val, g = vg(th, state=st)
+                upd, st = opt.update(g, st, th, value=val, grad=g, value_fn=loss)
+                return (optax.apply_updates(th, upd), st), val
+
+        (theta, _), _ = jax.lax.scan(step, (theta, state), None, length=iterations)
+        return theta["log_ell"], theta["log_sf"], theta["log_sn"]
+
+    return jax.vmap(fit_one)(theta0, Yc_T, log_std_y)
+
+
+# --------------------------------------------------------------------------------------------
+# Prediction
+
+
+def gp_predict(params: GPParams, x: Array, *, include_noise: bool = False) -> tuple[Array, Array]:
+    """Predictive mean [E] and variance [E] at a deterministic input x [D].
+
+    The variance is that of the latent function f(x); with ``include_noise`` the observation
+    noise sn^2 is added (the variance of a new noisy target).
+    """
+
+    def one(le, lsf, lsn, L, alpha, mu):
+        k = _se_kernel(le, lsf, x[None, :], params.X)[0]  # [N]
+        v = solve_triangular(L, k, lower=True)
+        var = jnp.exp(2.0 * lsf) - v @ v
+        var = var + jnp.exp(2.0 * lsn) if include_noise else var
+        return mu + k @ alpha, jnp.maximum(var, 0.0)
+
+    p = params
+    return jax.vmap(one)(p.log_ell, p.log_sf, p.log_sn, p.L, p.alpha, p.y_mean)
+
+
+def moment_match(
+    params: GPParams, m: Array, S: Array, *, include_noise: bool = False
+) -> tuple[Array, Array, Array]:
+    """Exact moments of the GP prediction f(x) for a Gaussian input x ~ N(m, S) (SE kernel).
+
+    Returns ``(M [E], Sigma [E, E], C [D, E])``:
+
+    * ``M = E_x[E_f[f(x)]]``;
+    * ``Sigma = cov_x(E_f[f(x)]) + diag(E_x[var_f(x)])`` (+ ``diag(sn^2)`` with
+      ``include_noise``): the full output covariance including the off-diagonal terms from
+      the shared input uncertainty; the GPs are independent given x, so the expected
+      predictive variances only enter the diagonal;
+    * ``C = S^-1 cov(x, f(x))`` -- PILCO's convention (so ``cov(x, f(x)) = S @ C``; it stays
+      finite as S -> 0, where it tends to the Jacobian of the predictive mean, transposed).
+
+    Equations (nu_i = x_i - m, L_a = diag(ell_a^2), beta_a = alpha_a):
+
+      q_ai = sf_a^2 |S L_a^-1 + I|^-1/2 exp(-1/2 nu_i^T (S + L_a)^-1 nu_i),  M_a = beta_a^T q_a
+      C_a = sum_i beta_ai q_ai (S + L_a)^-1 nu_i
+      R = S (L_a^-1 + L_b^-1) + I,  z_ij = L_a^-1 nu_i + L_b^-1 nu_j
+      Q_ij = k_a(x_i, m) k_b(x_j, m) |R|^-1/2 exp(1/2 z_ij^T R^-1 S z_ij)
+      E[f_a f_b] = beta_a^T Q beta_b;  E_x[var_f_a] = sf_a^2 - tr((K_a + sn_a^2 I)^-1 Q_aa)
+
+    All of it in the dtype of the arguments: call under ``jax.enable_x64(True)``.
+    """
+    p = params
+    nu = p.X - m  # [N, D]
+    D = m.shape[0]
+    eye = jnp.eye(D, dtype=m.dtype)
+    iell2 = jnp.exp(-2.0 * p.log_ell)  # [E, D] diagonal of L_a^-1
+    sf2 = jnp.exp(2.0 * p.log_sf)
+
+    # Mean and input-output covariance.
+    def first(ell_inv2, s2, beta):
+        ell2 = 1.0 / ell_inv2
+        B = S + jnp.diag(ell2)  # S + L_a
+        iBnu = jnp.linalg.solve(B, nu.T).T  # [N, D]: (S + L_a)^-1 nu_i
+        # |S L^-1 + I| = |S + L| / |L|
+        logdet = jnp.linalg.slogdet(B)[1] - jnp.sum(jnp.log(ell2))
+        q = s2 * jnp.exp(-0.5 * logdet - 0.5 * jnp.sum(nu * iBnu, -1))  # [N]
+        bq = beta * q
+        return jnp.sum(bq), iBnu.T @ bq  # scalar, [D]
+
+    M0, C = jax.vmap(first)(iell2, sf2, p.alpha)  # [E], [E, D]
+
+    # E_x[m_a(x) m_b(x)] for all pairs (and the trace term on the diagonal).
+    log_k = jnp.log(sf2)[:, None] - 0.5 * jnp.sum(nu[None] ** 2 * iell2[:, None, :], -1)  # [E, N]
+    zeta = nu[None] * iell2[:, None, :]  # [E, N, D]: L_a^-1 nu_i
+
+    def q_matrix(a, b):
+        R = S * (iell2[a] + iell2[b])[None, :] + eye  # S (L_a^-1 + L_b^-1) + I
+        T = jnp.linalg.solve(R, S)  # R^-1 S (symmetric)
+        za, zb = zeta[a], zeta[b]
+        zaT = za @ T
+        quad = (
+            jnp.sum(zaT * za, -1)[:, None] + jnp.sum((zb @ T) * zb, -1)[None, :] + 2.0 * zaT @ zb.T
+        )
+        logdet = jnp.linalg.slogdet(R)[1]
+        return jnp.exp(log_k[a][:, None] + log_k[b][None, :] - 0.5 * logdet + 0.5 * quad)
+
+    E = p.alpha.shape[0]
+    ia, ib = jnp.triu_indices(E)
+
+    def pair(a, b):
+        Q = q_matrix(a, b)
+        ff = p.alpha[a] @ Q @ p.alpha[b]
+        # tr((K_a + sn^2 I)^-1 Q) on the diagonal only (a == b).
+        tr = jnp.trace(cho_solve((p.L[a], True), Q))
+        return ff, tr
+
+    ff, tr = jax.vmap(pair)(ia, ib)
+    EFF = jnp.zeros((E, E), m.dtype).at[ia, ib].set(ff).at[ib, ia].set(ff)
+    Sigma = EFF - jnp.outer(M0, M0)
+    diag_tr = jnp.zeros((E, E), m.dtype).at[ia, ib].set(tr)
+    evar = sf2 - jnp.diag(diag_tr)  # E_x[var_f_a(x)]
+    if include_noise:
+        evar = evar + jnp.exp(2.0 * p.log_sn)
+    Sigma = Sigma + jnp.diag(evar)
+    Sigma = 0.5 * (Sigma + Sigma.T)
+    return M0 + p.y_mean, Sigma, C.T

@@ -1,0 +1,123 @@
+"""GP dynamics model: hyperparameter fitting, prediction and exact moment matching."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mbrax.models.gp import fit_gp, gp_predict, make_gp, moment_match
+
+# Module-level jitted functions so that compilations are shared between tests.
+_predict_batch = jax.jit(jax.vmap(gp_predict, in_axes=(None, 0)))
+_moment_match = jax.jit(moment_match, static_argnames="include_noise")
+
+
+@pytest.fixture(autouse=True)
+def x64():
+    with jax.enable_x64(True):
+        yield
+
+
+def _random_gp(seed, D=3, E=2, N=30):
+    rng = np.random.default_rng(seed)
+    X = jnp.asarray(rng.standard_normal((N, D)))
+    Y = jnp.asarray(rng.standard_normal((N, E)))
+    log_ell = jnp.asarray(rng.uniform(np.log(0.5), np.log(2.0), (E, D)))
+    log_sf = jnp.asarray(rng.uniform(-0.5, 0.5, E))
+    log_sn = jnp.asarray(rng.uniform(np.log(0.05), np.log(0.3), E))
+    params = make_gp(log_ell, log_sf, log_sn, X, Y)
+    m = jnp.asarray(0.5 * rng.standard_normal(D))
+    A = 0.5 * rng.standard_normal((D, D))
+    S = jnp.asarray(A @ A.T + 0.05 * np.eye(D))
+    return params, m, S
+
+
+def test_fit_gp_recovers_sin_and_noise():
+    rng = np.random.default_rng(0)
+    noise = 0.1
+    X = rng.uniform(-3.0, 3.0, (80, 1))
+    Y = np.sin(X) + noise * rng.standard_normal((80, 1))
+    params = fit_gp(X, Y, iterations=30)  # L-BFGS converges in far fewer steps
+    assert params.L.dtype == jnp.float64
+    xs = jnp.linspace(-2.5, 2.5, 101)[:, None]
+    mean, var = _predict_batch(params, xs)
+    rmse = float(jnp.sqrt(jnp.mean((mean[:, 0] - jnp.sin(xs[:, 0])) ** 2)))
+    assert rmse < 0.08, rmse
+    sn = float(jnp.exp(params.log_sn[0]))
+    assert 0.7 * noise < sn < 1.3 * noise, sn
+    assert bool(jnp.all(var >= 0.0))
+    # Latent variance excludes the noise; include_noise adds sn^2.
+    _, var_n = gp_predict(params, xs[0], include_noise=True)
+    np.testing.assert_allclose(var_n, var[0] + sn**2, rtol=1e-10)
+
+
+def test_fit_gp_adam_matches_bounds():
+    rng = np.random.default_rng(1)
+    X = rng.uniform(-3.0, 3.0, (30, 2))
+    Y = np.stack([np.sin(X[:, 0]), np.cos(X[:, 1])], 1) + 0.05 * rng.standard_normal((30, 2))
+    params = fit_gp(X, Y, method="adam", iterations=60, lr=0.1)
+    assert params.log_ell.shape == (2, 2) and params.alpha.shape == (2, 30)
+    snr = np.exp(params.log_sf - params.log_sn)
+    assert np.all(snr < 1e4) and np.all(np.isfinite(params.L))
+    # Fits the data well at the training inputs.
+    mean, _ = _predict_batch(params, jnp.asarray(X))
+    assert float(jnp.sqrt(jnp.mean((mean - Y) ** 2))) < 0.1
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_moment_match_agrees_with_monte_carlo(seed):
+    params, m, S = _random_gp(seed)
+    M, Sigma, C = _moment_match(params, m, S)
+    n = 100_000
+    xs = m + jax.random.normal(jax.random.key(seed), (n, 3)) @ jnp.linalg.cholesky(S).T
+    mu, var = _predict_batch(params, xs)
+    M_mc = mu.mean(0)
+    Sigma_mc = jnp.cov(mu.T) + jnp.diag(var.mean(0))
+    cov_xf_mc = (xs - xs.mean(0)).T @ (mu - M_mc) / n
+
+    # Mean: within 5 Monte-Carlo standard errors.
+    se = mu.std(0) / np.sqrt(n)
+    assert np.all(np.abs(M - M_mc) < 5 * se + 1e-6), (M, M_mc, se)
+    # Covariance (all entries, incl. off-diagonal): within 2% of sqrt(Sigma_aa Sigma_bb).
+    scale = jnp.sqrt(jnp.outer(jnp.diag(Sigma), jnp.diag(Sigma)))
+    assert float(jnp.max(jnp.abs(Sigma - Sigma_mc) / scale)) < 0.02, (Sigma, Sigma_mc)
+    assert float(jnp.min(jnp.linalg.eigvalsh(Sigma))) > 0.0
+    # Input-output covariance cov(x, f) = S C: within 6 standard errors.
+    se_xf = jnp.sqrt(jnp.outer(jnp.diag(S), mu.var(0))) / np.sqrt(n)
+    assert np.all(np.abs(S @ C - cov_xf_mc) < 6 * se_xf), (S @ C, cov_xf_mc)
+
+
+def test_moment_match_zero_input_variance_reduces_to_predict():
+    params, m, _ = _random_gp(3)
+    M, Sigma, C = _moment_match(params, m, 1e-12 * jnp.eye(3))
+    mean, var = _predict_batch(params, m[None])
+    mean, var = mean[0], var[0]
+    np.testing.assert_allclose(M, mean, atol=1e-9)
+    np.testing.assert_allclose(Sigma, jnp.diag(var), atol=1e-9)
+    # C = S^-1 cov(x, f) tends to the transposed Jacobian of the predictive mean.
+    J = jax.jit(jax.jacfwd(lambda x: gp_predict(params, x)[0]))(m)
+    np.testing.assert_allclose(C, J.T, atol=1e-8)
+    # With noise, the diagonal gains sn^2.
+    _, Sigma_n, _ = _moment_match(params, m, 1e-12 * jnp.eye(3), include_noise=True)
+    np.testing.assert_allclose(jnp.diag(Sigma_n - Sigma), jnp.exp(2 * params.log_sn), rtol=1e-9)
+
+
+def test_moment_match_jit_and_gradients():
+    params, m, S = _random_gp(4)
+    weights = jnp.arange(1.0, 5.0).reshape(2, 2)
+
+    def loss(m, S):
+        M, Sigma, C = moment_match(params, m, S)
+        return jnp.sum(M**2) + jnp.sum(Sigma * weights) + jnp.sum(C)
+
+    vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))  # one compilation for both
+    _, (g_m, g_S) = vg(m, S)
+    assert np.all(np.isfinite(g_m)) and np.all(np.isfinite(g_S))
+    h = 1e-6
+    e = jnp.zeros(3).at[1].set(h)
+    fd_m = (vg(m + e, S)[0] - vg(m - e, S)[0]) / (2 * h)
+    np.testing.assert_allclose(g_m[1], fd_m, rtol=1e-5, atol=1e-8)
+    # A symmetric perturbation of S[0, 2] and S[2, 0]; the gradient pairs sum.
+    dS = jnp.zeros((3, 3)).at[0, 2].set(h).at[2, 0].set(h)
+    fd_S = (vg(m, S + dS)[0] - vg(m, S - dS)[0]) / (2 * h)
+    np.testing.assert_allclose(g_S[0, 2] + g_S[2, 0], fd_S, rtol=1e-5, atol=1e-8)

@@ -5,12 +5,14 @@ from __future__ import annotations
 from mbrax.tasks.base import Task, TaskState, make_task, rk4
 from mbrax.tasks.cartpole import cartpole_swingup
 from mbrax.tasks.pendulum import pendulum_swingup
+from mbrax.tasks.wall import wall_task
 
 # name -> factory(**options) -> Task. Options every factory takes: process_noise, obs_noise and
 # heteroskedastic (process noise on the velocities, proportional to the angular speed).
 BUILTIN_TASKS = {
     "cartpole-swingup": cartpole_swingup,
     "pendulum-swingup": pendulum_swingup,
+    "wall": wall_task,
 }
 
 

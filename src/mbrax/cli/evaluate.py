@@ -86,6 +86,11 @@ def eval_run(args: EvalArgs) -> dict:
         raise UsageError(f"episodes must be positive, got {args.episodes}")
     stored = _stored_args(args.run_dir, "evaluate")
     cfg = _pets_config(stored)
+    if args.video and stored.task in tasks.BUILTIN_TASKS:
+        from mbrax.tasks.render import RENDERERS
+
+        if stored.task not in RENDERERS:
+            raise UsageError(f"no video renderer for '{stored.task}' yet; run without --video")
     if args.video and stored.task not in tasks.BUILTIN_TASKS:
         try:
             task = tasks.make_gym_task(stored.task, render_mode="rgb_array")

@@ -337,10 +337,15 @@ class PETS:
     def add(self, trs: Transition) -> None:
         self.buffer = buffer_add(self.buffer, jax.tree.map(jnp.asarray, trs))
 
+    def set_model(self, params: EnsembleParams, elites) -> None:
+        """Plan with these params from now on, through the members ``elites``."""
+        self.params = params
+        self.elites = jnp.asarray(np.sort(np.asarray(elites)), jnp.int32)
+
     def fit_model(self) -> FitResult:
         self.key, k_fit = jax.random.split(self.key)
-        self.params, res = fit(self.model, self.params, self.buffer, k_fit, self.cfg.fitting)
-        self.elites = jnp.asarray(np.sort(res.elites), jnp.int32)
+        params, res = fit(self.model, self.params, self.buffer, k_fit, self.cfg.fitting)
+        self.set_model(params, res.elites)
         self.last_fit = res
         return res
 

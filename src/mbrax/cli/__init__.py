@@ -45,6 +45,16 @@ USAGE = (
 )
 
 
+# verb -> (its typed arguments, the function that runs it); `train` and `tasks` are apart
+COMMANDS = {
+    "eval": (EvalArgs, eval_run),
+    "diagnose": (DiagnoseArgs, diagnose_run),
+    "sysid": (SysidArgs, sysid_cmd),
+    "export": (ExportArgs, export_run),
+    "fit-model": (FitModelArgs, fit_model_cmd),
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
@@ -55,20 +65,9 @@ def main(argv: list[str] | None = None) -> int:
         if verb == "tasks":
             list_tasks()
             return 0
-        if verb == "sysid":
-            sysid_cmd(_parse(SysidArgs, rest, prog="mbrax sysid"))
-            return 0
-        if verb == "export":
-            export_run(_parse(ExportArgs, rest, prog="mbrax export"))
-            return 0
-        if verb == "fit-model":
-            fit_model_cmd(_parse(FitModelArgs, rest, prog="mbrax fit-model"))
-            return 0
-        if verb == "eval":
-            eval_run(_parse(EvalArgs, rest, prog="mbrax eval"))
-            return 0
-        if verb == "diagnose":
-            diagnose_run(_parse(DiagnoseArgs, rest, prog="mbrax diagnose"))
+        if verb in COMMANDS:
+            args_cls, run = COMMANDS[verb]
+            run(_parse(args_cls, rest, prog=f"mbrax {verb}"))
             return 0
         if verb == "train":
             if not rest or rest[0].startswith("-"):
@@ -82,9 +81,8 @@ def main(argv: list[str] | None = None) -> int:
             args = _parse(TrainArgs, rest[1:], prog=f"mbrax train {algo}")
             train(algo, args)
             return 0
-        raise UsageError(
-            f"unknown command '{verb}'; choose train, eval, diagnose, export, fit-model or tasks"
-        )
+        verbs = ", ".join(["train", *COMMANDS])
+        raise UsageError(f"unknown command '{verb}'; choose {verbs} or tasks")
     except UsageError as err:
         print(f"mbrax: error: {err}", file=sys.stderr)
         return 2

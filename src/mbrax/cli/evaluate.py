@@ -7,7 +7,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 import tyro
 
@@ -105,7 +104,7 @@ def eval_run(args: EvalArgs) -> dict:
         model, params, elites = load_model(args.run_dir)
         if model.config != pets.model.config:
             raise UsageError(f"the saved model in {args.run_dir} does not match its config")
-        pets.params, pets.elites = params, jnp.asarray(np.sort(elites), jnp.int32)
+        pets.set_model(params, elites)
     if args.video and pets.is_jax is False:
         pets.frames = []
     t0 = time.perf_counter()

@@ -11,7 +11,6 @@ from datetime import datetime
 from pathlib import Path
 from typing import Literal
 
-import jax.numpy as jnp
 import numpy as np
 
 from mbrax.algos.pets import DEFAULT_ENSEMBLE, DEFAULT_FITTING, PETSConfig, PlannerConfig
@@ -88,13 +87,12 @@ def _make_task(args: TrainArgs):
 
 def _init_model_config(path: Path):
     """The ModelConfig saved in ``path/model.json``."""
-    from mbrax.models import ModelConfig
+    from mbrax.runs.rundir import load_model_meta
 
-    meta = path / "model.json"
-    if not meta.exists():
-        raise UsageError(f"no saved model in {path} (model.json missing)")
-    c = json.loads(meta.read_text())["config"]
-    return ModelConfig(**{**c, "hidden": tuple(c["hidden"])}), json.loads(meta.read_text())
+    try:
+        return load_model_meta(path)[0]
+    except FileNotFoundError as err:
+        raise UsageError(str(err)) from None
 
 
 def _load_init_model(pets, path: Path) -> None:
@@ -106,8 +104,7 @@ def _load_init_model(pets, path: Path) -> None:
             f"the model in {path} has obs/action sizes {model.obs_dim}/"
             f"{model.act_dim}, the task {pets.spec.obs_dim}/{pets.spec.act_dim}"
         )
-    pets.params = params
-    pets.elites = jnp.asarray(np.sort(elites), jnp.int32)
+    pets.set_model(params, elites)
 
 
 def _pets_config(args: TrainArgs):
@@ -133,7 +130,7 @@ def _pets_config(args: TrainArgs):
                 noise_std=args.noise_std,
             ),
             ensemble=(
-                _init_model_config(args.init_model)[0]
+                _init_model_config(args.init_model)
                 if args.init_model is not None
                 else ModelConfig(
                     kind=args.model_kind, members=args.members, hidden=tuple(args.hidden)

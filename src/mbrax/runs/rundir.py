@@ -158,15 +158,21 @@ def save_model(out: Path, model: DynamicsModel, params: EnsembleParams, elites: 
     return out / "model.npz"
 
 
-def load_model(run_dir: str | Path) -> tuple[DynamicsModel, EnsembleParams, np.ndarray]:
-    """Load a saved model: ``(model, params, elites)``; ``model.predict`` works on members of
-    ``params`` (see :func:`mbrax.models.member`)."""
+def load_model_meta(run_dir: str | Path) -> tuple[ModelConfig, dict]:
+    """The saved model's config and the rest of ``model.json`` (sizes, leaf count)."""
     run_dir = Path(run_dir)
     if not (run_dir / "model.json").exists():
         raise FileNotFoundError(f"no saved model in {run_dir} (model.json missing)")
     meta = json.loads((run_dir / "model.json").read_text())
     c = meta["config"]
-    config = ModelConfig(**{**c, "hidden": tuple(c["hidden"])})
+    return ModelConfig(**{**c, "hidden": tuple(c["hidden"])}), meta
+
+
+def load_model(run_dir: str | Path) -> tuple[DynamicsModel, EnsembleParams, np.ndarray]:
+    """Load a saved model: ``(model, params, elites)``; ``model.predict`` works on members of
+    ``params`` (see :func:`mbrax.models.member`)."""
+    run_dir = Path(run_dir)
+    config, meta = load_model_meta(run_dir)
     model = make_model(config, meta["obs_dim"], meta["act_dim"])
     template = jax.eval_shape(model.init, jax.random.PRNGKey(0))
     treedef = jax.tree.structure(template)

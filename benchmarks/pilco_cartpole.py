@@ -1,14 +1,16 @@
-"""PILCO on cart-pole swing-up in PILCO's setting (dt 0.1 s, a 3 s horizon), against the oracle
-(PETS's iCEM planner through the true dynamics) and PETS with a learned ensemble.
+"""PILCO on cart-pole swing-up in PILCO's setting (dt 0.1 s, a 4 s horizon by default), against
+the oracle (PETS's iCEM planner through the true dynamics) and PETS with a learned ensemble.
 
-    nice -n 5 .venv/bin/python benchmarks/pilco_cartpole.py [--horizon 30] [--trials 10]
+    .venv/bin/python benchmarks/pilco_cartpole.py [--horizon 40] [--trials 10]
 
 Solved (issue 6): the mean task return of 10 evaluation rollouts of the current policy is at
-least 90% of the oracle's on the same setting. Reported: trials to solve, seconds of experience
-(all real steps, the random trial included), wall time of the whole run (compilation included;
-the evaluation rollouts are timed apart), for PILCO and PETS. Also: the predicted cost of the
-final policy by moment matching, by particles through the same GP, and the real cost.
-Figures go to benchmarks/results/pilco_cartpole.json and BENCHMARKS.md.
+least 90% of the oracle's on the same setting (the oracle's mean over 10 episodes as well: its
+iCEM planner is stochastic, returns of single episodes spread by a factor of two). Reported:
+trials to solve, seconds of experience (all real steps, the random trial included), wall time
+of the whole run (compilation included; the evaluation rollouts are timed apart), for PILCO
+and PETS. Also: the predicted cost of the final policy by moment matching, by particles through
+the same GP, and the real cost. Figures go to benchmarks/results/pilco_cartpole.json and
+BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -16,6 +18,10 @@ from __future__ import annotations
 import argparse
 import os
 import time
+
+# One thread for XLA's linear algebra: PILCO's float64 work comes in small pieces (6 x 6 solves,
+# N x N kernel sums) that two threads ran slower than one on this machine.
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
 import numpy as np
 
@@ -49,7 +55,9 @@ def run_pilco(task, cfg: PILCOConfig, threshold: float, seed: int, keep_going: b
               f"{row.get('eval_return', float('nan')):5.2f}, cost real {row['cost']:.3f} "
               f"predicted {row['predicted_cost']:.3f} particles "
               f"{row.get('particle_cost', float('nan')):.3f}, fit {row['fit_s']:.0f} s, "
-              f"policy {row['policy_s']:.0f} s, {row['wall_s']:.0f} s", flush=True)  # fmt: skip
+              f"policy {row['policy_s']:.0f} s ({row['policy_steps']} steps), "
+              f"{row['wall_s']:.0f} s",
+              flush=True)  # fmt: skip
         if solved_at is None and row.get("eval_return", -np.inf) >= threshold:
             solved_at = row["episode"]
             if not keep_going:
@@ -83,25 +91,27 @@ def run_pets(task, trials: int, threshold: float, seed: int):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--horizon", type=int, default=30)
+    ap.add_argument("--horizon", type=int, default=40)
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy-iterations", type=int, default=PILCOConfig.policy_iterations)
     ap.add_argument("--min-bucket", type=int, default=PILCOConfig.min_bucket)
     ap.add_argument("--max-exact", type=int, default=PILCOConfig.max_exact)
+    ap.add_argument("--restarts", type=int, default=PILCOConfig.restarts)
     ap.add_argument("--pets-trials", type=int, default=10)
     ap.add_argument("--keep-going", action="store_true", help="run all PILCO trials")
     args = ap.parse_args()
     task = cartpole_swingup(dt=DT, episode_len=args.horizon)
     t = time.perf_counter()
-    oracle = oracle_return(task, 3, args.seed)
+    oracle = oracle_return(task, 10, args.seed)
     oracle_s = time.perf_counter() - t
     o = float(np.mean(oracle))
     threshold = 0.9 * o
     print(f"oracle: {o:.2f} ({oracle_s:.0f} s); solved at {threshold:.2f}", flush=True)
 
     cfg = PILCOConfig(trials=args.trials, policy_iterations=args.policy_iterations,
-                      min_bucket=args.min_bucket, max_exact=args.max_exact)  # fmt: skip
+                      min_bucket=args.min_bucket, max_exact=args.max_exact,
+                      restarts=args.restarts)  # fmt: skip
     rows, solved, compiles = run_pilco(task, cfg, threshold, args.seed, args.keep_going)
     pets_rows, pets_solved = run_pets(task, args.pets_trials, threshold, args.seed)
 
@@ -134,7 +144,8 @@ def main() -> None:
 
     cmd = (f".venv/bin/python benchmarks/pilco_cartpole.py --horizon {args.horizon} "
            f"--trials {args.trials} --policy-iterations {args.policy_iterations} "
-           f"--min-bucket {args.min_bucket} --max-exact {args.max_exact}")  # fmt: skip
+           f"--min-bucket {args.min_bucket} --max-exact {args.max_exact} "
+           f"--restarts {args.restarts} --seed {args.seed}")  # fmt: skip
     cmd += " --keep-going" if args.keep_going else ""
     fmt = lambda v: "not solved" if v is None else f"{v}"  # noqa: E731
     lines = [
@@ -145,12 +156,14 @@ def main() -> None:
         f"Date: {time.strftime('%Y-%m-%d')}. "
         f"Command: `{cmd}`. Seed {args.seed}.",
         "",
-        f"Oracle (PETS's iCEM through the true dynamics, 3 episodes): **{o:.2f}**; solved = "
-        f"mean of 10 evaluation rollouts >= {threshold:.2f} (90%).",
+        f"Oracle (PETS's iCEM through the true dynamics, mean of 10 episodes): **{o:.2f}** "
+        f"(episodes {min(oracle):.1f} to {max(oracle):.1f}); solved = mean of 10 evaluation "
+        f"rollouts >= {threshold:.2f} (90%).",
         "",
         "| | trials to solve | experience (s) | wall time (s) |",
         "|---|---|---|---|",
-        f"| PILCO (RBF controller, {cfg.basis} centres, L-BFGS {cfg.policy_iterations} steps) | "
+        f"| PILCO (RBF controller, {cfg.basis} centres, L-BFGS <= {cfg.policy_iterations} steps, "
+        f"{cfg.restarts} searches per trial) | "
         f"{fmt(solved)} | {fmt(exp_s(rows, solved))} | {wall(rows, solved):.0f} |",
         f"| PETS (default config) | {fmt(pets_solved)} | {fmt(exp_s(pets_rows, pets_solved))} | "
         f"{wall(pets_rows, pets_solved):.0f} |",
@@ -160,7 +173,7 @@ def main() -> None:
         "(paper: 7 trials, 17.5 s), whole run <= 600 s.",
         "",
         "| trial | return | eval return (10) | real cost | predicted: moment matching | "
-        "particles (1000) | GP points | fit s | policy s |",
+        "particles (1000) | GP points | fit s | policy s (steps) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -168,7 +181,7 @@ def main() -> None:
             f"| {r['episode']} | {r['return']:.2f} | {r.get('eval_return', float('nan')):.2f} | "
             f"{r['cost']:.3f} | {r['predicted_cost']:.3f} | "
             f"{r.get('particle_cost', float('nan')):.3f} | {r['gp_points']} | "
-            f"{r['fit_s']:.0f} | {r['policy_s']:.0f} |"
+            f"{r['fit_s']:.0f} | {r['policy_s']:.0f} ({r['policy_steps']}) |"
         )
     lines += [
         "",

@@ -24,7 +24,7 @@ from mbrax.models.controllers import (
     sin_squash_moments,
     trig_moments,
 )
-from mbrax.models.gp import GPParams, _se_kernel, gp_predict, inverse_gram, moment_match
+from mbrax.models.gp import GPParams, _se_kernel, gp_predict, moment_match, pair_weights
 from mbrax.types import Array
 
 # --------------------------------------------------------------------------------------------
@@ -161,8 +161,9 @@ def gp_inputs(prob: PILCOProblem, x: Array, u: Array) -> Array:
 # Moment-matching rollout
 
 
-def mm_step(prob: PILCOProblem, gp: GPParams, iK: Array, ready, m: Array, S: Array):
-    """One step x ~ N(m, S) -> x' ~ N(m', S') through the controller and the GP."""
+def mm_step(prob: PILCOProblem, gp: GPParams, W: Array, ready, m: Array, S: Array):
+    """One step x ~ N(m, S) -> x' ~ N(m', S') through the controller and the GP (``W``: the
+    GP's :func:`mbrax.models.gp.pair_weights`)."""
     D = prob.state_dim
     mz, Sz = augment_moments(prob, m, S)
     ip = np.asarray(prob.policy_idx)
@@ -173,21 +174,21 @@ def mm_step(prob: PILCOProblem, gp: GPParams, iK: Array, ready, m: Array, S: Arr
     mj = jnp.concatenate([mz, Mu])
     Sj = jnp.block([[Sz, cov_z_u], [cov_z_u.T, Su]])
     ig = np.asarray(prob.gp_idx)
-    Md, Sd, Cd = moment_match(gp, mj[ig], Sj[np.ix_(ig, ig)], include_noise=True, iK=iK)
+    Md, Sd, Cd = moment_match(gp, mj[ig], Sj[np.ix_(ig, ig)], include_noise=True, weights=W)
     cov_x_d = (Sj[:, ig] @ Cd)[:D]
     S2 = S + Sd + cov_x_d + cov_x_d.T
     return m + Md, 0.5 * (S2 + S2.T)
 
 
 def propagate_mm(prob: PILCOProblem, gp: GPParams, ctrl, m0: Array, S0: Array, horizon: int,
-                 iK: Array | None = None):  # fmt: skip
+                 W: Array | None = None):  # fmt: skip
     """Moment-matching rollout: means [H, D], covariances [H, D, D] of x_1..x_H and their
-    expected costs [H]."""
-    iK = inverse_gram(gp) if iK is None else iK
+    expected costs [H]. ``W``: the GP's cached :func:`mbrax.models.gp.pair_weights`."""
+    W = pair_weights(gp) if W is None else W
     ready = _prepare(ctrl)
 
     def step(carry, _):
-        m, S = mm_step(prob, gp, iK, ready, *carry)
+        m, S = mm_step(prob, gp, W, ready, *carry)
         return (m, S), (m, S, state_cost(prob, m, S))
 
     _, (ms, Ss, costs) = jax.lax.scan(step, (m0, S0), None, length=horizon)

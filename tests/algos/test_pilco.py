@@ -90,7 +90,15 @@ def test_policy_search_lowers_the_predicted_cost_and_particles_agree(run_dir):
                                      horizon=H, iterations=10, method="adam", lr=0.01)  # fmt: skip
         agent.ctrl = ctrl
         after = agent.predicted_cost()
-        assert np.all(np.isfinite(vals)) and after < before - 1e-3, (before, after)
+        taken = np.asarray(vals)[~np.isnan(vals)]
+        assert taken.size > 0 and np.all(np.isfinite(taken)), vals
+        assert after < before - 1e-3, (before, after)
+        # it stops once `patience` steps in a row gained less than `tol` (here: any gain; the
+        # first step counts as a gain)
+        _, vals = optimise_policy(agent.prob, agent.gp, agent.ctrl, agent.m0, agent.S0,
+                                  horizon=H, iterations=10, method="adam", lr=0.01, patience=2,
+                                  tol=1.0)  # fmt: skip
+        assert int(np.sum(~np.isnan(np.asarray(vals)))) == 1 + 2, vals
         # the moment-matching prediction of states and cost agrees with 2000 particles
         ms, Ss, costs = jax.jit(propagate_mm, static_argnums=(0, 5))(
             agent.prob, agent.gp, ctrl, agent.m0, agent.S0, H

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbrax.models.gp import fit_gp, gp_predict, inverse_gram, make_gp, moment_match
+from mbrax.models.gp import fit_gp, gp_predict, make_gp, moment_match, pair_weights
 
 # Module-level jitted functions so that compilations are shared between tests.
 _predict_batch = jax.jit(jax.vmap(gp_predict, in_axes=(None, 0)))
@@ -137,11 +137,11 @@ def test_padded_training_set_with_mask_matches_the_unpadded_gp():
     xs = jnp.asarray(rng.standard_normal((5, 3)))
     for a, b in zip(_predict_batch(padded, xs), _predict_batch(params, xs), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
-    iK = jax.jit(inverse_gram)(padded)
+    W = jax.jit(pair_weights)(padded)
     for a, b in zip(_moment_match(padded, m, S), _moment_match(params, m, S), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
-    mm_ik = jax.jit(lambda p, m, S, iK: moment_match(p, m, S, iK=iK))
-    for a, b in zip(mm_ik(padded, m, S, iK), _moment_match(params, m, S), strict=True):
+    mm_w = jax.jit(lambda p, m, S, W: moment_match(p, m, S, weights=W))
+    for a, b in zip(mm_w(padded, m, S, W), _moment_match(params, m, S), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
     # fitting the padded set with its mask finds the hyperparameters of the unpadded fit
     f0 = fit_gp(X, Y, iterations=20)

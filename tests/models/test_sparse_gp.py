@@ -14,6 +14,12 @@ def test_greedy_subset_spreads_and_skips_duplicates():
     assert len(set(idx.tolist())) == 7
     chosen = np.sort(X[idx, 0])
     np.testing.assert_allclose(chosen, np.linspace(-3, 3, 7), atol=1e-12)  # one zero at most
+    # more points asked for than there are distinct ones: the duplicates fill the rest in a
+    # valid order (no division by a pivot of rounding noise, no index taken twice)
+    with np.errstate(all="raise"):
+        idx = greedy_subset(X, np.zeros((1, 1)), np.zeros(1), 20)
+    assert len(set(idx.tolist())) == 20
+    assert sorted(X[idx[:7], 0].tolist()) == sorted(np.linspace(-3, 3, 7).tolist())
 
 
 def test_sparse_gp_predicts_well_from_a_fifth_of_the_data():

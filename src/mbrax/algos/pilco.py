@@ -48,7 +48,7 @@ import numpy as np
 import optax
 
 from mbrax.models.controllers import linear_init, rbf_init
-from mbrax.models.gp import GPParams, fit_gp, inverse_gram
+from mbrax.models.gp import GPParams, fit_gp, pair_weights
 from mbrax.models.sparse_gp import fit_sparse_gp, greedy_subset
 from mbrax.moment_rollout import (
     PILCOProblem,
@@ -66,15 +66,25 @@ from mbrax.tasks.base import Task
 # Policy search
 
 
-@partial(jax.jit, static_argnames=("prob", "horizon", "iterations", "method", "lr"))
+@partial(jax.jit, static_argnames=("prob", "horizon", "iterations", "method", "lr", "patience",
+                                   "tol"))  # fmt: skip
 def optimise_policy(prob: PILCOProblem, gp: GPParams, ctrl, m0, S0, *, horizon: int,
-                    iterations: int, method: str = "lbfgs", lr: float = 0.01):  # fmt: skip
-    """Minimise the mean expected cost over the horizon; one compiled function for the whole
-    optimisation. Returns ``(ctrl, losses [iterations])``; the best iterate is kept."""
-    iK = inverse_gram(gp)
+                    iterations: int, method: str = "lbfgs", lr: float = 0.01,
+                    patience: int = 10, tol: float = 1e-6):  # fmt: skip
+    """Minimise the mean expected cost J over the horizon; one compiled function for the whole
+    optimisation. Returns ``(ctrl, losses [iterations])``; the best iterate is kept. It stops
+    early once ``patience`` steps in a row gained less than ``tol`` (the losses of the steps
+    not taken are NaN).
+
+    The objective handed to the optimiser is ``-log(1 - J)``, a monotone transform with the
+    same minimisers: far from the goal the saturating cost is flat (``1 - J`` ~ 1e-5 with a
+    gradient as small), where L-BFGS's unit first step and Armijo tests make no progress; the
+    transform rescales the gradient by ``1 / (1 - J)``.
+    """
+    W = pair_weights(gp)
 
     def loss(c):
-        return jnp.mean(propagate_mm(prob, gp, c, m0, S0, horizon, iK)[2])
+        return -jnp.log1p(-jnp.mean(propagate_mm(prob, gp, c, m0, S0, horizon, W)[2]))
 
     if method == "adam":
         opt = optax.adam(lr)
@@ -86,8 +96,10 @@ def optimise_policy(prob: PILCOProblem, gp: GPParams, ctrl, m0, S0, *, horizon: 
             return optax.apply_updates(c, upd), st, val
 
     else:
-        ls = optax.scale_by_backtracking_linesearch(max_backtracking_steps=15, store_grad=True)
-        opt = optax.lbfgs(linesearch=ls)
+        # The zoom (strong Wolfe) line search: with Armijo backtracking the curvature pairs went
+        # bad on this objective and line searches failed for whole runs (each failure costing
+        # 15 evaluations), far from the optimum.
+        opt = optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=15))
         vg = optax.value_and_grad_from_state(loss)
 
         def update(c, st):
@@ -95,19 +107,25 @@ def optimise_policy(prob: PILCOProblem, gp: GPParams, ctrl, m0, S0, *, horizon: 
             upd, st = opt.update(g, st, c, value=val, grad=g, value_fn=loss)
             return optax.apply_updates(c, upd), st, val
 
-    def step(carry, _):
-        c, st, best, best_val = carry
+    def cond(carry):
+        return (carry[4] < iterations) & (carry[5] < patience)
+
+    def body(carry):
+        c, st, best, best_val, i, stall, vals = carry
         c2, st, val = update(c, st)
         ok = jnp.isfinite(val) & (val < best_val)
+        gained = ok & (val < best_val - tol)
         best = jax.tree.map(lambda b, x: jnp.where(ok, x, b), best, c)
         best_val = jnp.where(ok, val, best_val)
         # a non-finite step restarts from the best iterate
         bad = ~jax.tree.reduce(lambda a, x: a & jnp.all(jnp.isfinite(x)), c2, jnp.bool_(True))
         c2 = jax.tree.map(lambda b, x: jnp.where(bad, b, x), best, c2)
-        return (c2, st, best, best_val), val
+        stall = jnp.where(gained, 0, stall + 1)
+        return c2, st, best, best_val, i + 1, stall, vals.at[i].set(val)
 
-    init = (ctrl, opt.init(ctrl), ctrl, jnp.asarray(jnp.inf, m0.dtype))
-    (c, _, best, best_val), vals = jax.lax.scan(step, init, None, length=iterations)
+    inf = jnp.asarray(jnp.inf, m0.dtype)
+    init = (ctrl, opt.init(ctrl), ctrl, inf, 0, 0, jnp.full(iterations, jnp.nan, m0.dtype))
+    c, _, best, best_val, _, _, vals = jax.lax.while_loop(cond, body, init)
     final = loss(c)
     better = jnp.isfinite(final) & (final < best_val)
     return jax.tree.map(lambda b, x: jnp.where(better, x, b), best, c), vals
@@ -127,7 +145,7 @@ class PILCOConfig:
     basis: int = 50  # RBF centres
     optimizer: Literal["lbfgs", "adam"] = "lbfgs"
     policy_iterations: int = 150
-    restarts: int = 1  # policy optimisations per trial (the first from the current policy)
+    restarts: int = 2  # policy optimisations per trial (the first from the current policy)
     lr: float = 0.01  # Adam only
     gp_iterations: int = 100
     width: float = 0.25  # cost width (m)
@@ -269,26 +287,30 @@ class PILCO:
         self.compiles.add(("fit", size))
         return self.gp
 
-    def improve_policy(self) -> np.ndarray:
-        """Optimise the controller through the current GP; returns the losses."""
+    def improve_policy(self) -> int:
+        """Optimise the controller through the current GP (``restarts`` searches, the first
+        from the current controller, the others from fresh ones; the lowest predicted cost is
+        kept). Returns the optimiser steps taken in all."""
         cfg = self.cfg
+        steps = 0
         with jax.enable_x64(True):
-            ctrl, vals = optimise_policy(self.prob, self.gp, self.ctrl, self.m0, self.S0,
-                                         horizon=self.horizon, iterations=cfg.policy_iterations,
-                                         method=cfg.optimizer, lr=cfg.lr)  # fmt: skip
-            best, best_loss = ctrl, self.predicted_cost(ctrl)
-            for _ in range(cfg.restarts - 1):
-                self.key, k = jax.random.split(self.key)
-                c, _ = optimise_policy(self.prob, self.gp, self._init_ctrl(k), self.m0,
-                                       self.S0, horizon=self.horizon,
-                                       iterations=cfg.policy_iterations, method=cfg.optimizer,
-                                       lr=cfg.lr)  # fmt: skip
+            best, best_loss = None, np.inf
+            for r in range(cfg.restarts):
+                if r == 0:
+                    start = self.ctrl
+                else:
+                    self.key, k = jax.random.split(self.key)
+                    start = self._init_ctrl(k)
+                c, vals = optimise_policy(self.prob, self.gp, start, self.m0, self.S0,
+                                          horizon=self.horizon, iterations=cfg.policy_iterations,
+                                          method=cfg.optimizer, lr=cfg.lr)  # fmt: skip
+                steps += int(np.sum(~np.isnan(np.asarray(vals))))
                 loss = self.predicted_cost(c)
-                if loss < best_loss:
+                if best is None or loss < best_loss:
                     best, best_loss = c, loss
             self.ctrl = best
         self.compiles.add(("policy", self.gp.X.shape[0]))
-        return np.asarray(vals)
+        return steps
 
     def predicted_cost(self, ctrl=None) -> float:
         """Mean expected cost over the horizon predicted by moment matching."""
@@ -307,13 +329,13 @@ class PILCO:
         t0 = time.perf_counter()
         random = self.trial < self.cfg.random_trials
         fit_s = opt_s = 0.0
-        pred = float("nan")
+        pred, steps = float("nan"), 0
         if not random:
             t = time.perf_counter()
             self.fit_model()
             fit_s = time.perf_counter() - t
             t = time.perf_counter()
-            self.improve_policy()
+            steps = self.improve_policy()
             opt_s = time.perf_counter() - t
             pred = self.predicted_cost()
         tr = self.apply(random=random)
@@ -328,6 +350,7 @@ class PILCO:
             "gp_points": 0 if self.gp is None else int(self.gp.X.shape[0]),
             "fit_s": fit_s,
             "policy_s": opt_s,
+            "policy_steps": steps,
             "episode_s": time.perf_counter() - t0,
         }
 

@@ -33,13 +33,16 @@ class PILCOArgs:
     """run directory (default: runs/pilco-<task>-<time>)"""
     dt: float = 0.1
     """control period (s); PILCO's setting is 0.1"""
-    horizon: int = 30
-    """steps per trial, also the planning horizon of the policy search"""
+    horizon: int = 40
+    """steps per trial, also the planning horizon of the policy search (4 s at dt 0.1)"""
     controller: Literal["rbf", "linear"] = PILCOConfig.controller
     basis: int = PILCOConfig.basis
     """RBF centres"""
     optimizer: Literal["lbfgs", "adam"] = PILCOConfig.optimizer
     policy_iterations: int = PILCOConfig.policy_iterations
+    restarts: int = PILCOConfig.restarts
+    """policy searches per trial: from the current controller, then from fresh ones; the
+    lowest predicted cost is kept"""
     gp_iterations: int = PILCOConfig.gp_iterations
     width: float = PILCOConfig.width
     """width of the saturating cost (m)"""
@@ -56,7 +59,8 @@ def _pilco_config(args: PILCOArgs) -> PILCOConfig:
         return PILCOConfig(
             trials=args.trials, random_trials=args.random_trials, controller=args.controller,
             basis=args.basis, optimizer=args.optimizer, policy_iterations=args.policy_iterations,
-            gp_iterations=args.gp_iterations, width=args.width, max_exact=args.max_exact,
+            restarts=args.restarts, gp_iterations=args.gp_iterations, width=args.width,
+            max_exact=args.max_exact,
         )  # fmt: skip
     except ValueError as err:
         raise UsageError(str(err)) from None

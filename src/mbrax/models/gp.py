@@ -247,6 +247,9 @@ def fit_gp(
         return make_gp(log_ell, log_sf, log_sn, X, Y, center=center, jitter=jitter, mask=mask)
 
 
+_PATIENCE, _TOL = 5, 1e-7  # early stop of the hyperparameter fit
+
+
 @partial(
     jax.jit,
     static_argnames=(
@@ -266,11 +269,10 @@ def _fit(theta0, X, Yc_T, log_std_x, log_std_y, mask, *, iterations, method, lr,
             opt = optax.adam(lr)
             state = opt.init(theta)
 
-            def step(carry, _):
-                th, st = carry
+            def update(th, st):
                 val, g = jax.value_and_grad(loss)(th)
                 upd, st = opt.update(g, st, th)
-                return (optax.apply_updates(th, upd), st), val
+                return optax.apply_updates(th, upd), st, val
 
         else:
             # A backtracking (Armijo) line search: compiles much faster than the default zoom.
@@ -279,13 +281,34 @@ def _fit(theta0, X, Yc_T, log_std_x, log_std_y, mask, *, iterations, method, lr,
             state = opt.init(theta)
             vg = optax.value_and_grad_from_state(loss)
 
-            def step(carry, _):
-                th, st = carry
+            def update(th, st):
                 val, g = vg(th, state=st)
                 upd, st = opt.update(g, st, th, value=val, grad=g, value_fn=loss)
-                return (optax.apply_updates(th, upd), st), val
+                return optax.apply_updates(th, upd), st, val
 
-        (theta, _), _ = jax.lax.scan(step, (theta, state), None, length=iterations)
+        # Keep the best finite iterate (a step into a region where the Cholesky factorisation
+        # fails gives NaN, and the optimiser state does not recover from it); stop once
+        # _PATIENCE steps in a row gained less than _TOL (a converged L-BFGS keeps running full
+        # line searches that fail on rounding noise) or the iterate is no longer finite.
+        def cond(carry):
+            return (carry[3] < iterations) & (carry[5] < _PATIENCE)
+
+        def body(carry):
+            th, st, best, i, best_val, stall = carry
+            th2, st, val = update(th, st)
+            ok = jnp.isfinite(val) & (val < best_val)
+            gained = ok & (val < best_val - _TOL * (1.0 + jnp.abs(best_val)))
+            best = jax.tree.map(lambda b, x: jnp.where(ok, x, b), best, th)
+            finite = jax.tree.reduce(lambda a, x: a & jnp.all(jnp.isfinite(x)), th2, True)
+            stall = jnp.where(finite, jnp.where(gained, 0, stall + 1), _PATIENCE)
+            return th2, st, best, i + 1, jnp.where(ok, val, best_val), stall
+
+        inf = jnp.asarray(jnp.inf, X.dtype)
+        init = (theta, state, theta, 0, inf, 0)
+        th, _, best, _, best_val, _ = jax.lax.while_loop(cond, body, init)
+        last = loss(th)
+        better = jnp.isfinite(last) & (last < best_val)
+        theta = jax.tree.map(lambda b, x: jnp.where(better, x, b), best, th)
         return theta["log_ell"], theta["log_sf"], theta["log_sn"]
 
     return jax.vmap(fit_one)(theta0, Yc_T, log_std_y)
@@ -314,11 +337,28 @@ def gp_predict(params: GPParams, x: Array, *, include_noise: bool = False) -> tu
 
 
 def inverse_gram(params: GPParams) -> Array:
-    """(K_a + sn_a^2 I)^-1 for every output [E, N, N]: pass it to :func:`moment_match` as ``iK``
-    when moment matching many inputs through one GP (a rollout), so that each call costs
-    O(N^2) instead of the O(N^3) of a triangular solve."""
+    """(K_a + sn_a^2 I)^-1 for every output [E, N, N]."""
     eye = jnp.eye(params.X.shape[0], dtype=params.X.dtype)
     return jax.vmap(lambda L: cho_solve((L, True), eye))(params.L)
+
+
+def _pairs(E: int) -> tuple[np.ndarray, np.ndarray]:
+    """The output pairs (a <= b) of the second moments, in a fixed order."""
+    return np.triu_indices(E)
+
+
+def pair_weights(params: GPParams, *, deterministic: bool = False) -> Array:
+    """The weights [P, N, N] of the second moments for the output pairs a <= b:
+    ``alpha_a alpha_b^T``, minus ``(K_a + sn_a^2 I)^-1`` on the diagonal pairs (unless
+    ``deterministic``). They depend on the GP only: pass them to :func:`moment_match` as
+    ``weights`` when moment matching many inputs through one GP (a rollout), so that each call
+    is one fused pass over the N x N kernel products and no triangular solve."""
+    ia, ib = _pairs(params.alpha.shape[0])
+    W = params.alpha[ia][:, :, None] * params.alpha[ib][:, None, :]
+    if deterministic:
+        return W
+    diag = jnp.asarray(ia == ib, W.dtype)[:, None, None]
+    return W - diag * inverse_gram(params)[ia]
 
 
 def moment_match(
@@ -328,7 +368,7 @@ def moment_match(
     *,
     include_noise: bool = False,
     deterministic: bool = False,
-    iK: Array | None = None,
+    weights: Array | None = None,
 ) -> tuple[Array, Array, Array]:
     """Exact moments of the GP prediction f(x) for a Gaussian input x ~ N(m, S) (SE kernel).
 
@@ -351,8 +391,14 @@ def moment_match(
       E[f_a f_b] = beta_a^T Q beta_b;  E_x[var_f_a] = sf_a^2 - tr((K_a + sn_a^2 I)^-1 Q_aa)
 
     ``deterministic``: moments of the posterior *mean* function only (no ``E_x[var_f]`` term):
-    PILCO's RBF-network controller is such a deterministic GP mean. ``iK``: the cached
-    :func:`inverse_gram` (else the trace uses the Cholesky factor).
+    PILCO's RBF-network controller is such a deterministic GP mean. ``weights``: the cached
+    :func:`pair_weights` (computed here otherwise).
+
+    Computation: the diagonal entries only need ``beta_a^T Q beta_a - tr(iK_a Q)``, so every
+    pair is one weighted sum ``sum_ij W_ij Q_ij`` with ``W`` from :func:`pair_weights`, and the
+    exponent of ``Q`` splits into a row term, a column term and the rank-D product
+    ``(L_a^-1 nu_i)^T R^-1 S (L_b^-1 nu_j)``: one small matrix product and one fused
+    exponential-and-sum over N x N per pair.
 
     All of it in the dtype of the arguments: call under ``jax.enable_x64(True)``.
     """
@@ -376,45 +422,27 @@ def moment_match(
 
     M0, C = jax.vmap(first)(iell2, sf2, p.alpha)  # [E], [E, D]
 
-    # E_x[m_a(x) m_b(x)] for all pairs (and the trace term on the diagonal).
+    # E_x[m_a(x) m_b(x)] - [a == b] tr(iK_a Q_aa) for the pairs a <= b, all at once.
+    E = p.alpha.shape[0]
+    ia, ib = _pairs(E)
+    if weights is None:
+        weights = pair_weights(p, deterministic=deterministic)
     log_k = jnp.log(sf2)[:, None] - 0.5 * jnp.sum(nu[None] ** 2 * iell2[:, None, :], -1)  # [E, N]
     zeta = nu[None] * iell2[:, None, :]  # [E, N, D]: L_a^-1 nu_i
-
-    def q_matrix(a, b):
-        R = S * (iell2[a] + iell2[b])[None, :] + eye  # S (L_a^-1 + L_b^-1) + I
-        T = jnp.linalg.solve(R, S)  # R^-1 S (symmetric)
-        za, zb = zeta[a], zeta[b]
-        zaT = za @ T
-        quad = (
-            jnp.sum(zaT * za, -1)[:, None] + jnp.sum((zb @ T) * zb, -1)[None, :] + 2.0 * zaT @ zb.T
-        )
-        logdet = jnp.linalg.slogdet(R)[1]
-        return jnp.exp(log_k[a][:, None] + log_k[b][None, :] - 0.5 * logdet + 0.5 * quad)
-
-    E = p.alpha.shape[0]
-    ia, ib = jnp.triu_indices(E)
-
-    def pair(a, b):
-        Q = q_matrix(a, b)
-        ff = p.alpha[a] @ Q @ p.alpha[b]
-        if deterministic:
-            return ff, jnp.zeros((), m.dtype)
-        # tr((K_a + sn^2 I)^-1 Q) on the diagonal only (a == b).
-        if iK is None:
-            tr = jnp.trace(cho_solve((p.L[a], True), Q))
-        else:
-            tr = jnp.sum(iK[a] * Q)  # = tr(iK Q): Q_aa is symmetric
-        return ff, tr
-
-    ff, tr = jax.vmap(pair)(ia, ib)
-    EFF = jnp.zeros((E, E), m.dtype).at[ia, ib].set(ff).at[ib, ia].set(ff)
-    Sigma = EFF - jnp.outer(M0, M0)
-    diag_tr = jnp.zeros((E, E), m.dtype).at[ia, ib].set(tr)
-    evar = sf2 - jnp.diag(diag_tr)  # E_x[var_f_a(x)]
-    if deterministic:
-        evar = jnp.zeros_like(evar)
+    R = S[None] * (iell2[ia] + iell2[ib])[:, None, :] + eye  # [P, D, D]: S (L_a^-1 + L_b^-1) + I
+    T = jnp.linalg.solve(R, jnp.broadcast_to(S, R.shape))  # R^-1 S (symmetric)
+    logdet = jnp.linalg.slogdet(R)[1]  # [P]
+    za, zb = zeta[ia], zeta[ib]  # [P, N, D]
+    zaT = jnp.einsum("pnd,pde->pne", za, T)
+    row = log_k[ia] - 0.5 * logdet[:, None] + 0.5 * jnp.sum(zaT * za, -1)  # [P, N]
+    col = log_k[ib] + 0.5 * jnp.sum(jnp.einsum("pnd,pde->pne", zb, T) * zb, -1)  # [P, N]
+    cross = jnp.einsum("pnd,pmd->pnm", zaT, zb)  # the 2 z_a^T T z_b / 2 of the exponent
+    s = jnp.sum(weights * jnp.exp(row[:, :, None] + col[:, None, :] + cross), axis=(1, 2))
+    second = jnp.zeros((E, E), m.dtype).at[ia, ib].set(s).at[ib, ia].set(s)
+    Sigma = second - jnp.outer(M0, M0)
+    if not deterministic:
+        Sigma = Sigma + jnp.diag(sf2)  # E_x[var_f_a] = sf_a^2 - tr(iK_a Q_aa)
     if include_noise:
-        evar = evar + jnp.exp(2.0 * p.log_sn)
-    Sigma = Sigma + jnp.diag(evar)
+        Sigma = Sigma + jnp.diag(jnp.exp(2.0 * p.log_sn))
     Sigma = 0.5 * (Sigma + Sigma.T)
     return M0 + p.y_mean, Sigma, C.T

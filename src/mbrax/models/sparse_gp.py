@@ -35,14 +35,17 @@ def greedy_subset(X: np.ndarray, log_ell: np.ndarray, log_sf: np.ndarray, m: int
         Xj = jnp.asarray(X)
         K = np.asarray(jax.jit(kern)(jnp.asarray(log_ell), jnp.asarray(log_sf), Xj, Xj)).sum(0)
     resid = np.diag(K).copy()
+    tiny = 1e-12 * float(resid.max())
     Lrows = np.zeros((m, N))
     chosen = []
     for j in range(m):
         i = int(np.argmax(resid))
         chosen.append(i)
-        piv = np.sqrt(max(resid[i], 1e-300))
-        Lrows[j] = (K[:, i] - Lrows[:j].T @ Lrows[:j, i]) / piv
-        resid = resid - Lrows[j] ** 2
+        # once the rest is explained to rounding error (near-duplicates), the pivot is noise:
+        # take the remaining points by residual without dividing by it
+        if resid[i] > tiny:
+            Lrows[j] = (K[:, i] - Lrows[:j].T @ Lrows[:j, i]) / np.sqrt(resid[i])
+            resid = resid - Lrows[j] ** 2
         resid[chosen] = -np.inf
     return np.asarray(chosen)
 

@@ -1,7 +1,7 @@
 """PILCO on cart-pole swing-up in PILCO's setting (dt 0.1 s, a 4 s horizon by default), against
 the oracle (PETS's iCEM planner through the true dynamics) and PETS with a learned ensemble.
 
-    .venv/bin/python benchmarks/pilco_cartpole.py [--horizon 40] [--trials 10]
+    .venv/bin/python benchmarks/pilco_cartpole.py [--horizon 40] [--trials 10] [--seeds 0 1 2]
 
 Solved (issue 6): the mean task return of 10 evaluation rollouts of the current policy is at
 least 90% of the oracle's on the same setting (the oracle's mean over 10 episodes as well: its
@@ -23,6 +23,7 @@ import time
 # N x N kernel sums) that two threads ran slower than one on this machine.
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
+import jax
 import numpy as np
 
 from _report import machine, update_section, write_results
@@ -93,7 +94,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--horizon", type=int, default=40)
     ap.add_argument("--trials", type=int, default=10)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--policy-iterations", type=int, default=PILCOConfig.policy_iterations)
     ap.add_argument("--min-bucket", type=int, default=PILCOConfig.min_bucket)
     ap.add_argument("--max-exact", type=int, default=PILCOConfig.max_exact)
@@ -103,7 +104,7 @@ def main() -> None:
     args = ap.parse_args()
     task = cartpole_swingup(dt=DT, episode_len=args.horizon)
     t = time.perf_counter()
-    oracle = oracle_return(task, 10, args.seed)
+    oracle = oracle_return(task, 10, args.seeds[0])
     oracle_s = time.perf_counter() - t
     o = float(np.mean(oracle))
     threshold = 0.9 * o
@@ -112,8 +113,23 @@ def main() -> None:
     cfg = PILCOConfig(trials=args.trials, policy_iterations=args.policy_iterations,
                       min_bucket=args.min_bucket, max_exact=args.max_exact,
                       restarts=args.restarts)  # fmt: skip
-    rows, solved, compiles = run_pilco(task, cfg, threshold, args.seed, args.keep_going)
-    pets_rows, pets_solved = run_pets(task, args.pets_trials, threshold, args.seed)
+    runs = []
+    for seed in args.seeds:
+        jax.clear_caches()  # every seed's wall time includes its compilation
+        print(f"seed {seed}", flush=True)
+        rows, solved, compiles = run_pilco(task, cfg, threshold, seed, args.keep_going)
+        jax.clear_caches()
+        pets_rows, pets_solved = run_pets(task, args.pets_trials, threshold, seed)
+        runs.append(
+            {
+                "seed": seed,
+                "pilco": rows,
+                "pilco_solved": solved,
+                "pets": pets_rows,
+                "pets_solved": pets_solved,
+                "compiles": [list(c) for c in compiles],
+            }
+        )
 
     def exp_s(rs, at):
         return None if at is None else rs[at - 1]["env_steps"] * DT
@@ -121,72 +137,91 @@ def main() -> None:
     def wall(rs, at):
         return rs[(at or len(rs)) - 1]["wall_s"]
 
-    last = rows[-1]
+    def median(vals):  # unsolved seeds count as worse than any solved one
+        v = np.sort([np.inf if x is None else x for x in vals])
+        m = v[(len(v) - 1) // 2]
+        return float("nan") if np.isinf(m) else float(m)
+
+    def per_seed(algo):
+        return [(r[f"{algo}_solved"], exp_s(r[algo], r[f"{algo}_solved"]),
+                 wall(r[algo], r[f"{algo}_solved"])) for r in runs]  # fmt: skip
+
+    pilco, pets = per_seed("pilco"), per_seed("pets")
+    last = runs[0]["pilco"][-1]
     figures = [
         {"name": "oracle_return", "value": o, "unit": "return"},
-        {"name": "pilco_trials_to_solve", "value": solved or float("nan"), "unit": "trials",
-         "target": {"max": 10}},
-        {"name": "pilco_experience_s", "value": exp_s(rows, solved) or float("nan"), "unit": "s"},
-        {"name": "pilco_wall_s", "value": wall(rows, solved), "unit": "s",
-         "target": {"max": 600}},
-        {"name": "pets_trials_to_solve", "value": pets_solved or float("nan"), "unit": "trials"},
-        {"name": "pets_experience_s", "value": exp_s(pets_rows, pets_solved) or float("nan"),
-         "unit": "s"},
-        {"name": "pets_wall_s", "value": wall(pets_rows, pets_solved), "unit": "s"},
+        {"name": "pilco_trials_to_solve", "value": median([p[0] for p in pilco]),
+         "unit": "trials (median over seeds)", "target": {"max": 10}},
+        {"name": "pilco_experience_s", "value": median([p[1] for p in pilco]),
+         "unit": "s (median over seeds)"},
+        {"name": "pilco_wall_s", "value": median([p[2] for p in pilco]),
+         "unit": "s (median over seeds)", "target": {"max": 600}},
+        {"name": "pilco_seeds_solved", "value": sum(p[0] is not None for p in pilco),
+         "unit": f"of {len(pilco)} seeds"},
+        {"name": "pets_trials_to_solve", "value": median([p[0] for p in pets]),
+         "unit": "trials (median over seeds)"},
+        {"name": "pets_seeds_solved", "value": sum(p[0] is not None for p in pets),
+         "unit": f"of {len(pets)} seeds"},
         {"name": "pilco_final_predicted_cost_mm", "value": last["predicted_cost"], "unit": "cost"},
         {"name": "pilco_final_predicted_cost_particles",
          "value": last.get("particle_cost", float("nan")), "unit": "cost"},
         {"name": "pilco_final_real_cost", "value": last["cost"], "unit": "cost"},
     ]  # fmt: skip
-    write_results("pilco_cartpole", figures, {"pilco": rows, "pets": pets_rows,
-                  "oracle": oracle, "horizon": args.horizon, "dt": DT,
-                  "compiles": [list(c) for c in compiles]})  # fmt: skip
+    write_results("pilco_cartpole", figures, {"runs": runs, "oracle": oracle,
+                  "horizon": args.horizon, "dt": DT})  # fmt: skip
 
     cmd = (f".venv/bin/python benchmarks/pilco_cartpole.py --horizon {args.horizon} "
            f"--trials {args.trials} --policy-iterations {args.policy_iterations} "
            f"--min-bucket {args.min_bucket} --max-exact {args.max_exact} "
-           f"--restarts {args.restarts} --seed {args.seed}")  # fmt: skip
+           f"--restarts {args.restarts} --seeds {' '.join(map(str, args.seeds))}")  # fmt: skip
     cmd += " --keep-going" if args.keep_going else ""
-    fmt = lambda v: "not solved" if v is None else f"{v}"  # noqa: E731
+    fmt = lambda v: "not solved" if v is None else f"{v:g}"  # noqa: E731
     lines = [
         f"## PILCO on cart-pole swing-up (dt {DT} s, {args.horizon} steps = "
         f"{args.horizon * DT:.1f} s)",
         "",
         f"Machine: {machine()}; load average {os.getloadavg()[0]:.1f} at the end. "
-        f"Date: {time.strftime('%Y-%m-%d')}. "
-        f"Command: `{cmd}`. Seed {args.seed}.",
+        f"Date: {time.strftime('%Y-%m-%d')}. Command: `{cmd}` (XLA on one thread).",
         "",
         f"Oracle (PETS's iCEM through the true dynamics, mean of 10 episodes): **{o:.2f}** "
         f"(episodes {min(oracle):.1f} to {max(oracle):.1f}); solved = mean of 10 evaluation "
         f"rollouts >= {threshold:.2f} (90%).",
         "",
-        "| | trials to solve | experience (s) | wall time (s) |",
-        "|---|---|---|---|",
-        f"| PILCO (RBF controller, {cfg.basis} centres, L-BFGS <= {cfg.policy_iterations} steps, "
-        f"{cfg.restarts} searches per trial) | "
-        f"{fmt(solved)} | {fmt(exp_s(rows, solved))} | {wall(rows, solved):.0f} |",
-        f"| PETS (default config) | {fmt(pets_solved)} | {fmt(exp_s(pets_rows, pets_solved))} | "
-        f"{wall(pets_rows, pets_solved):.0f} |",
+        f"PILCO: RBF controller with {cfg.basis} centres, L-BFGS <= {cfg.policy_iterations} "
+        f"steps, {cfg.restarts} searches per trial. PETS: the default config.",
         "",
-        "Experience counts every real step, the random first trial included; wall time includes "
-        "compilation and excludes the evaluation rollouts. Targets: PILCO within 10 trials "
-        "(paper: 7 trials, 17.5 s), whole run <= 600 s.",
-        "",
-        "| trial | return | eval return (10) | real cost | predicted: moment matching | "
-        "particles (1000) | GP points | fit s | policy s (steps) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| seed | PILCO trials to solve | experience (s) | wall time (s) | PETS trials to solve "
+        "| experience (s) | wall time (s) |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for r in rows:
-        lines.append(
-            f"| {r['episode']} | {r['return']:.2f} | {r.get('eval_return', float('nan')):.2f} | "
-            f"{r['cost']:.3f} | {r['predicted_cost']:.3f} | "
-            f"{r.get('particle_cost', float('nan')):.3f} | {r['gp_points']} | "
-            f"{r['fit_s']:.0f} | {r['policy_s']:.0f} ({r['policy_steps']}) |"
-        )
+    for r, a, b in zip(runs, pilco, pets, strict=True):
+        lines.append(f"| {r['seed']} | {fmt(a[0])} | {fmt(a[1])} | {a[2]:.0f} | {fmt(b[0])} | "
+                     f"{fmt(b[1])} | {b[2]:.0f} |")  # fmt: skip
+    lines += [
+        "",
+        "Experience counts every real step, the random first trial included; wall time (to "
+        "solving, or of all trials) includes compilation (caches cleared for every seed) and "
+        "excludes the evaluation rollouts. Targets: PILCO within 10 trials (paper: 7 trials, "
+        "17.5 s), whole run <= 600 s.",
+        "",
+        "| seed | trial | return | eval return (10) | real cost | predicted: moment matching | "
+        "particles (1000) | GP points | fit s | policy s (steps) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        for r in run["pilco"]:
+            lines.append(
+                f"| {run['seed']} | {r['episode']} | {r['return']:.2f} | "
+                f"{r.get('eval_return', float('nan')):.2f} | {r['cost']:.3f} | "
+                f"{r['predicted_cost']:.3f} | {r.get('particle_cost', float('nan')):.3f} | "
+                f"{r['gp_points']} | {r['fit_s']:.0f} | {r['policy_s']:.0f} ({r['policy_steps']}) |"
+            )
+    pets_best = ", ".join(f"{max(x['return'] for x in r['pets']):.1f}" for r in runs)
     lines += [
         "",
         "Costs are PILCO's saturating cost averaged over the horizon (the real cost from the "
-        f"trial itself). Compiled shapes (what, GP size): {compiles}.",
+        f"trial itself). PETS's best single-episode return per seed: {pets_best}. Compiled "
+        f"shapes (what, GP size), seed {runs[0]['seed']}: {runs[0]['compiles']}.",
     ]
     update_section("pilco_cartpole", "\n".join(lines))
     print("\n".join(lines))

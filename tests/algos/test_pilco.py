@@ -68,6 +68,9 @@ def test_train_pilco_writes_the_run_directory(run_dir):
     rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
     assert [int(r["episode"]) for r in rows] == [1, 2]
     assert [int(r["env_steps"]) for r in rows] == [H, 2 * H]
+    assert np.isnan(float(rows[0]["predicted_cost"]))  # the random trial
+    assert 0.0 < float(rows[1]["predicted_cost"]) <= 1.0
+    assert int(rows[0]["policy_steps"]) == 0 and int(rows[1]["policy_steps"]) > 0
     trials = json.loads((run_dir / "trials.json").read_text())
     assert 0.0 < trials[1]["predicted_cost"] <= 1.0
     assert (run_dir / "learning_curve.png").stat().st_size > 0

@@ -14,7 +14,7 @@ class UsageError(Exception):
     """A mistake of the user's: reported as one line, exit status 2."""
 
 
-def _progress(quiet: bool):
+def _progress(quiet: bool, unit: str = "episodes", loss_name: str = "model loss"):
     from rich.console import Console
     from rich.progress import (
         BarColumn,
@@ -29,7 +29,7 @@ def _progress(quiet: bool):
         TextColumn("{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("episodes  return {task.fields[ret]}  model loss {task.fields[loss]}"),
+        TextColumn(f"{unit}  return {{task.fields[ret]}}  {loss_name} {{task.fields[loss]}}"),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
         console=Console(stderr=True),

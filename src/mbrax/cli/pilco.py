@@ -98,7 +98,7 @@ def train_pilco(args: PILCOArgs) -> Path:
         raise UsageError(str(err)) from None
     t0 = time.perf_counter()
     rows: list[dict] = []
-    progress = _progress(args.quiet)
+    progress = _progress(args.quiet, unit="trials", loss_name="predicted cost")
     with progress:
         bar = progress.add_task(f"pilco on {args.task}", total=cfg.trials, ret="-", loss="-")
         for _ in range(cfg.trials):

@@ -41,10 +41,17 @@ METRIC_FIELDS = (
 )
 # with a safety filter (safe-control-gym metrics per episode), after the fields above
 SAFETY_METRIC_FIELDS = ("violations", "failed", "min_h", "filter_active", "infeasible")
+# PILCO's trials (rows with a predicted cost): its real and predicted cost and the search
+PILCO_METRIC_FIELDS = ("experience_s", "cost", "predicted_cost", "eval_return", "gp_points",
+                       "policy_s", "policy_steps")  # fmt: skip
 
 
 def _metric_fields(row: dict) -> tuple[str, ...]:
-    return METRIC_FIELDS + (SAFETY_METRIC_FIELDS if "violations" in row else ())
+    return (
+        METRIC_FIELDS
+        + (SAFETY_METRIC_FIELDS if "violations" in row else ())
+        + (PILCO_METRIC_FIELDS if "predicted_cost" in row else ())
+    )
 
 
 class RunDirError(ValueError):

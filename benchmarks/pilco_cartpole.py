@@ -19,8 +19,9 @@ import argparse
 import os
 import time
 
-# One thread for XLA's linear algebra: PILCO's float64 work comes in small pieces (6 x 6 solves,
-# N x N kernel sums) that two threads ran slower than one on this machine.
+# One thread for XLA's linear algebra: the policy search amplifies the rounding differences of
+# another thread count into another run, so the figures are reproducible only with it fixed;
+# and PILCO's float64 work (6 x 6 solves, N x N kernel sums) ran no faster on two threads here.
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
 import jax

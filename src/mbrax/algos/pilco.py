@@ -60,6 +60,7 @@ from mbrax.moment_rollout import (
     propagate_particles,
     saturating_cost,
 )
+from mbrax.optim import minimise
 from mbrax.tasks.base import Task
 
 # --------------------------------------------------------------------------------------------
@@ -86,49 +87,12 @@ def optimise_policy(prob: PILCOProblem, gp: GPParams, ctrl, m0, S0, *, horizon: 
     def loss(c):
         return -jnp.log1p(-jnp.mean(propagate_mm(prob, gp, c, m0, S0, horizon, W)[2]))
 
-    if method == "adam":
-        opt = optax.adam(lr)
-        vg = jax.value_and_grad(loss)
-
-        def update(c, st):
-            val, g = vg(c)
-            upd, st = opt.update(g, st, c)
-            return optax.apply_updates(c, upd), st, val
-
-    else:
-        # The zoom (strong Wolfe) line search: with Armijo backtracking the curvature pairs went
-        # bad on this objective and line searches failed for whole runs (each failure costing
-        # 15 evaluations), far from the optimum.
-        opt = optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=15))
-        vg = optax.value_and_grad_from_state(loss)
-
-        def update(c, st):
-            val, g = vg(c, state=st)
-            upd, st = opt.update(g, st, c, value=val, grad=g, value_fn=loss)
-            return optax.apply_updates(c, upd), st, val
-
-    def cond(carry):
-        return (carry[4] < iterations) & (carry[5] < patience)
-
-    def body(carry):
-        c, st, best, best_val, i, stall, vals = carry
-        c2, st, val = update(c, st)
-        ok = jnp.isfinite(val) & (val < best_val)
-        gained = ok & (val < best_val - tol)
-        best = jax.tree.map(lambda b, x: jnp.where(ok, x, b), best, c)
-        best_val = jnp.where(ok, val, best_val)
-        # a non-finite step restarts from the best iterate
-        bad = ~jax.tree.reduce(lambda a, x: a & jnp.all(jnp.isfinite(x)), c2, jnp.bool_(True))
-        c2 = jax.tree.map(lambda b, x: jnp.where(bad, b, x), best, c2)
-        stall = jnp.where(gained, 0, stall + 1)
-        return c2, st, best, best_val, i + 1, stall, vals.at[i].set(val)
-
-    inf = jnp.asarray(jnp.inf, m0.dtype)
-    init = (ctrl, opt.init(ctrl), ctrl, inf, 0, 0, jnp.full(iterations, jnp.nan, m0.dtype))
-    c, _, best, best_val, _, _, vals = jax.lax.while_loop(cond, body, init)
-    final = loss(c)
-    better = jnp.isfinite(final) & (final < best_val)
-    return jax.tree.map(lambda b, x: jnp.where(better, x, b), best, c), vals
+    # The zoom (strong Wolfe) line search: with Armijo backtracking the curvature pairs went bad
+    # on this objective and line searches failed for whole runs (each failure costing 15
+    # evaluations), far from the optimum. A non-finite step restarts from the best iterate.
+    ls = optax.scale_by_zoom_linesearch(max_linesearch_steps=15)
+    return minimise(loss, ctrl, iterations=iterations, method=method, lr=lr, linesearch=ls,
+                    patience=patience, tol=tol, on_nonfinite="restart")  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------

@@ -36,6 +36,7 @@ import numpy as np
 import optax
 from jax.scipy.linalg import cho_solve, solve_triangular
 
+from mbrax.optim import minimise
 from mbrax.types import Array
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
@@ -265,50 +266,15 @@ def _fit(theta0, X, Yc_T, log_std_x, log_std_y, mask, *, iterations, method, lr,
             pen = _penalty(th, log_std_x, lsy, max_ls_ratio, max_snr, min_noise_ratio, power)
             return nlml + pen
 
-        if method == "adam":
-            opt = optax.adam(lr)
-            state = opt.init(theta)
-
-            def update(th, st):
-                val, g = jax.value_and_grad(loss)(th)
-                upd, st = opt.update(g, st, th)
-                return optax.apply_updates(th, upd), st, val
-
-        else:
-            # A backtracking (Armijo) line search: compiles much faster than the default zoom.
-            ls = optax.scale_by_backtracking_linesearch(max_backtracking_steps=20, store_grad=True)
-            opt = optax.lbfgs(linesearch=ls)
-            state = opt.init(theta)
-            vg = optax.value_and_grad_from_state(loss)
-
-            def update(th, st):
-                val, g = vg(th, state=st)
-                upd, st = opt.update(g, st, th, value=val, grad=g, value_fn=loss)
-                return optax.apply_updates(th, upd), st, val
-
-        # Keep the best finite iterate (a step into a region where the Cholesky factorisation
-        # fails gives NaN, and the optimiser state does not recover from it); stop once
+        # A backtracking (Armijo) line search: compiles much faster than the default zoom. The
+        # best finite iterate is kept (a step into a region where the Cholesky factorisation
+        # fails gives NaN, and the optimiser state does not recover from it); the fit stops once
         # _PATIENCE steps in a row gained less than _TOL (a converged L-BFGS keeps running full
         # line searches that fail on rounding noise) or the iterate is no longer finite.
-        def cond(carry):
-            return (carry[3] < iterations) & (carry[5] < _PATIENCE)
-
-        def body(carry):
-            th, st, best, i, best_val, stall = carry
-            th2, st, val = update(th, st)
-            ok = jnp.isfinite(val) & (val < best_val)
-            gained = ok & (val < best_val - _TOL * (1.0 + jnp.abs(best_val)))
-            best = jax.tree.map(lambda b, x: jnp.where(ok, x, b), best, th)
-            finite = jax.tree.reduce(lambda a, x: a & jnp.all(jnp.isfinite(x)), th2, True)
-            stall = jnp.where(finite, jnp.where(gained, 0, stall + 1), _PATIENCE)
-            return th2, st, best, i + 1, jnp.where(ok, val, best_val), stall
-
-        inf = jnp.asarray(jnp.inf, X.dtype)
-        init = (theta, state, theta, 0, inf, 0)
-        th, _, best, _, best_val, _ = jax.lax.while_loop(cond, body, init)
-        last = loss(th)
-        better = jnp.isfinite(last) & (last < best_val)
-        theta = jax.tree.map(lambda b, x: jnp.where(better, x, b), best, th)
+        ls = optax.scale_by_backtracking_linesearch(max_backtracking_steps=20, store_grad=True)
+        theta, _ = minimise(loss, theta, iterations=iterations, method=method, lr=lr,
+                            linesearch=ls, patience=_PATIENCE, tol=_TOL, relative=True,
+                            on_nonfinite="stop")  # fmt: skip
         return theta["log_ell"], theta["log_sf"], theta["log_sn"]
 
     return jax.vmap(fit_one)(theta0, Yc_T, log_std_y)

@@ -251,10 +251,11 @@ class PILCO:
         self.compiles.add(("fit", size))
         return self.gp
 
-    def improve_policy(self) -> int:
+    def improve_policy(self) -> tuple[int, float]:
         """Optimise the controller through the current GP (``restarts`` searches, the first
         from the current controller, the others from fresh ones; the lowest predicted cost is
-        kept). Returns the optimiser steps taken in all."""
+        kept). Returns the optimiser steps taken in all and the kept controller's predicted
+        cost."""
         cfg = self.cfg
         steps = 0
         with jax.enable_x64(True):
@@ -274,7 +275,7 @@ class PILCO:
                     best, best_loss = c, loss
             self.ctrl = best
         self.compiles.add(("policy", self.gp.X.shape[0]))
-        return steps
+        return steps, best_loss
 
     def predicted_cost(self, ctrl=None) -> float:
         """Mean expected cost over the horizon predicted by moment matching."""
@@ -299,9 +300,8 @@ class PILCO:
             self.fit_model()
             fit_s = time.perf_counter() - t
             t = time.perf_counter()
-            steps = self.improve_policy()
+            steps, pred = self.improve_policy()
             opt_s = time.perf_counter() - t
-            pred = self.predicted_cost()
         tr = self.apply(random=random)
         self.add(tr)
         self.trial += 1

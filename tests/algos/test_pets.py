@@ -111,19 +111,72 @@ WALL_PLANNER = PlannerConfig(name="cem", horizon=12, population=32, elites=6, it
 
 def test_safety_filter_in_the_loop_logs_the_metrics_and_compiles_once():
     """Learned model, tiny and barely trained: the filter runs in the fused episode, reports
-    the metrics, and the planner's state and the model params stay arguments (no recompile)."""
+    the metrics, and the planner's state and the model params stay arguments (no recompile).
+    The counters are checked against what the filter did at every step: the planner's action
+    and the filter's output are recorded from inside the compiled episode, and the barrier
+    condition is recomputed through the ensemble at the actions in the buffer."""
+    import jax
+
     from mbrax.algos.pets import SafetyConfig
 
-    # no seed episode: the first MPC episode plans with the initial model, the second is fitted
+    # no seed episode: the first MPC episode plans with the initial model, the second is fitted.
+    # A margin of 30 standard deviations of the two members' disagreement makes the filter of
+    # the untrained model act on some steps of the first episode (so the counts are not 0 = 0).
+    safety = SafetyConfig(filter="cbf", kappa=30.0, gamma=0.1)
     cfg = PETSConfig(**{**TINY.__dict__, "episodes": 2, "seed_episodes": 0,
-                        "planner": WALL_PLANNER,
-                        "safety": SafetyConfig(filter="cbf", kappa=1.0)})  # fmt: skip
+                        "planner": WALL_PLANNER, "safety": safety})  # fmt: skip
     pets = PETS(tasks.make("wall"), cfg, seed=0)
-    rows = [pets.run_episode() for _ in range(2)]
-    for r in rows:
+    # record (obs, planner action, filtered action, feasible, residual) of every filter call in
+    # the compiled episode; the filter's outputs are passed on unchanged
+    calls = []
+    filt = pets._filter
+
+    def recording_filter(params, members, obs, x, u_nom):
+        u, info = filt(params, members, obs, x, u_nom)
+        jax.debug.callback(lambda *a: calls.append([np.asarray(v) for v in a]), obs, u_nom, u,
+                           info.feasible, info.residual, ordered=True)  # fmt: skip
+        return u, info
+
+    pets._filter = recording_filter
+    rows, used = [], []
+    for _ in range(2):
+        rows.append(pets.run_episode())
+        used.append((pets.params, pets.elites))  # the model this episode planned and filtered with
+    assert len(calls) == 200
+    obs, u_nom, u, feasible, residual = (np.stack(c) for c in zip(*calls, strict=True))
+    d = pets.buffer.data
+    # the recorded calls are the buffer's steps, and the filter's output is the action applied
+    np.testing.assert_array_equal(obs, np.asarray(d.obs[:200]))
+    np.testing.assert_array_equal(u, np.asarray(d.action[:200]))
+
+    # the barrier condition E[h'] - kappa std[h'] - (1 - gamma)(h - offset) - offset at the
+    # applied actions, recomputed from the members' predictions of the next observation
+    def condition(params, members, o, a):
+        sub = jax.tree.map(lambda p: p[members], params)
+        h_next = jax.vmap(lambda p: pets.barrier(pets.model.predict(p, o, a)[0]))(sub)
+        req = (1 - safety.gamma) * (pets.barrier(o) - safety.offset) + safety.offset
+        return jnp.mean(h_next, 0) - safety.kappa * jnp.std(h_next, 0) - req
+
+    condition = jax.jit(jax.vmap(condition, in_axes=(None, None, 0, 0)))
+    # float32 rounding of O(1) barrier values through the 16-unit network is ~1e-6; 1e-4 is a
+    # hundred times that, plus the filter's 1e-12 floor under the variance (kappa * 1e-6)
+    tol = 1e-4 + safety.kappa * 1e-6
+    feas_tol = 1e-3  # the filter's default: a feasible action meets the condition to this
+    for e, r in enumerate(rows):
+        s = slice(100 * e, 100 * (e + 1))
         assert {"violations", "failed", "min_h", "filter_active", "infeasible"} <= r.keys()
         assert r["failed"] == int(r["violations"] > 0)
-        assert 0 <= r["filter_active"] <= 100 and 0 <= r["infeasible"] <= 100
+        changed = np.any(u[s] != u_nom[s], axis=-1)
+        assert r["filter_active"] == int(np.sum(changed)), (e, r)
+        assert r["infeasible"] == int(np.sum(~feasible[s])), (e, r)
+        c = np.asarray(condition(*used[e], obs[s], u[s]))
+        np.testing.assert_allclose(c, residual[s], rtol=0, atol=tol)  # the reported residual
+        # the planner's action is kept only where it meets the condition; a feasible step's
+        # action meets it to feas_tol; a step missing it by more is counted infeasible
+        assert np.all(c[~changed] >= -tol), c[~changed].min()
+        assert np.all(c[feasible[s]] >= -feas_tol - tol), c[feasible[s]].min()
+        assert r["infeasible"] >= int(np.sum(np.any(c < -feas_tol - tol, axis=-1)))
+    assert rows[0]["filter_active"] > 0, rows[0]
     assert np.isfinite(rows[1]["model_holdout_loss"])
     assert pets._compiled["episode_random=False"]._cache_size() == 1
     # the logged min_h is the true constraint along the recorded states

@@ -29,6 +29,7 @@ prop = jax.jit(
         "method",
         "particles",
         "sample",
+        "assignment",
         "return_obs",
     ),
 )
@@ -205,11 +206,51 @@ def test_all_and_noise_free_tsinf_match_a_plain_loop():
     np.testing.assert_allclose(r.returns, ref_ret, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(r.obs, ref_obs, rtol=1e-5, atol=1e-5)
 
-    # tsinf without sampling: particle p keeps member p % 2 throughout
-    r = prop(model, params, KEY, obs, actions, method="tsinf", sample=False, **kw)
+    # stratified tsinf without sampling: particle p keeps member p % 2 throughout
+    r = prop(
+        model,
+        params,
+        KEY,
+        obs,
+        actions,
+        method="tsinf",
+        sample=False,
+        assignment="stratified",
+        **kw,
+    )
     np.testing.assert_allclose(r.returns, ref_ret, rtol=1e-5, atol=1e-5)
     for p in range(4):
         np.testing.assert_allclose(r.obs[:, p], ref_obs[:, p % 2], rtol=1e-5, atol=1e-5)
+
+
+def test_aleatoric_noise_is_common_to_candidates_whatever_the_population():
+    """Common random numbers: the noise of candidate n's particle p does not depend on the
+    other candidates or on how many there are (stratified, so members are common too)."""
+    model, params = gaussian()
+    obs, actions = inputs()
+    kw = dict(reward_fn=reward_fn, method="tsinf", particles=4, assignment="stratified")
+    full = prop(model, params, KEY, obs, actions, **kw).returns
+    part = prop(model, params, KEY, obs, actions[2:5], **kw).returns
+    np.testing.assert_allclose(part, full[2:5], rtol=1e-5, atol=1e-5)
+    # identical candidates get identical returns; the noise does act (the means differ)
+    same = prop(model, params, KEY, obs, jnp.broadcast_to(actions[:1], actions.shape), **kw)
+    np.testing.assert_allclose(same.returns, same.returns[0], rtol=1e-6)
+    mean_only = prop(model, params, KEY, obs, actions, **{**kw, "sample": False}).returns
+    assert np.max(np.abs(full - mean_only)) > 1e-2
+
+
+def test_deterministic_ensemble_samples_no_noise_unless_asked():
+    """PETS's DE-TS: a deterministic ensemble's particles follow the members' means."""
+    model, params = constant_delta(DELTAS)
+    params = params._replace(noise_logvar=jnp.zeros_like(params.noise_logvar))  # var 1
+    kw = dict(reward_fn=reward_fn, method="tsinf", particles=2, return_obs=True)
+    actions = jnp.zeros((N, H, A))
+    de = prop(model, params, KEY, jnp.zeros(D), actions, assignment="stratified", **kw)
+    inc = np.diff(np.asarray(de.obs[..., 0]), axis=-1)  # [N, P, H]
+    np.testing.assert_allclose(inc[:, 0], 0.25, rtol=1e-6)
+    np.testing.assert_allclose(inc[:, 1], 0.5, rtol=1e-6)
+    noisy = prop(model, params, KEY, jnp.zeros(D), actions, sample=True, **kw)
+    assert np.std(np.diff(np.asarray(noisy.obs[..., 0]), axis=-1)) > 0.5  # unit-variance noise
 
 
 def test_mean_matches_a_plain_loop_over_the_members_average():
@@ -247,12 +288,12 @@ def in_window(o):
 NEVER = jnp.array([0.0, 1e9, 1e9])
 
 
-def known(method, deltas, obs=NEVER, members=None):
+def known(method, deltas, obs=NEVER, members=None, assignment="stratified", key=KEY):
     model, params = constant_delta(deltas)
     return prop(
         model,
         params,
-        KEY,
+        key,
         obs,
         jnp.zeros((N, H, A)),
         reward_fn=ones,
@@ -262,13 +303,14 @@ def known(method, deltas, obs=NEVER, members=None):
         particles=4,
         members=members,
         sample=False,
+        assignment=assignment,
         return_obs=True,
     )
 
 
-def increments(method):
+def increments(method, assignment="stratified", key=KEY):
     """obs[0] increments [N, P, H] of each particle; member 0 adds 0 and member 1 adds 1."""
-    r = known(method, [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    r = known(method, [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], assignment=assignment, key=key)
     return np.diff(np.asarray(r.obs[..., 0]), axis=-1)
 
 
@@ -284,10 +326,25 @@ def test_ts1_mixes_members_within_a_particle():
     assert len({tuple(row) for row in inc.reshape(-1, H)}) > 10
 
 
-def test_tsinf_keeps_each_particle_on_one_member():
+def test_stratified_tsinf_keeps_particle_p_on_member_p_mod_k():
     inc = increments("tsinf")
     for p in range(4):
         np.testing.assert_array_equal(inc[:, p], float(p % 2))
+
+
+def test_random_tsinf_keeps_each_particle_on_a_random_member():
+    inc = increments("tsinf", assignment="random")  # [N, P, H]
+    # every particle keeps one member for the whole horizon
+    np.testing.assert_array_equal(inc, inc[..., :1].repeat(H, -1))
+    on_1 = inc[..., 0]  # [N, P]: 1 where the particle uses member 1
+    # balanced over the batch: each member computes half of all N * P particles
+    assert on_1.sum() == N * 4 / 2
+    # but not per candidate (all 7 candidates split 2 / 2 has probability
+    # C(4, 2)^7 / C(28, 14) ~ 7e-3; the draw is fixed by the key, so this is deterministic)
+    assert len(set(on_1.sum(1))) > 1
+    # and the assignment is drawn anew in every call (another key, another assignment)
+    other = increments("tsinf", assignment="random", key=jax.random.PRNGKey(1))[..., 0]
+    assert np.any(other != on_1)
 
 
 # member 0 adds 0.25 to obs[0] per step, member 1 adds 0.5; their average adds 0.375
@@ -299,7 +356,7 @@ DELTAS = [[0.25, 0.0, 0.0], [0.5, 0.0, 0.0]]
     [
         # obs[0] > 1.1 first at step 5 (1.25) for member 0, at step 3 (1.5) for member 1
         ("all", 4.0),
-        ("tsinf", 4.0),
+        ("tsinf", 4.0),  # stratified: two particles on each member
         ("mean", 3.0),  # 1.125 at step 3
     ],
 )
@@ -320,6 +377,13 @@ def test_ts1_termination_lies_between_the_members():
     assert np.all(r.returns >= 3.0) and np.all(r.returns <= 5.0)
     assert np.any(r.returns != 4.0)  # particles do switch members
     np.testing.assert_array_equal(np.asarray(r.returns) * 4 % 1, 0.0)  # mean of 4 particles
+
+
+def test_random_tsinf_termination_averages_the_members_over_the_batch():
+    r = known("tsinf", DELTAS, obs=jnp.array([0.0, 1.1, 1e9]), assignment="random")
+    # each particle ends at step 5 (member 0) or 3 (member 1), half of them on each member
+    assert np.all(r.returns >= 3.0) and np.all(r.returns <= 5.0)
+    np.testing.assert_allclose(np.mean(r.returns), 4.0, rtol=1e-6)
 
 
 def test_violations_count_steps_past_the_constraint():

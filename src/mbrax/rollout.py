@@ -2,17 +2,26 @@
 
 Methods (Chua et al. 2018, PETS, section 5):
 
-- ``ts1``: each particle jumps to a uniformly drawn member at every step (drawn as a random
-  permutation of the particles across the member groups, so every member computes the same
-  number of states and the batch stays one matmul per layer);
-- ``tsinf``: each particle keeps one member for the whole horizon;
+- ``ts1``: each particle jumps to a uniformly drawn member at every step (a fresh random
+  permutation of all candidates' particles across the member groups, so every member computes
+  the same number of states and the batch stays one matmul per layer);
+- ``tsinf``: each particle keeps one member for the whole horizon. With ``assignment='random'``
+  (default, PETS's TS-inf) the members are assigned at random in every call: one random
+  permutation of all ``N * P`` particles across the member groups, so the members a candidate's
+  particles use vary from call to call and from candidate to candidate (balanced only over the
+  whole batch). ``assignment='stratified'`` gives particle ``p`` of every candidate member
+  ``members[p % K]``: with ``P = K`` and no noise that is exactly ``all``;
 - ``mean``: one deterministic trajectory per candidate through the average of the members'
   means (the expectation, ignoring the spread);
 - ``all``: each member rolls its own deterministic (mean) trajectory; returns are averaged.
 
-``ts1`` and ``tsinf`` draw the aleatoric noise of the Gaussian members (``sample=True``).
-Particles are assigned to members round robin (particle p uses member ``members[p % K]``), so
-``particles`` should be a multiple of the number of members used (the elites, if given).
+``ts1`` and ``tsinf`` draw the aleatoric noise of a probabilistic (``kind='gaussian'``) ensemble;
+a deterministic ensemble's particles follow the members' means (PETS's DE-TS), unless
+``sample=True`` asks for noise of its holdout-MSE variance. The noise is drawn per particle and
+step, shared by all candidates of a call: candidate ``n``'s particle ``p`` sees the same draw
+whatever ``N`` is, so candidates are compared under common aleatoric noise (the member
+assignment of ``ts1`` and random ``tsinf`` is not common: it is drawn over the whole batch).
+``particles`` must be a multiple of the number of members used (the elites, if given).
 Returns are the sum over the horizon of the task's reward on predicted observations (or the
 learned reward head), with rewards after a predicted termination dropped, averaged over
 particles. Violations count the predicted steps where any constraint ``h(obs) < 0``, averaged
@@ -32,6 +41,8 @@ from mbrax.types import Array, Objective, PRNGKey, RewardFn, TerminationFn
 
 Method = Literal["ts1", "tsinf", "mean", "all"]
 METHODS = ("ts1", "tsinf", "mean", "all")
+Assignment = Literal["random", "stratified"]
+ASSIGNMENTS = ("random", "stratified")
 
 
 class Rollout(NamedTuple):
@@ -58,7 +69,8 @@ def propagate(
     method: Method = "tsinf",
     particles: int = 5,
     members: Array | None = None,
-    sample: bool = True,
+    sample: bool | None = None,
+    assignment: Assignment = "random",
     return_obs: bool = False,
 ) -> Rollout:
     """Predicted returns of action sequences ``actions[N, H, A]`` from ``obs[D]``.
@@ -66,25 +78,32 @@ def propagate(
     ``reward_fn(obs, action, next_obs)`` scores predicted steps; ``None`` uses the model's
     learned reward head. ``terminated_fn(next_obs)`` (or the learned termination head when
     ``None`` and the model has one) stops the reward. ``members[K]`` restricts propagation to
-    some members (the elites).
+    some members (the elites). ``sample`` draws the aleatoric noise in ``ts1``/``tsinf``;
+    ``None`` (default) samples exactly when the model is probabilistic (``kind='gaussian'``).
+    ``assignment`` is how ``tsinf`` gives particles to members: ``'random'`` or
+    ``'stratified'`` (see the module docstring).
     """
     if method not in METHODS:
         raise ValueError(f"unknown propagation '{method}'; choose one of: {', '.join(METHODS)}")
+    if assignment not in ASSIGNMENTS:
+        raise ValueError(f"unknown assignment '{assignment}'; choose random or stratified")
     n, h, _ = actions.shape
     n_members = jax.tree.leaves(params)[0].shape[0]
     if members is None:
         members = jnp.arange(n_members)
     k = members.shape[0]
+    cfg = model.config
+    if sample is None:
+        sample = cfg.kind == "gaussian"
     if method in ("mean", "all"):
         sample = False
     if method == "all":
-        particles = k
+        particles, assignment = k, "stratified"
     if method == "mean":
         particles = 1
     if method in ("ts1", "tsinf") and particles % k:
         raise ValueError(f"particles ({particles}) must be a multiple of the members used ({k})")
 
-    cfg = model.config
     use_learned_reward = reward_fn is None
     if use_learned_reward and not cfg.learn_reward:
         raise ValueError("no reward function given and the model has no reward head")
@@ -105,9 +124,7 @@ def propagate(
         )
         return r, done, v
 
-    per_member = particles // k if method in ("ts1", "tsinf") else 1
-    # params of each group, [G, ...]: group g uses member members[g % k]
-    group_params = jax.tree.map(lambda x: x[members], params)
+    group_params = jax.tree.map(lambda x: x[members], params)  # [K, ...]
 
     def member_step(p, o, a, z):
         out = model.forward(p, o, a)
@@ -116,87 +133,75 @@ def propagate(
             mean = mean + jnp.sqrt(out.var) * z
         return mean, out.reward, out.term_logit
 
-    def groups_step(o_p, a_p, z):
+    def groups_step(o_g, a_g, z_g):
         """All groups' next states for [K, M, ...] inputs: one batched matmul per layer."""
         f = lambda p, oo, aa, zz: jax.vmap(lambda o1, a1, z1: member_step(p, o1, a1, z1))(
             oo, aa, zz
         )
-        return jax.vmap(f)(group_params, o_p, a_p, z)
+        return jax.vmap(f)(group_params, o_g, a_g, z_g)
 
-    # states are laid out [K, M, D]: K member groups, M = N * per_member states in each
-    m = n * per_member
+    # Trajectory sampling works on S = N * P slots, slot i = (candidate i // P, particle i % P).
+    # An assignment is a permutation ``perm[S]``: group g (member members[g]) computes the
+    # slots perm[g * M : (g + 1) * M], M = S / K, so every member computes the same number of
+    # states and a step stays one batched matmul per layer.
+    s = n * particles
+    m = s // k
+    # stratified: particle p of every candidate goes to group p % K
+    slots = jnp.arange(s).reshape(n, particles // k if method != "mean" else 1, -1)
+    stratified = jnp.moveaxis(slots, 2, 0).reshape(-1) if method != "mean" else None
 
-    def to_groups(x):  # [N, P, ...] -> [K, M, ...], particle p -> group p % K
-        x = x.reshape(n, per_member, k, *x.shape[2:])
-        return jnp.moveaxis(x, 2, 0).reshape(k, m, *x.shape[3:])
-
-    def from_groups(x):  # inverse of to_groups
-        x = x.reshape(k, n, per_member, *x.shape[2:])
-        return jnp.moveaxis(x, 0, 2).reshape(n, per_member * k, *x.shape[3:])
+    def ts_step(o, a_t, key):
+        """One step of every slot: o [S, D], a_t [N, A] -> next obs, reward head, term head."""
+        k_noise, k_perm = jax.random.split(key)
+        if method == "ts1":
+            perm = jax.random.permutation(k_perm, s)
+        else:
+            perm = fixed_perm
+        # aleatoric noise per particle and step, common to all candidates
+        z = jax.random.normal(k_noise, (particles, o.shape[-1]), o.dtype)
+        gather = lambda x: x.reshape(k, m, *x.shape[1:])
+        o_g = gather(o[perm])
+        a_g = gather(a_t[perm // particles])
+        z_g = gather(z[perm % particles])
+        outs = groups_step(o_g, a_g, z_g)
+        inv = jnp.argsort(perm) if method == "ts1" else fixed_inv
+        return jax.tree.map(lambda x: x.reshape(s, *x.shape[2:])[inv], outs)  # slot order
 
     def scan_step(carry, xs):
-        o, alive, ret, viol, key = carry  # o [K, M, D] (or [N, D] for mean)
+        o, alive, ret, viol, key = carry  # o [S, D] (or [N, D] for mean)
         a_t = xs  # [N, A]
-        key, k_noise, k_perm = jax.random.split(key, 3)
+        key, k_step = jax.random.split(key)
         if method == "mean":
             outs = jax.vmap(lambda p: jax.vmap(lambda oo, aa: model.forward(p, oo, aa))(o, a_t))(
                 group_params
             )
             o_next = outs.mean.mean(0)
-            rew_head = outs.reward.mean(0)
-            term_head = outs.term_logit.mean(0)
-            a_use, o_use = a_t, o
+            rew_head, term_head = outs.reward.mean(0), outs.term_logit.mean(0)
+            a_use = a_t
         else:
-            a_g = to_groups(jnp.broadcast_to(a_t[:, None], (n, particles, a_t.shape[-1])))
-            if method == "ts1":
-                # a random permutation sends each state to a uniformly drawn member group
-                flat = o.reshape(k * m, -1)
-                perm = jax.random.permutation(k_perm, k * m)
-                o_p = flat[perm].reshape(k, m, -1)
-                a_p = a_g.reshape(k * m, -1)[perm].reshape(k, m, -1)
-            else:
-                o_p, a_p = o, a_g
-            # one draw of the aleatoric noise for every state of this step
-            z = jax.random.normal(k_noise, o_p.shape, o_p.dtype) if sample else o_p
-            o_next, rew_head, term_head = groups_step(o_p, a_p, z)
-            if method == "ts1":
-                inv = jnp.argsort(perm)
-                unperm = lambda x: x.reshape(k * m, *x.shape[2:])[inv].reshape(x.shape)
-                o_next, rew_head, term_head = unperm(o_next), unperm(rew_head), unperm(term_head)
-            a_use, o_use = a_g, o
-        r, done, v = jax.vmap(jax.vmap(step_terms))(
-            *(
-                x if method != "mean" else x[None]
-                for x in (o_use, a_use, o_next, rew_head, term_head)
-            )
-        )
-        if method == "mean":
-            r, done, v = r[0], done[0], v[0]
+            o_next, rew_head, term_head = ts_step(o, a_t, k_step)
+            a_use = jnp.repeat(a_t, particles, axis=0)
+        r, done, v = jax.vmap(step_terms)(o, a_use, o_next, rew_head, term_head)
         r, alive_next = _alive_reward(r, done, alive)
         return (o_next, alive_next, ret + r, viol + v * alive, key), o_next
 
-    if method == "mean":
-        o0 = jnp.broadcast_to(obs, (n, obs.shape[-1]))
-        shape = (n,)
+    if method == "tsinf" and assignment == "random":
+        key, k_assign = jax.random.split(key)
+        fixed_perm = jax.random.permutation(k_assign, s)
     else:
-        o0 = jnp.broadcast_to(obs, (k, m, obs.shape[-1]))
-        shape = (k, m)
-    init = (o0, jnp.ones(shape), jnp.zeros(shape), jnp.zeros(shape), key)
+        fixed_perm = stratified
+    fixed_inv = None if fixed_perm is None else jnp.argsort(fixed_perm)
+    rows = n if method == "mean" else s
+    o0 = jnp.broadcast_to(obs, (rows, obs.shape[-1]))
+    init = (o0, jnp.ones(rows), jnp.zeros(rows), jnp.zeros(rows), key)
     (_, _, ret, viol, _), traj = jax.lax.scan(scan_step, init, jnp.swapaxes(actions, 0, 1))
-    if method == "mean":
-        returns, violations = ret, viol
-        traj_obs = None
-        if return_obs:
-            traj_obs = jnp.concatenate([o0[None], traj], 0)  # [H+1, N, D]
-            traj_obs = jnp.moveaxis(traj_obs, 0, 1)[:, None]
-    else:
-        returns = from_groups(ret).mean(1)
-        violations = from_groups(viol).mean(1)
-        traj_obs = None
-        if return_obs:
-            traj_obs = jnp.concatenate([o0[None], traj], 0)  # [H+1, K, M, D]
-            traj_obs = jax.vmap(from_groups)(traj_obs)  # [H+1, N, P, D]
-            traj_obs = jnp.moveaxis(traj_obs, 0, 2)
+    p_out = 1 if method == "mean" else particles
+    returns = ret.reshape(n, p_out).mean(1)
+    violations = viol.reshape(n, p_out).mean(1)
+    traj_obs = None
+    if return_obs:
+        traj_obs = jnp.concatenate([o0[None], traj], 0)  # [H+1, rows, D]
+        traj_obs = jnp.moveaxis(traj_obs.reshape(h + 1, n, p_out, -1), 0, 2)  # [N, P, H+1, D]
     return Rollout(returns, violations, traj_obs)
 
 
@@ -211,10 +216,13 @@ def model_objective(
     method: Method = "tsinf",
     particles: int = 5,
     members: Array | None = None,
+    sample: bool | None = None,
+    assignment: Assignment = "random",
 ) -> Objective:
     """The planner's objective for a learned model: ``objective(key, actions[N, H, A])``.
 
-    Build it inside the jitted call, from ``params`` passed as an argument.
+    Build it inside the jitted call, from ``params`` passed as an argument. The keyword
+    arguments are those of :func:`propagate`.
     """
 
     def objective(key, actions):
@@ -230,6 +238,8 @@ def model_objective(
             method=method,
             particles=particles,
             members=members,
+            sample=sample,
+            assignment=assignment,
         )
         return r.returns, r.violations
 

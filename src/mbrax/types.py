@@ -55,9 +55,12 @@ class Transition(NamedTuple):
 class PlanInfo(NamedTuple):
     """What a planner reports about one planning call (scalars)."""
 
-    best_return: Array  # best predicted return among the evaluated candidates
+    best_return: Array  # best predicted return among the evaluated candidates (the maximum of
+    # noisy draws: biased upward as an estimate of any one plan's return)
     mean_return: Array  # mean predicted return of the final population
-    violations: Array  # predicted constraint violations of the returned plan
+    violations: Array  # predicted constraint violations of the returned plan, in its ranking draw
+    plan_return: Array  # the returned plan evaluated once more, with a key of its own (unbiased)
+    plan_violations: Array  # its predicted violations in that evaluation
 
 
 class Planner(NamedTuple):

@@ -315,3 +315,45 @@ def test_state_from_another_horizon_is_rejected():
     other = make_planner("cem", horizon=3, low=LOW, high=HIGH)
     with pytest.raises(ValueError, match="state.mean"):
         planner.plan(other.init(), jax.random.key(0), None, objective(make_problem(np.zeros(A))))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_plan_return_is_the_returned_plan_under_a_draw_of_its_own(name):
+    """With noise of std 1 on every candidate's return, the best ranking score is the maximum of
+    hundreds of draws (biased upward by about 2-3 std here); ``plan_return`` is one fresh draw."""
+    planner, plan, h = build(name)
+    problem = make_problem(target_at(0, h), quad=1.0, noise=1.0)
+    returns, plan_returns, true = [], [], []
+    for seed in range(8):
+        actions, _, info = plan(planner.init(), jax.random.key(seed), problem)
+        # the re-evaluation is the objective at the returned plan under its own key
+        key = jax.random.fold_in(jax.random.key(seed), 0x5EED)
+        ret, _ = objective(problem)(key, actions[None])
+        np.testing.assert_allclose(info.plan_return, ret[0], rtol=1e-5, atol=1e-5)
+        noiseless = objective(problem._replace(noise=jnp.float32(0.0)))
+        true.append(float(noiseless(key, actions[None])[0][0]))
+        returns.append(float(info.best_return))
+        plan_returns.append(float(info.plan_return))
+    # fresh draws scatter around the plans' true returns with unit std: the mean of 8 errors
+    # has std 1 / sqrt(8), so 4 std is 1.41; the best scores overestimate by more than that
+    # for the planners that rank hundreds of candidates (random shooting picks the max of 4000)
+    err = np.mean(np.subtract(plan_returns, true))
+    assert abs(err) < 4 / np.sqrt(8), err
+    assert np.mean(np.subtract(returns, true)) > 1.5
+
+
+@pytest.mark.parametrize("name", ["cem", "icem"])
+def test_execute_mean_returns_the_final_sampling_mean(name):
+    planner, plan, h = build(name, execute="mean")
+    problem = make_problem(target_at(0, h), quad=1.0)
+    actions, state, info = plan(planner.init(), jax.random.key(0), problem)
+    check_in_bounds(actions)
+    assert float(jnp.max(jnp.abs(actions - target_at(0, h)))) < TOL_INTERIOR[name]
+    np.testing.assert_array_equal(warm_seq(state)[:-1], actions[1:])
+    ret, _ = objective(problem)(jax.random.key(0), actions[None])
+    np.testing.assert_allclose(info.plan_return, ret[0], rtol=1e-5, atol=1e-6)
+    # the mean is not one of the ranked candidates: the best of them differs from it
+    best, _, _ = build(name)[1](planner.init(), jax.random.key(0), problem)
+    assert float(jnp.max(jnp.abs(best - actions))) > 0.0
+    with pytest.raises(ValueError, match="execute"):
+        make_planner(name, horizon=3, low=LOW, high=HIGH, execute="last")

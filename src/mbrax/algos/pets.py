@@ -61,8 +61,11 @@ class PlannerConfig:
     temperature: float = 1.0  # MPPI
     noise_std: float = 0.5  # MPPI sampling std (in action units)
     violation_penalty: float = DEFAULT_VIOLATION_PENALTY  # 0: blind to the constraints
+    execute: Literal["best", "mean"] = "best"  # cem/icem: best candidate or final mean (PETS)
 
     def __post_init__(self):
+        if self.execute not in ("best", "mean"):
+            raise ValueError(f"unknown plan to execute '{self.execute}'; choose best or mean")
         if not self.violation_penalty >= 0:
             raise ValueError(f"violation penalty must be >= 0, got {self.violation_penalty}")
         for name in ("horizon", "population", "iterations", "elites"):
@@ -113,6 +116,12 @@ class PETSConfig:
     model: Literal["learned", "oracle"] = "learned"
     propagation: Literal["ts1", "tsinf", "mean", "all"] = "tsinf"
     particles: int = 5
+    # tsinf: members assigned to particles at random in every planning call (PETS), or
+    # particle p to member p % K (stratified)
+    assignment: Literal["random", "stratified"] = "random"
+    # a deterministic ensemble's particles also draw noise of its holdout-MSE variance (off:
+    # they follow the members' means, PETS's DE-TS)
+    deterministic_noise: bool = False
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     ensemble: ModelConfig = field(default_factory=lambda: DEFAULT_ENSEMBLE)
     fitting: FitConfig = field(default_factory=lambda: DEFAULT_FITTING)
@@ -129,6 +138,8 @@ class PETSConfig:
             raise ValueError(
                 f"unknown propagation '{self.propagation}'; choose one of: {', '.join(METHODS)}"
             )
+        if self.assignment not in ("random", "stratified"):
+            raise ValueError(f"unknown assignment '{self.assignment}'; choose random or stratified")
         if self.model not in ("learned", "oracle"):
             raise ValueError(f"unknown model '{self.model}'; choose learned or oracle")
         n_used = self.ensemble.members if self.fitting.elites is None else self.fitting.elites
@@ -143,11 +154,11 @@ def build_planner(cfg: PlannerConfig, spec: TaskSpec) -> Planner:
                   violation_penalty=cfg.violation_penalty)  # fmt: skip
     if cfg.name == "cem":
         kw = dict(population=cfg.population, elites=cfg.elites, iterations=cfg.iterations,
-                  momentum=cfg.momentum)  # fmt: skip
+                  momentum=cfg.momentum, execute=cfg.execute)  # fmt: skip
     elif cfg.name == "icem":
         kw = dict(population=cfg.population, elites=cfg.elites, iterations=cfg.iterations,
                   momentum=cfg.momentum, beta=cfg.beta, decay=cfg.decay,
-                  keep_elites=cfg.keep_elites)  # fmt: skip
+                  keep_elites=cfg.keep_elites, execute=cfg.execute)  # fmt: skip
     elif cfg.name == "mppi":
         kw = dict(population=cfg.population, iterations=cfg.iterations,
                   temperature=cfg.temperature, noise_std=cfg.noise_std)  # fmt: skip
@@ -218,7 +229,8 @@ class PETS:
         return model_objective(self.model, params, obs, reward_fn=task.reward,
                                terminated_fn=task.terminated, constraints_fn=constraints,
                                method=cfg.propagation, particles=cfg.particles,
-                               members=members)  # fmt: skip
+                               members=members, assignment=cfg.assignment,
+                               sample=True if cfg.deterministic_noise else None)  # fmt: skip
 
     def _filter(self, params, members, obs, x, u_nom):
         """The safe action for ``u_nom`` and the filter's info (inside the compiled episode)."""

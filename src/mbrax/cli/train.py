@@ -51,6 +51,8 @@ class TrainArgs:
     noise_std: float = PlannerConfig.noise_std
     violation_penalty: float = PlannerConfig.violation_penalty
     """cost of one predicted constraint violation when ranking plans (0: blind to constraints)"""
+    execute: Literal["best", "mean"] = PlannerConfig.execute
+    """cem/icem: execute the best candidate evaluated, or the final refitted mean (as PETS)"""
     safety: str = SafetyConfig.filter
     """none, or cbf: filter every action through a discrete-time CBF (tasks with constraints)"""
     safety_gamma: float = SafetyConfig.gamma
@@ -60,6 +62,12 @@ class TrainArgs:
     propagation: str = PETSConfig.propagation
     """ts1, tsinf, mean or all"""
     particles: int = PETSConfig.particles
+    assignment: Literal["random", "stratified"] = PETSConfig.assignment
+    """tsinf: members assigned to particles at random in every planning call (PETS), or
+    particle p to member p mod members (stratified)"""
+    deterministic_noise: bool = PETSConfig.deterministic_noise
+    """with --model-kind deterministic, particles also draw noise of the holdout-MSE variance
+    (off: they follow the members' means, PETS's DE-TS)"""
     model_kind: Literal["gaussian", "deterministic"] = DEFAULT_ENSEMBLE.kind
     members: int = DEFAULT_ENSEMBLE.members
     hidden: tuple[int, ...] = DEFAULT_ENSEMBLE.hidden
@@ -132,6 +140,8 @@ def _pets_config(args: TrainArgs):
             model=args.model,
             propagation=args.propagation,
             particles=args.particles,
+            assignment=args.assignment,
+            deterministic_noise=args.deterministic_noise,
             planner=PlannerConfig(
                 name=args.planner,
                 horizon=args.horizon,
@@ -143,6 +153,7 @@ def _pets_config(args: TrainArgs):
                 temperature=args.temperature,
                 noise_std=args.noise_std,
                 violation_penalty=args.violation_penalty,
+                execute=args.execute,
             ),
             ensemble=(
                 _init_model_config(args.init_model)

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from numbers import Integral, Real
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -23,6 +24,8 @@ It is large against typical per-step rewards of order one summed over a horizon 
 steps, so a feasible candidate beats an infeasible one unless the return gap is huge, while
 staying finite: among candidates that all violate, fewer violations still ranks higher.
 """
+
+REEVALUATE_SALT = 0x5EED  # folded into a planning call's key for the returned plan's evaluation
 
 # Score given to candidates whose return or violation count is NaN: the worst finite float32,
 # so they are never ranked first and softmax weights stay well defined.
@@ -130,6 +133,19 @@ def evaluate(
     scores = returns - penalty * violations
     scores = jnp.where(jnp.isnan(scores), _WORST, scores)
     return scores, returns, violations
+
+
+def reevaluate(objective: Objective, key: PRNGKey, seq: Array) -> tuple[Array, Array]:
+    """``(return, violations)`` of one plan ``seq[H, A]`` under its own draw of the model's
+    randomness: an unbiased estimate of the returned plan's predicted return, unlike the best
+    score of the ranking, which is the maximum over many noisy draws.
+
+    ``key`` is the planning call's key; the draw uses ``fold_in(key, REEVALUATE_SALT)``, a key
+    the planner's own splits of ``key`` never produce, so the ranking is unchanged by it.
+    """
+    key = jax.random.fold_in(key, REEVALUATE_SALT)
+    returns, violations = objective(key, seq[None])
+    return jnp.asarray(returns, jnp.float32)[0], jnp.asarray(violations, jnp.float32)[0]
 
 
 class Best(NamedTuple):

@@ -8,20 +8,23 @@ candidates, smoothing the refit with momentum.
 
 Design choices:
 
-* The planner returns the best candidate evaluated over all iterations, not the final mean
-  (PETS executes the mean). The best-ever sequence has actually been evaluated, so its predicted
-  return and violations are known, and it is robust when the elites are multi-modal (their mean
-  may lie between two good modes).
+* By default the planner returns the best candidate evaluated over all iterations, not the final
+  mean (PETS executes the mean: ``execute='mean'``). The best-ever sequence has actually been
+  evaluated, and it is robust when the elites are multi-modal (their mean may lie between two
+  good modes). Its ranking score is the maximum over many noisy draws, so ``PlanInfo`` also
+  reports the returned plan evaluated once more under a key of its own (``plan_return``).
 * The current mean is always one of the candidates (it replaces one sample), so the warm start
   is evaluated and a good previous plan cannot be lost.
-* All iterations of one call evaluate the objective with the same key (common random numbers),
-  so candidates from different iterations are compared under the same model noise.
+* All iterations of one call evaluate the objective with the same key. With the model objectives
+  of ``mbrax.rollout`` the aleatoric noise is then common to all candidates of all iterations
+  (drawn per particle and step); the member assignment of ``ts1`` and random ``tsinf`` is drawn
+  over the whole batch, so it is not.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -36,6 +39,7 @@ from mbrax.planners._common import (
     check_std,
     evaluate,
     init_best,
+    reevaluate,
     shift,
     update_best,
 )
@@ -60,6 +64,7 @@ def cem(
     init_std: float | Sequence[float] | Array | None = None,
     min_std: float | Sequence[float] | Array | None = None,
     violation_penalty: float = DEFAULT_VIOLATION_PENALTY,
+    execute: Literal["best", "mean"] = "best",
 ) -> Planner:
     """Build a CEM planner (Rubinstein 1999; Chua et al. 2018, PETS).
 
@@ -75,12 +80,14 @@ def cem(
         default ``(high - low) / 4``.
       min_std: floor on the refit std, scalar or [A]; default ``1e-3 * (high - low)``.
       violation_penalty: candidates are ranked by ``returns - violation_penalty * violations``.
+      execute: the plan returned: ``'best'``, the best candidate evaluated in any iteration, or
+        ``'mean'``, the sampling distribution's mean after the last refit (as PETS does).
 
     Returns:
       ``Planner(init, plan)``: ``init() -> CEMState`` (mean at the bounds' midpoint) and
       ``plan(state, key, obs, objective) -> (actions[H, A], state, PlanInfo)``. ``actions`` is
-      the best candidate seen in any iteration; the new state's mean is it shifted one step
-      (last action repeated). The std is reset to ``init_std`` on every call.
+      the best candidate seen in any iteration (or the final mean); the new state's mean is it
+      shifted one step (last action repeated). The std is reset to ``init_std`` on every call.
     """
     horizon = check_int("horizon", horizon)
     population = check_int("population", population)
@@ -90,6 +97,8 @@ def cem(
     iterations = check_int("iterations", iterations)
     momentum = check_float("momentum", momentum, low=0.0, high=1.0, high_open=True)
     penalty = check_float("violation_penalty", violation_penalty, low=0.0)
+    if execute not in ("best", "mean"):
+        raise ValueError(f"execute must be 'best' or 'mean', got {execute!r}")
     lo, hi = check_bounds(low, high)
     act_dim = lo.shape[0]
     std0 = check_std("init_std", init_std, (hi - lo) / 4)
@@ -121,10 +130,16 @@ def cem(
             return (mean, std, best), jnp.mean(returns)
 
         keys = jax.random.split(sample_key, iterations)
-        (_, _, best), mean_returns = lax.scan(step, (mean0, std, init_best(mean0)), keys)
+        (mean, _, best), mean_returns = lax.scan(step, (mean0, std, init_best(mean0)), keys)
+        seq = best.seq if execute == "best" else jnp.clip(mean, lo, hi)
+        plan_ret, plan_viol = reevaluate(objective, key, seq)
         info = PlanInfo(
-            best_return=best.ret, mean_return=mean_returns[-1], violations=best.violations
+            best_return=best.ret,
+            mean_return=mean_returns[-1],
+            violations=best.violations if execute == "best" else plan_viol,
+            plan_return=plan_ret,
+            plan_violations=plan_viol,
         )
-        return best.seq, CEMState(mean=shift(best.seq)), info
+        return seq, CEMState(mean=shift(seq)), info
 
     return Planner(init=init, plan=plan)

@@ -9,16 +9,19 @@ extends CEM with:
 * keeping a fraction of the elites: they are added to the next iteration's candidates and, shifted
   by one step, to the first iteration of the next planning call;
 * adding the distribution mean as a candidate in the last iteration;
-* returning the best candidate seen over all iterations (not the mean).
+* returning the best candidate seen over all iterations (``execute='best'``, default) or the
+  mean after the last refit (``execute='mean'``).
 
-As in ``cem``, all iterations of one call evaluate the objective with the same key, and the
-warm start (state) is the returned plan shifted one step with the last action repeated.
+As in ``cem``, all iterations of one call evaluate the objective with the same key (see there for
+what that makes common), ``PlanInfo.plan_return`` is the returned plan evaluated once more under
+a key of its own, and the warm start (state) is the returned plan shifted one step with the last
+action repeated.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +37,7 @@ from mbrax.planners._common import (
     check_std,
     evaluate,
     init_best,
+    reevaluate,
     shift,
     update_best,
 )
@@ -114,6 +118,7 @@ def icem(
     init_std: float | Sequence[float] | Array | None = None,
     min_std: float | Sequence[float] | Array | None = None,
     violation_penalty: float = DEFAULT_VIOLATION_PENALTY,
+    execute: Literal["best", "mean"] = "best",
 ) -> Planner:
     """Build an iCEM planner (Pinneri et al. 2020).
 
@@ -134,12 +139,15 @@ def icem(
         default ``(high - low) / 4``.
       min_std: floor on the refit std, scalar or [A]; default ``1e-3 * (high - low)``.
       violation_penalty: candidates are ranked by ``returns - violation_penalty * violations``.
+      execute: the plan returned: ``'best'``, the best candidate evaluated in any iteration, or
+        ``'mean'``, the sampling distribution's mean after the last refit (as PETS does).
 
     Returns:
       ``Planner(init, plan)``: ``init() -> ICEMState`` and
       ``plan(state, key, obs, objective) -> (actions[H, A], state, PlanInfo)``. ``actions`` is
-      the best candidate seen in any iteration; the new state holds it and the kept elites,
-      shifted one step (last action repeated). The std is reset to ``init_std`` on every call.
+      the best candidate seen in any iteration (or the final mean); the new state holds it and
+      the kept elites, shifted one step (last action repeated). The std is reset to ``init_std``
+      on every call.
     """
     horizon = check_int("horizon", horizon)
     population = check_int("population", population)
@@ -152,6 +160,8 @@ def icem(
     keep_elites = check_float("keep_elites", keep_elites, low=0.0, high=1.0)
     momentum = check_float("momentum", momentum, low=0.0, high=1.0, high_open=True)
     penalty = check_float("violation_penalty", violation_penalty, low=0.0)
+    if execute not in ("best", "mean"):
+        raise ValueError(f"execute must be 'best' or 'mean', got {execute!r}")
     lo, hi = check_bounds(low, high)
     act_dim = lo.shape[0]
     std0 = check_std("init_std", init_std, (hi - lo) / 4)
@@ -204,8 +214,16 @@ def icem(
             std = momentum * std + (1 - momentum) * jnp.std(elite, axis=0)
             std = jnp.maximum(std, std_min)
             mean_return = jnp.mean(returns)
-        info = PlanInfo(best_return=best.ret, mean_return=mean_return, violations=best.violations)
-        new_state = ICEMState(mean=shift(best.seq), elites=shift(kept))
-        return best.seq, new_state, info
+        seq = best.seq if execute == "best" else jnp.clip(mean, lo, hi)
+        plan_ret, plan_viol = reevaluate(objective, key, seq)
+        info = PlanInfo(
+            best_return=best.ret,
+            mean_return=mean_return,
+            violations=best.violations if execute == "best" else plan_viol,
+            plan_return=plan_ret,
+            plan_violations=plan_viol,
+        )
+        new_state = ICEMState(mean=shift(seq), elites=shift(kept))
+        return seq, new_state, info
 
     return Planner(init=init, plan=plan)

@@ -33,6 +33,7 @@ from mbrax.planners._common import (
     check_plan_state,
     check_std,
     evaluate,
+    reevaluate,
     shift,
 )
 from mbrax.types import Array, Objective, PlanInfo, Planner, PRNGKey
@@ -83,8 +84,8 @@ def mppi(
       ``plan(state, key, obs, objective) -> (actions[H, A], state, PlanInfo)`` returning the
       final mean; the new state holds it shifted one step. ``PlanInfo.best_return`` is the
       return of the top-ranked sample of any iteration, ``violations`` the weight-averaged
-      violations of the last iteration's samples (an estimate for the returned mean, which is
-      not re-evaluated).
+      violations of the last iteration's samples, and ``plan_return`` / ``plan_violations`` the
+      returned mean evaluated once with a key of its own.
     """
     horizon = check_int("horizon", horizon)
     population = check_int("population", population)
@@ -126,10 +127,13 @@ def mppi(
         keys = jax.random.split(sample_key, iterations)
         mean, (top_scores, top_returns, mean_returns, violations) = lax.scan(step, mean0, keys)
         actions = jnp.clip(mean, lo, hi)  # already in bounds; guards against rounding
+        plan_ret, plan_viol = reevaluate(objective, key, actions)
         info = PlanInfo(
             best_return=top_returns[jnp.argmax(top_scores)],
             mean_return=mean_returns[-1],
             violations=violations[-1],
+            plan_return=plan_ret,
+            plan_violations=plan_viol,
         )
         return actions, MPPIState(mean=shift(actions)), info
 

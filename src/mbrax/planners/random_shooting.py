@@ -21,6 +21,7 @@ from mbrax.planners._common import (
     check_int,
     check_plan_state,
     evaluate,
+    reevaluate,
     shift,
 )
 from mbrax.types import Array, Objective, PlanInfo, Planner, PRNGKey
@@ -76,8 +77,13 @@ def random_shooting(
         scores, returns, violations = evaluate(objective, eval_key, candidates, penalty)
         i = jnp.argmax(scores)
         actions = candidates[i]
+        plan_ret, plan_viol = reevaluate(objective, key, actions)
         info = PlanInfo(
-            best_return=returns[i], mean_return=jnp.mean(returns), violations=violations[i]
+            best_return=returns[i],
+            mean_return=jnp.mean(returns),
+            violations=violations[i],
+            plan_return=plan_ret,
+            plan_violations=plan_viol,
         )
         return actions, RandomShootingState(plan=shift(actions)), info
 

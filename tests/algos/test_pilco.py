@@ -63,19 +63,44 @@ def run_dir(tmp_path_factory):
 
 
 def test_train_pilco_writes_the_run_directory(run_dir):
+    from mbrax.models.controllers import LinearController
+    from mbrax.models.gp import pair_weights
+
     cfg = json.loads((run_dir / "config.json").read_text())
     assert cfg["algo"] == "pilco" and cfg["task_spec"]["dt"] == 0.1
     rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
     assert [int(r["episode"]) for r in rows] == [1, 2]
     assert [int(r["env_steps"]) for r in rows] == [H, 2 * H]
     assert np.isnan(float(rows[0]["predicted_cost"]))  # the random trial
-    assert 0.0 < float(rows[1]["predicted_cost"]) <= 1.0
     assert int(rows[0]["policy_steps"]) == 0 and int(rows[1]["policy_steps"]) > 0
     trials = json.loads((run_dir / "trials.json").read_text())
-    assert 0.0 < trials[1]["predicted_cost"] <= 1.0
+    assert trials[1]["predicted_cost"] == float(rows[1]["predicted_cost"])
     assert (run_dir / "learning_curve.png").stat().st_size > 0
     saved = np.load(run_dir / "pilco.npz")
     assert saved["X"].shape == (2 * H, 6) and saved["ctrl_W"].shape == (1, 5)
+    # The logged prediction of trial 2 is the moment-matching mean cost of the kept controller
+    # (the one saved: trial 2 is the last) through the GP fitted on the random trial's data.
+    # The GP is refit from the saved data with the same settings (the fit is deterministic),
+    # the cost recomputed by a rollout compiled here; the controller before the search is the
+    # seed's initial one (the CLI's seed is 0).
+    pcfg = PILCOConfig(trials=2, controller="linear", optimizer="adam", policy_iterations=10,
+                       gp_iterations=10, width=1.0)  # fmt: skip
+    agent = PILCO(cartpole_swingup(dt=0.1, episode_len=H), pcfg, seed=0)
+    agent.X, agent.Y = saved["X"][:H], saved["Y"][:H]
+    gp = agent.fit_model()
+    with jax.enable_x64(True):
+        kept = LinearController(jnp.asarray(saved["ctrl_W"]), jnp.asarray(saved["ctrl_b"]))
+        mm = jax.jit(propagate_mm, static_argnums=(0, 5))
+        pred = float(jnp.mean(mm(agent.prob, gp, kept, agent.m0, agent.S0, H)[2]))
+        before = float(jnp.mean(mm(agent.prob, gp, agent.ctrl, agent.m0, agent.S0, H)[2]))
+        # rounding: the largest cancellation is E[var] = sf^2 - tr(K^-1 Q) over the n x n data
+        # pairs, each term up to |W|max sf^2 with float64 eps; ten times that per step, H steps
+        w_max = float(jnp.max(jnp.abs(pair_weights(gp))))
+        sf2 = float(jnp.max(jnp.exp(2 * gp.log_sf)))
+    tol = 10 * H * H**2 * np.finfo(np.float64).eps * w_max * max(sf2, 1.0)
+    assert abs(float(rows[1]["predicted_cost"]) - pred) <= tol, (rows[1], pred, tol)
+    # the search keeps its best iterate, the start included, and it made progress
+    assert pred < before - tol, (pred, before)
 
 
 def test_policy_search_lowers_the_predicted_cost_and_particles_agree(run_dir):

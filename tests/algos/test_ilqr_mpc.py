@@ -1,5 +1,7 @@
 """iLQR-MPC swings the cart-pole up through the true and through an identified model."""
 
+import csv
+
 import numpy as np
 import pytest
 
@@ -7,7 +9,27 @@ from mbrax import tasks
 from mbrax.algos.ilqr_mpc import ILQRMPC, ILQRConfig
 from mbrax.cli import main
 
-ORACLE = 180.8  # the sampling oracle's return on cartpole-swingup (BENCHMARKS.md)
+
+def _balanced(xs: np.ndarray, steps: int) -> dict:
+    """The worst deviations from the balanced cart-pole (theta = pi, p = 0, at rest) over the
+    last ``steps`` states of ``xs [T, 4]``: the swing-up task's goal, read from the states."""
+    last = xs[-steps:]
+    return {
+        "angle": float(np.max(np.abs(np.angle(np.exp(1j * (last[:, 2] - np.pi)))))),
+        "position": float(np.max(np.abs(last[:, 0]))),
+        "speed": float(np.max(np.abs(last[:, [1, 3]]))),
+    }
+
+
+# Balanced: the pole within 0.05 rad of upright and the cart within 5 cm of the centre (so
+# the tip is within 8 cm of the goal, a reward of at least 0.97 per step), velocities below
+# 0.1 (m/s, rad/s), for the whole second half of the episode (100 steps, 5 s).
+BALANCE = {"angle": 0.05, "position": 0.05, "speed": 0.1}
+
+
+def _assert_balanced(xs):
+    dev = _balanced(xs, 100)
+    assert all(dev[k] < BALANCE[k] for k in BALANCE), dev
 
 
 def test_identified_model_from_a_few_hundred_random_transitions_swings_up():
@@ -16,14 +38,20 @@ def test_identified_model_from_a_few_hundred_random_transitions_swings_up():
     assert row["env_steps"] == 500  # 300 excitation steps, then one 200-step episode
     # the guess started 40% off; identification from the random steps is close to exact
     assert max(abs(e) for e in agent.param_errors().values()) < 5e-3
-    assert row["return"] >= 0.85 * ORACLE, row
     # data aggregation: the episode's transitions join the data for the next fit
     assert len(agent.data) == 2
+    xs, us = agent.data[-1]
+    assert xs.shape == (201, 4) and us.shape == (200, 1)
+    assert abs(xs[0, 2]) < 0.1  # it starts hanging down
+    _assert_balanced(xs)
 
 
-def test_true_model_reaches_ninety_percent_of_the_oracle():
+def test_true_model_swings_up_and_balances():
     agent = ILQRMPC(tasks.make("cartpole-swingup"), ILQRConfig(model="true"), seed=1)
-    assert agent.run_episode()["return"] >= 0.9 * ORACLE
+    agent.run_episode()
+    xs, _ = agent.data[-1]
+    assert abs(xs[0, 2]) < 0.1
+    _assert_balanced(xs)
 
 
 def test_config_and_task_checks():
@@ -35,11 +63,29 @@ def test_config_and_task_checks():
 
 def test_train_ilqr_cli(tmp_path, capsys):
     out = tmp_path / "run"
+    # 3 s of look-ahead: the torque limit is below m g l, so the swing-up takes a few pumps
     assert main(["train", "ilqr", "--task", "pendulum-swingup", "--episodes", "1", "--quiet",
-                 "--horizon", "30", "--out", str(out)]) == 0  # fmt: skip
+                 "--horizon", "60", "--out", str(out)]) == 0  # fmt: skip
     text = capsys.readouterr().out
-    assert "mass" in text and "std error" in text
     for name in ("config.json", "metrics.csv", "learning_curve.png", "sysid.txt"):
         assert (out / name).exists()
-    ret = float(open(out / "metrics.csv").read().splitlines()[1].split(",")[2])
-    assert np.isfinite(ret)
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert len(rows) == 1 and int(rows[0]["env_steps"]) == 500
+    # Each step earns at most 1, and at most exp(-2) while the pendulum is not above the
+    # horizontal (tip at distance >= sqrt(2) l from the goal); hanging still earns exp(-4)
+    # (a return of 3.7). A return of 100 needs n >= (100 - 200 e^-2) / (1 - e^-2) = 84 steps
+    # above the horizontal: the pendulum was swung up and kept there.
+    ret = float(rows[0]["return"])
+    assert ret >= 100.0, rows[0]
+    # The printed table: the model is the simulator's own equations and integrator (RK4, two
+    # substeps) and the data are noise-free, so only the float32 rounding of the recorded
+    # states (relative 6e-8) separates the estimates from the truth; 1e-4 relative bounds it
+    # with room for the conditioning (the printed scaled condition number is about 2).
+    table = {ln.split()[0]: ln.split() for ln in text.splitlines() if ln.split()}
+    for name, true in (("mass", 1.0), ("length", 1.0), ("damping", 0.05)):
+        _, est, se, rel, true_txt, err = table[name]
+        assert float(true_txt) == true, table[name]
+        assert abs(float(est) - true) <= 1e-4 * true, table[name]
+        assert abs(float(err.rstrip("%"))) <= 1e-2, table[name]  # percent
+        assert 0.0 < float(se) <= 1e-4 * true and float(rel.rstrip("%")) <= 1e-2, table[name]
+    assert (out / "sysid.txt").read_text().splitlines()[0] in text

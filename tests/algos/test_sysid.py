@@ -1,5 +1,20 @@
-"""System identification: Levenberg-Marquardt recovers physical parameters from the task
-simulators' data, its error bars are honest, and it says when the data cannot identify them."""
+"""System identification on data of the project's own simulators: Levenberg-Marquardt
+converges to their parameters, its error bars cover the truth under noise, and it says when
+the data cannot identify them.
+
+These simulators share the identification model's equations: they differ from it only in the
+number of RK4 substeps (and the float32 rounding of the recorded states), so the noise-free
+tests check the optimiser against the small bias that this implies, not identification under
+a real model mismatch. That is in ``test_sysid_mismatch.py`` (MuJoCo data, unmodelled
+friction and actuator lag, residual whiteness).
+
+Bias bound. With delta the residuals at the true parameters and J their Jacobian in the log
+parameters there, the fit moves log theta_i by at most B_i = |delta| sqrt((J^T J)^-1_ii) to
+first order (Cauchy-Schwarz), whatever the discrepancy; ``identify(..., max_iter=0)`` at the
+truth gives it as log_std_error_i sqrt(m - n), since its sigma^2 is |delta|^2 / (m - n). The
+second-order remainder is about B^2 times the curvature of the predictions in log
+parameters, of the order of the largest power (2) with which a parameter enters them: the
+tests allow 2 max_i B_i^2 more."""
 
 import functools
 
@@ -7,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy import stats
 
 from mbrax import tasks
 from mbrax.algos import sysid
@@ -16,9 +32,10 @@ from mbrax.models import physics as ph
 DT = 0.05
 # The identified models integrate with one RK4 step per dt for the pendulum, two for the
 # cart-pole and the acrobot; the data come from the tasks' own simulators (RK4 with 2 and 4
-# substeps) or, for systems without a task, from a 10-substep RK4: the identification always
-# faces integrator mismatch. (A one-step RK4 cart-pole model is biased by up to ~0.6% on data
-# where the pole spins at 20 rad/s.)
+# substeps) or, for systems without a task, from a 10-substep RK4 of the same model: the only
+# mismatch is the integrator's step, a bias of about 1% at most by the bound above (for the
+# acrobot's weakly excited damping1; a few 1e-3 or less elsewhere). (A one-step RK4
+# cart-pole model is biased by up to ~0.6% on data where the pole spins at 20 rad/s.)
 STEP = ph.make_step(DT, "rk4", 1)
 STEP2 = ph.make_step(DT, "rk4", 2)
 PENDULUM = ph.PendulumParams()
@@ -29,33 +46,47 @@ PENDULUM_GUESS = PENDULUM._replace(mass=1.5, length=0.7, damping=0.1)
 CARTPOLE_GUESS = CARTPOLE._replace(cart_mass=0.8, pole_mass=0.3, pole_length=0.8, cart_friction=0.2)
 
 
-PENDULUM_TASK = tasks.pendulum_swingup()
+# A false-failure probability for each statistical assertion (union bound per test).
+FALSE_FAILURE = 1e-4
+
+
+@functools.cache
+def pendulum_task(process_noise=0.0):
+    return tasks.pendulum_swingup(process_noise=process_noise)
+
+
+PENDULUM_TASK = pendulum_task()
 
 
 @functools.cache
 def pendulum_data(process_noise=0.0, seed=0, length=200):
-    task = tasks.pendulum_swingup(process_noise=process_noise) if process_noise else PENDULUM_TASK
     actions = excitation.random_steps(jax.random.PRNGKey(seed), length, 1)
-    return sysid.collect(task, jax.random.PRNGKey(seed), actions)
+    return sysid.collect(pendulum_task(process_noise), jax.random.PRNGKey(seed), actions)
 
 
 def relative_errors(result, true):
     return {n: abs(getattr(result.params, n) / getattr(true, n) - 1) for n in result.names}
 
 
-def within_sigmas(result, true, k=3.0):
-    return {
-        n: abs(getattr(result.params, n) - getattr(true, n)) / se
-        for n, se in zip(result.names, result.std_errors, strict=True)
-        if abs(getattr(result.params, n) - getattr(true, n)) > k * se
-    }
+def log_errors(result, true):
+    return np.log(result.estimates / np.array([getattr(true, n) for n in result.names]))
 
 
-def test_noise_free_pendulum_identified_to_half_a_percent():
+def assert_within_bias_bound(step, data, result, true, **kw):
+    """|log(estimate / truth)| <= B_i + 2 max_i B_i^2, B_i = |delta| sqrt((J^T J)^-1_ii)."""
+    at = sysid.identify(step, data, true, result.names, max_iter=0, warn=False, **kw)
+    np.testing.assert_allclose(at.estimates, [getattr(true, n) for n in result.names])
+    bound = at.log_std_errors * np.sqrt(at.n_residuals - len(result.names))
+    err = log_errors(result, true)
+    assert np.all(np.abs(err) <= bound + 2 * bound.max() ** 2), (err, bound)
+    return bound
+
+
+def test_noise_free_pendulum_within_the_integrator_bias_bound():
     xs, us = pendulum_data()
     res = sysid.identify(STEP, (xs, us), PENDULUM_GUESS, PENDULUM_FREE)
     assert res.converged and res.warnings == ()
-    assert max(relative_errors(res, PENDULUM).values()) < 5e-3
+    assert_within_bias_bound(STEP, (xs, us), res, PENDULUM)
     assert res.condition_number_scaled < 100
     table = sysid.format_table(res, PENDULUM)
     for name in PENDULUM_FREE:
@@ -65,7 +96,7 @@ def test_noise_free_pendulum_identified_to_half_a_percent():
     assert res.params.gear == PENDULUM.gear and res.params.gravity == PENDULUM.gravity
 
 
-def test_noise_free_cartpole_identified_to_half_a_percent():
+def test_noise_free_cartpole_within_the_integrator_bias_bound():
     """All four of cart mass, pole mass, pole length and cart friction are identifiable when
     the actuator gear (10 N per unit action) is known. (With the gear free as well, only the
     ratios pole_mass / cart_mass, cart_friction / cart_mass, gear / cart_mass and the length
@@ -76,35 +107,59 @@ def test_noise_free_cartpole_identified_to_half_a_percent():
     xs = ph.from_task_state(CARTPOLE, xs)  # the task keeps [p, v, theta, omega]
     res = sysid.identify(STEP2, (xs, us), CARTPOLE_GUESS, CARTPOLE_FREE)
     assert res.converged and res.warnings == ()
-    assert max(relative_errors(res, CARTPOLE).values()) < 5e-3
+    assert_within_bias_bound(STEP2, (xs, us), res, CARTPOLE)
 
 
-def test_noisy_data_truth_within_three_standard_errors():
-    true = PENDULUM
-    # Process noise (the task's option): the one-step fit is the maximum-likelihood fit.
-    xs, us = pendulum_data(process_noise=0.02)
-    res = sysid.identify(STEP, (xs, us), PENDULUM_GUESS, PENDULUM_FREE)
-    assert res.converged
-    assert within_sigmas(res, true) == {}
-    assert np.all(res.log_std_errors < 0.3) and np.all(res.log_std_errors > 1e-4)
-    # sigma is the per-step process noise, process_noise * sqrt(dt)
-    assert np.sqrt(res.sigma2) == pytest.approx(0.02 * np.sqrt(DT), rel=0.15)
+def assert_covers(results, true, sigma):
+    """Over K independent data sets, the squared Mahalanobis distances of the estimates from
+    the truth (in log parameters, with the reported covariance) add up to chi^2(n K), and the
+    residual variances to sigma^2 chi^2((m - n) K) / (m - n): each fails by chance with
+    probability FALSE_FAILURE (asymptotically; the integrator's bias is negligible: its bound
+    on the noise-free pendulum data is under 1% of these standard errors)."""
+    n = len(results[0].names)
+    maha = sum(
+        log_errors(r, true) @ np.linalg.solve(r.covariance, log_errors(r, true)) for r in results
+    )
+    lo, hi = stats.chi2.ppf([FALSE_FAILURE / 2, 1 - FALSE_FAILURE / 2], n * len(results))
+    assert lo <= maha <= hi, (maha, lo, hi)
+    # m - n, the segment starts counted among the parameters under multiple shooting
+    dof = [r.n_residuals - n - (0 if r.initial_states is None else r.initial_states.size)
+           for r in results]  # fmt: skip
+    s2 = sum(r.sigma2 * d for r, d in zip(results, dof, strict=True)) / sigma**2
+    lo, hi = stats.chi2.ppf([FALSE_FAILURE / 2, 1 - FALSE_FAILURE / 2], sum(dof))
+    assert lo <= s2 <= hi, (s2, lo, hi)
+
+
+def test_noisy_data_standard_errors_cover_the_truth():
+    k = 10
+    # Process noise (the task's option, on the angle and the rate): the one-step fit is the
+    # maximum-likelihood fit, and sigma the per-step noise process_noise * sqrt(dt).
+    results = []
+    for seed in range(k):
+        xs, us = pendulum_data(process_noise=0.005, seed=seed)
+        res = sysid.identify(STEP, (xs, us), PENDULUM_GUESS, PENDULUM_FREE)
+        assert res.converged
+        assert np.all(res.log_std_errors < 0.15) and np.all(res.log_std_errors > 1e-4)
+        results.append(res)
+    assert_covers(results, PENDULUM, 0.005 * np.sqrt(DT))
     # Observation noise on the measured states: multiple shooting (free segment starts).
     xs, us = pendulum_data()
-    noisy = xs + 0.01 * jax.random.normal(jax.random.PRNGKey(5), xs.shape)
-    res = sysid.identify(
-        STEP, (noisy, us), PENDULUM_GUESS, PENDULUM_FREE, horizon=10, free_initial_states=True
-    )
-    assert res.converged and res.initial_states.shape == (20, 2)
-    assert within_sigmas(res, true) == {}
-    assert np.sqrt(res.sigma2) == pytest.approx(0.01, rel=0.2)
+    results = []
+    for seed in range(k):
+        noisy = xs + 0.01 * jax.random.normal(jax.random.PRNGKey(100 + seed), xs.shape)
+        res = sysid.identify(
+            STEP, (noisy, us), PENDULUM_GUESS, PENDULUM_FREE, horizon=10, free_initial_states=True
+        )
+        assert res.converged and res.initial_states.shape == (20, 2)
+        results.append(res)
+    assert_covers(results, PENDULUM, 0.01)
 
 
 def test_multi_step_residuals():
     xs, us = pendulum_data()
     res = sysid.identify(STEP, (xs, us), PENDULUM_GUESS, PENDULUM_FREE, horizon=5)
     assert res.converged and res.n_residuals == (200 - 5 + 1) * 5 * 2
-    assert max(relative_errors(res, PENDULUM).values()) < 5e-3
+    assert_within_bias_bound(STEP, (xs, us), res, PENDULUM, horizon=5)
 
 
 def test_unexciting_data_are_flagged():
@@ -174,7 +229,7 @@ def test_acrobot_link_two_and_damping_identified():
     guess = true._replace(mass2=1.3, com2=0.4, inertia2=0.12, damping1=0.1, damping2=0.02)
     res = sysid.identify(STEP2, (xs, us), guess, free)
     assert res.converged and res.warnings == ()
-    assert max(relative_errors(res, true).values()) < 5e-3
+    assert_within_bias_bound(STEP2, (xs, us), res, true)
 
 
 def test_unidentifiable_sums_are_not_reported_as_products():

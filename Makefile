@@ -20,8 +20,12 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
 	$(VENV)/bin/ruff format --check src tests benchmarks
 
+# The tests, then those marked `numerics` again on code generated for AVX only (no AVX2, FMA or
+# AVX-512): what they assert must hold on any x86-64 CPU, not only on this one.
+NUMERICS_ISA ?= AVX
 test: $(STAMP) lint
 	$(VENV)/bin/pytest -n 2 --dist loadfile tests
+	XLA_FLAGS="$$XLA_FLAGS --xla_cpu_max_isa=$(NUMERICS_ISA)" $(VENV)/bin/pytest -n 2 --dist loadfile -m numerics tests
 
 # mbrax's own benchmarks (hours on 2 cores); each writes its section of BENCHMARKS.md and
 # benchmarks/results/<name>.json.

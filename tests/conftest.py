@@ -1,10 +1,36 @@
 """Fixtures shared across the test files."""
 
 import shutil
+from pathlib import Path
 
 import pytest
 
 from mbrax.cli import main
+
+# Files (or file::test) whose tests make test runs a second time on code generated for AVX only
+# (marker `numerics`): solvers and the tolerances derived for them, which must hold on any x86-64
+# CPU. Kept to what runs in about a minute on 2 cores.
+NUMERICS = (
+    "safety/test_cbf.py",
+    "planners/test_lqr.py",
+    "planners/test_ilqr.py::test_box_qp_matches_scipy",
+    "planners/test_ilqr.py::test_linear_quadratic_matches_tvlqr",
+    "models/test_controllers.py",
+    "test_rollout.py",
+    "test_optim.py",
+    "test_moment_rollout.py",
+    "test_numerics_isa.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    root = Path(__file__).parent
+    for item in items:
+        path = item.path.relative_to(root).as_posix()
+        name = f"{path}::{item.name.split('[')[0]}"
+        if path in NUMERICS or name in NUMERICS:
+            item.add_marker(pytest.mark.numerics)
+
 
 # A run small enough to train in seconds: the pendulum, one random and one MPC episode.
 TINY_RUN = ["train", "pets", "--task", "pendulum-swingup", "--episodes", "2", "--population",

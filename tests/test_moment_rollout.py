@@ -151,8 +151,7 @@ def test_rbf_controller_at_a_gaussian_input():
 
 
 # A 2-D state, one action; the GP models x' - x from [x, u] (j = [x, sin x_1, cos x_1, u]: the
-# angle's sine and cosine are left out of the GP input, which stays Gaussian. A problem without
-# angles, angles=(), fails in augment: np.asarray(()) is a float array, not an index).
+# angle's sine and cosine are left out of the GP input, which stays Gaussian).
 PROB = PILCOProblem(state_dim=2, angles=(1,), policy_idx=(0, 1), gp_idx=(0, 1, 4),
                     u_max=(1.0,), cost_idx=(0,), cost_target=(0.0,), cost_A=((1.0,),),
                     width=1.0)  # fmt: skip

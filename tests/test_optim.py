@@ -201,13 +201,8 @@ def test_adam_stops_early_by_the_patience_rule(relative):
 
 @pytest.mark.parametrize(
     "relative",
-    [
-        False,
-        pytest.param(True, marks=pytest.mark.xfail(
-            strict=True, reason="relative tol: the first step's margin is tol * (1 + inf), and "
-            "inf - inf is NaN, so the first finite step does not count as a gain")),
-    ],
-)  # fmt: skip
+    [False, True],
+)
 def test_the_first_finite_step_gains(relative):
     """With a tolerance no step can beat, the first step gains and then ``patience`` steps do
     not: 1 + patience steps."""

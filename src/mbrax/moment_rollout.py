@@ -70,7 +70,7 @@ def cartpole_problem(width: float = 0.25, pole_length: float = 0.6) -> PILCOProb
 
 def augment(prob: PILCOProblem, x: Array) -> Array:
     """z = [x, sin x_ang, cos x_ang] for a deterministic state."""
-    a = x[np.asarray(prob.angles)]
+    a = x[np.asarray(prob.angles, dtype=int)]  # an int index even for no angles
     return jnp.concatenate([x, jnp.sin(a), jnp.cos(a)])
 
 

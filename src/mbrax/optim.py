@@ -74,6 +74,7 @@ def minimise(
         x2, st, val = update(x, st)
         ok = jnp.isfinite(val) & (val < best_val)
         margin = tol * (1.0 + jnp.abs(best_val)) if relative else tol
+        margin = jnp.where(jnp.isfinite(best_val), margin, 0.0)  # the first finite step gains
         gained = ok & (val < best_val - margin)
         best = jax.tree.map(lambda b, y: jnp.where(ok, y, b), best, x)
         best_val = jnp.where(ok, val, best_val)

@@ -1,15 +1,15 @@
 """PETS on cartpole-swingup: the code before a change against the code after it, and the
 paper's variants against mbrax's, side by side in one run on one machine.
 
-    .venv/bin/python benchmarks/pets_variants.py [--before REV] [--seeds 0 1 2]
+    .venv/bin/python benchmarks/pets_variants.py [--before REV] [--after REV] [--seeds 0 1 2]
         [--variants before default stratified execute-mean] [--jobs 2] [--write]
 
 Each (variant, seed) is one PETS run of ``--episodes`` episodes in a process of its own (XLA on
 one thread), ``--jobs`` at a time. ``before`` runs the default config on the source tree of git
 revision ``REV`` (checked out with ``git worktree`` under benchmarks/out/), every other variant
-on this tree. A finished run's episodes are kept in benchmarks/out/pets_variants/ and not rerun,
-so a stopped benchmark continues where it was. The oracle (same planner, true dynamics) is run
-on this tree.
+on this tree, or on revision ``--after`` (so that the tree can change while the benchmark runs).
+A finished run's episodes are kept in benchmarks/out/pets_variants/ and not rerun, so a stopped
+benchmark continues where it was. The oracle (same planner, true dynamics) runs with the others.
 """
 
 from __future__ import annotations
@@ -83,15 +83,16 @@ def done(path: Path, episodes: int) -> list[dict] | None:
     return data["rows"] if len(data["rows"]) == data["episodes"] == episodes else None
 
 
-def run_one(variant, seed, episodes, before_src) -> list[dict]:
+def run_one(variant, seed, episodes, before_src, after_src) -> list[dict]:
     path = OUT / f"{variant}_seed{seed}.json"
     rows = done(path, episodes)
     if rows is not None:
         return rows
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-    if variant == "before":
-        env["PYTHONPATH"] = str(before_src)
+    src = before_src if variant == "before" else after_src
+    if src is not None:
+        env["PYTHONPATH"] = str(src)
     cmd = [sys.executable, __file__, "--worker", variant, str(seed), str(episodes), str(path)]
     subprocess.run(cmd, env=env, check=True, cwd=ROOT / "benchmarks")
     rows = done(path, episodes)
@@ -131,6 +132,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--worker", nargs=4, metavar=("VARIANT", "SEED", "EPISODES", "PATH"))
     ap.add_argument("--before", default="HEAD~1", help="git revision of the 'before' variant")
+    ap.add_argument("--after", default=None, help="git revision of the others (default: tree)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--episodes", type=int, default=15)
     ap.add_argument("--oracle-episodes", type=int, default=3)
@@ -148,12 +150,16 @@ def main() -> None:
     before_rev = subprocess.check_output(["git", "rev-parse", "--short", args.before], cwd=ROOT,
                                          text=True).strip()  # fmt: skip
     before_src = source_of(before_rev) if "before" in args.variants else None
+    after_src = source_of(args.after) if args.after else None
+    if args.after:
+        head = subprocess.check_output(["git", "rev-parse", "--short", args.after], cwd=ROOT,
+                                       text=True).strip()  # fmt: skip
     jobs = [("oracle", s, args.oracle_episodes) for s in args.seeds]
     jobs += [(v, s, args.episodes) for v in args.variants for s in args.seeds]
     t0 = time.time()
     loads = []
     with ThreadPoolExecutor(args.jobs) as pool:
-        futures = {(v, s): pool.submit(run_one, v, s, e, before_src) for v, s, e in jobs}
+        futures = {(v, s): pool.submit(run_one, v, s, e, before_src, after_src) for v, s, e in jobs}
         while not all(f.done() for f in futures.values()):
             loads.append(os.getloadavg()[0])
             time.sleep(10)
@@ -168,7 +174,8 @@ def main() -> None:
         "## PETS on cartpole-swingup: before and after a change, and the paper's variants",
         "",
         f"Machine: {machine()}. Date: {time.strftime('%Y-%m-%d')}. Command: "
-        f"`.venv/bin/python benchmarks/pets_variants.py --before {before_rev} --seeds "
+        f"`.venv/bin/python benchmarks/pets_variants.py --before {before_rev} "
+        f"{f'--after {head} ' if args.after else ''}--seeds "
         f"{' '.join(map(str, args.seeds))} --variants {' '.join(args.variants)} --jobs "
         f"{args.jobs}{' --write' if args.write else ''}` at {head}: each run in a process of "
         "its own on one XLA thread, "

@@ -58,7 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mbrax.algos.sysid import collect
+from mbrax.sysid import collect
 from mbrax.tasks.base import Task
 from mbrax.types import Array, PRNGKey
 

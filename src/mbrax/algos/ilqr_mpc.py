@@ -1,7 +1,7 @@
 """iLQR-MPC on the true or an identified physical model, with data aggregation.
 
 The lectures' practitioner path: excite the real system (random steps), identify the physical
-parameters by Levenberg-Marquardt (``algos/sysid`` over ``models/physics``), then control with
+parameters by Levenberg-Marquardt (``sysid`` over ``models/physics``), then control with
 receding-horizon iLQR through the identified model. With ``refit`` on, every episode's
 transitions join the data and the parameters are identified again before the next episode
 (DAgger for system identification: Ross & Bagnell 2012, the model improves where the
@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mbrax.algos import sysid
+from mbrax import sysid
 from mbrax.data import excitation
 from mbrax.models import physics
 from mbrax.planners import ilqr_mpc

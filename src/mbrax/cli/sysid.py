@@ -44,8 +44,7 @@ class SysidArgs:
 def sysid_cmd(args: SysidArgs) -> dict:
     import jax
 
-    from mbrax import tasks
-    from mbrax.algos import sysid
+    from mbrax import sysid, tasks
     from mbrax.data import excitation
     from mbrax.models import physics
 

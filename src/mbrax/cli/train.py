@@ -238,7 +238,7 @@ def train_ilqr(args: ILQRArgs) -> Path:
                             loss="-" if loss != loss else f"{loss:.2e}")  # fmt: skip
     plot_learning_curve(out, f"ilqr ({cfg.model} model) on {args.task}, seed {args.seed}")
     if agent.last_fit is not None:
-        from mbrax.algos import sysid
+        from mbrax import sysid
 
         table = sysid.format_table(agent.last_fit, agent.true)
         (out / "sysid.txt").write_text(table + "\n")

@@ -1,12 +1,12 @@
 """MuJoCo parameters by CEM: on a cart-pole whose truth we set, the derivative-free fit of
-``mbrax.algos.mujoco_fit`` recovers the body masses and joint dampings (and the gear, when a
+``mbrax.sysid.mujoco_fit`` recovers the body masses and joint dampings (and the gear, when a
 mass is known instead) to well within 5% from a guess 40-60% off."""
 
 import mujoco
 import numpy as np
 import pytest
 
-from mbrax.algos import mujoco_fit as mf
+from mbrax.sysid import mujoco_fit as mf
 
 TRUTH = {
     ("body_mass", "pole"): 0.3,  # kg

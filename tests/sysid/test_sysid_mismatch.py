@@ -1,13 +1,13 @@
 """System identification against data the identification model does not generate exactly.
 
 The model is always the project's physics model (:mod:`mbrax.models.physics`) with its
-Levenberg-Marquardt fit (:func:`mbrax.algos.sysid.identify`); the data come from
+Levenberg-Marquardt fit (:func:`mbrax.sysid.identify`); the data come from
 
 * a simulator written here: the model's own RK4 step plus Gaussian process noise (correctly
   specified: the one-step fit is the maximum-likelihood fit), or the same pendulum with an
   effect the model lacks: Coulomb friction, or a first-order lag between the commanded and
   the applied torque;
-* MuJoCo (the cart-pole of :mod:`mbrax.algos.mujoco_fit`): a capsule pole instead of a thin
+* MuJoCo (the cart-pole of :mod:`mbrax.sysid.mujoco_fit`): a capsule pole instead of a thin
   rod, MuJoCo's own equations and integrators (its default: semi-implicit Euler at 10 ms with
   implicit joint damping).
 
@@ -35,9 +35,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mbrax.algos import mujoco_fit, sysid
+from mbrax import sysid
 from mbrax.data import excitation
 from mbrax.models import physics as ph
+from mbrax.sysid import mujoco_fit
 
 # A false-failure probability for each statistical assertion below (union bound per test).
 FALSE_FAILURE = 1e-4

@@ -1,31 +1,21 @@
 """Identifiability analysis of a least-squares fit, and the report of a system identification.
 
-From the information matrix F = J^T J of the log parameters (see :mod:`mbrax.algos.sysid`):
+From the information matrix F = J^T J of the log parameters (see :mod:`mbrax.sysid`):
 which parameters the data excite, the conditioning of F, its null space and, when F is
 singular, the identifiable combinations (monomials prod theta_i^w_i with w orthogonal to the
 null space), standard errors on the identifiable directions, and the warnings that explain it
-all in words. :func:`format_table` prints a :class:`~mbrax.algos.sysid.SysIdResult`.
+all in words. :func:`format_table` prints a :class:`~mbrax.sysid.SysIdResult`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from fractions import Fraction
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from mbrax.algos.sysid import SysIdResult
-
-
-class Combination(NamedTuple):
-    """An identifiable combination prod_i theta_i ** exponents[i] of the free parameters."""
-
-    label: str
-    exponents: dict[str, float]
-    value: float
-    std_error: float
+from mbrax.sysid.result import Combination, SysIdResult
 
 
 def data_warnings(x0, us, targets) -> list[str]:

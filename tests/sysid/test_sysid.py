@@ -24,8 +24,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mbrax import tasks
-from mbrax.algos import sysid
+from mbrax import sysid, tasks
 from mbrax.data import excitation
 from mbrax.models import physics as ph
 

@@ -14,6 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from mbrax.types import Array, Objective, PRNGKey
 
@@ -146,6 +147,28 @@ def reevaluate(objective: Objective, key: PRNGKey, seq: Array) -> tuple[Array, A
     key = jax.random.fold_in(key, REEVALUATE_SALT)
     returns, violations = objective(key, seq[None])
     return jnp.asarray(returns, jnp.float32)[0], jnp.asarray(violations, jnp.float32)[0]
+
+
+def refit_elites(
+    candidates: Array,
+    scores: Array,
+    n_elites: int,
+    mean: Array,
+    std: Array,
+    momentum: float,
+    std_min: Array,
+) -> tuple[Array, Array, Array]:
+    """The cross-entropy refit shared by CEM and iCEM: the top ``n_elites`` candidates[N, H, A]
+    by score (best first), and the sampling Gaussian smoothed towards their mean and std,
+    ``momentum * old + (1 - momentum) * new``, the std floored at ``std_min``.
+
+    Returns ``(elites[K, H, A], mean[H, A], std[H, A])``.
+    """
+    _, idx = lax.top_k(scores, n_elites)  # sorted, best first
+    elite = candidates[idx]
+    mean = momentum * mean + (1 - momentum) * jnp.mean(elite, axis=0)
+    std = momentum * std + (1 - momentum) * jnp.std(elite, axis=0)
+    return elite, mean, jnp.maximum(std, std_min)
 
 
 class Best(NamedTuple):

@@ -40,6 +40,7 @@ from mbrax.planners._common import (
     evaluate,
     init_best,
     reevaluate,
+    refit_elites,
     shift,
     update_best,
 )
@@ -122,11 +123,7 @@ def cem(
             candidates = jnp.concatenate([jnp.clip(mean, lo, hi)[None], samples], axis=0)
             scores, returns, violations = evaluate(objective, eval_key, candidates, penalty)
             best = update_best(best, candidates, scores, returns, violations)
-            _, idx = lax.top_k(scores, elites)
-            elite = candidates[idx]
-            mean = momentum * mean + (1 - momentum) * jnp.mean(elite, axis=0)
-            std = momentum * std + (1 - momentum) * jnp.std(elite, axis=0)
-            std = jnp.maximum(std, std_min)
+            _, mean, std = refit_elites(candidates, scores, elites, mean, std, momentum, std_min)
             return (mean, std, best), jnp.mean(returns)
 
         keys = jax.random.split(sample_key, iterations)

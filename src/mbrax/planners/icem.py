@@ -38,6 +38,7 @@ from mbrax.planners._common import (
     evaluate,
     init_best,
     reevaluate,
+    refit_elites,
     shift,
     update_best,
 )
@@ -207,12 +208,10 @@ def icem(
             candidates = jnp.concatenate(parts, axis=0)
             scores, returns, violations = evaluate(objective, eval_key, candidates, penalty)
             best = update_best(best, candidates, scores, returns, violations)
-            _, idx = lax.top_k(scores, elites)  # sorted, best first
-            elite = candidates[idx]
+            elite, mean, std = refit_elites(
+                candidates, scores, elites, mean, std, momentum, std_min
+            )
             kept = elite[:n_keep]
-            mean = momentum * mean + (1 - momentum) * jnp.mean(elite, axis=0)
-            std = momentum * std + (1 - momentum) * jnp.std(elite, axis=0)
-            std = jnp.maximum(std, std_min)
             mean_return = jnp.mean(returns)
         seq = best.seq if execute == "best" else jnp.clip(mean, lo, hi)
         plan_ret, plan_viol = reevaluate(objective, key, seq)

@@ -3,10 +3,11 @@ particle alternative through the same GP.
 
 One step builds the joint Gaussian of ``j = [x, sin x_ang, cos x_ang, u]``: exact moments of
 the sin/cos augmentation, of the linear or RBF controller at a Gaussian input and of its sine
-squashing, then of the GP at a Gaussian input (:func:`mbrax.models.gp.moment_match`); the
-cross-covariances are chained through PILCO's ``C = S^-1 cov`` matrices. The expected
-saturating cost of a Gaussian state is closed form. :func:`mbrax.algos.pilco` optimises a
-controller through these rollouts. Call under ``jax.enable_x64(True)``.
+squashing, then of the GP at a Gaussian input
+(:func:`mbrax.models.moment_matching.moment_match`); the cross-covariances are chained through
+PILCO's ``C = S^-1 cov`` matrices. The expected saturating cost of a Gaussian state is closed
+form. :func:`mbrax.algos.pilco` optimises a controller through these rollouts. Call under
+``jax.enable_x64(True)``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from mbrax.models.controllers import (
     sin_squash_moments,
     trig_moments,
 )
-from mbrax.models.gp import GPParams, _se_kernel, gp_predict, moment_match, pair_weights
+from mbrax.models.gp import GPParams, _se_kernel, gp_predict
+from mbrax.models.moment_matching import moment_match, pair_weights
 from mbrax.types import Array
 
 # --------------------------------------------------------------------------------------------
@@ -163,7 +165,7 @@ def gp_inputs(prob: PILCOProblem, x: Array, u: Array) -> Array:
 
 def mm_step(prob: PILCOProblem, gp: GPParams, W: Array, ready, m: Array, S: Array):
     """One step x ~ N(m, S) -> x' ~ N(m', S') through the controller and the GP (``W``: the
-    GP's :func:`mbrax.models.gp.pair_weights`)."""
+    GP's :func:`mbrax.models.moment_matching.pair_weights`)."""
     D = prob.state_dim
     mz, Sz = augment_moments(prob, m, S)
     ip = np.asarray(prob.policy_idx)
@@ -183,7 +185,7 @@ def mm_step(prob: PILCOProblem, gp: GPParams, W: Array, ready, m: Array, S: Arra
 def propagate_mm(prob: PILCOProblem, gp: GPParams, ctrl, m0: Array, S0: Array, horizon: int,
                  W: Array | None = None):  # fmt: skip
     """Moment-matching rollout: means [H, D], covariances [H, D, D] of x_1..x_H and their
-    expected costs [H]. ``W``: the GP's cached :func:`mbrax.models.gp.pair_weights`."""
+    expected costs [H]. ``W``: the GP's cached :func:`mbrax.models.moment_matching.pair_weights`."""
     W = pair_weights(gp) if W is None else W
     ready = _prepare(ctrl)
 

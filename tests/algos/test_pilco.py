@@ -64,7 +64,7 @@ def run_dir(tmp_path_factory):
 
 def test_train_pilco_writes_the_run_directory(run_dir):
     from mbrax.models.controllers import LinearController
-    from mbrax.models.gp import pair_weights
+    from mbrax.models.moment_matching import pair_weights
 
     cfg = json.loads((run_dir / "config.json").read_text())
     assert cfg["algo"] == "pilco" and cfg["task_spec"]["dt"] == 0.1

@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbrax.models.gp import fit_gp, gp_predict, make_gp, moment_match, pair_weights
+from mbrax.models.gp import fit_gp, gp_predict, make_gp
+from mbrax.models.moment_matching import moment_match, pair_weights
 
 # Module-level jitted functions so that compilations are shared between tests.
 _predict_batch = jax.jit(jax.vmap(gp_predict, in_axes=(None, 0)))

@@ -15,7 +15,7 @@ rollout builds the joint Gaussian of ``j = [x, sin x_ang, cos x_ang, u]``:
     z = [x, sin, cos]           exact moments (controllers.trig_moments)
     u~ = pi(z[policy_idx])      exact moments of the linear / RBF controller at a Gaussian input
     u = u_max sin(u~)           exact moments of the squashing
-    delta = f(j[gp_idx])        exact moments of the GP at a Gaussian input (gp.moment_match)
+    delta = f(j[gp_idx])        exact moments of the GP at a Gaussian input (moment_match)
     x' = x + delta              mean m + M, covariance S + Sigma + cov(x, delta) + cov(x, delta)^T
 
 where the cross-covariances are chained through PILCO's ``C = S^-1 cov`` matrices (exact for the
@@ -48,7 +48,8 @@ import numpy as np
 import optax
 
 from mbrax.models.controllers import linear_init, rbf_init
-from mbrax.models.gp import GPParams, fit_gp, pair_weights
+from mbrax.models.gp import GPParams, fit_gp
+from mbrax.models.moment_matching import pair_weights
 from mbrax.models.sparse_gp import fit_sparse_gp, greedy_subset
 from mbrax.moment_rollout import (
     PILCOProblem,

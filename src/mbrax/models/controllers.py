@@ -2,7 +2,7 @@
 
 Every moment function maps an input ``x ~ N(m, S)`` to ``(M, V, C)``: the mean and covariance
 of the output and ``C = S^-1 cov(x, out)`` (PILCO's convention, as
-:func:`mbrax.models.gp.moment_match`: it stays finite as S -> 0).
+:func:`mbrax.models.moment_matching.moment_match`: it stays finite as S -> 0).
 
 * :func:`trig_moments`: ``[sin x_i, cos x_i]`` of chosen (angle) dimensions, with all their
   cross-covariances (Deisenroth, Fox & Rasmussen 2015, appendix; exact).
@@ -12,7 +12,7 @@ of the output and ``C = S^-1 cov(x, out)`` (PILCO's convention, as
 * :func:`rbf_moments`: the RBF network ``u~(x) = sum_i beta_i exp(-1/2 |x - c_i|^2_Lambda)``,
   PILCO's nonlinear controller. It is the posterior mean of a GP with SE kernel on
   pseudo-inputs (the centres) and pseudo-targets, so its moments are those of the GP mean
-  (:func:`mbrax.models.gp.moment_match` with ``deterministic=True``; exact).
+  (:func:`mbrax.models.moment_matching.moment_match` with ``deterministic=True``; exact).
 
 The trigonometric identities used: for jointly Gaussian a, b,
 ``E[cos(a +- b)] = exp(-var(a +- b)/2) cos(E[a] +- E[b])`` (and sin likewise), with
@@ -31,7 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mbrax.models.gp import _se_kernel, make_gp, moment_match
+from mbrax.models.gp import _se_kernel, make_gp
+from mbrax.models.moment_matching import moment_match
 from mbrax.types import Array
 
 # --------------------------------------------------------------------------------------------

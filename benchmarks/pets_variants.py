@@ -38,9 +38,9 @@ VARIANTS = {
 }
 DESCRIPTION = {
     "before": "default config, source before the change",
-    "default": "default config (random TS-inf assignment, best candidate executed)",
+    "default": "random TS-inf assignment, best candidate executed",
     "stratified": "TS-inf particle p on member p mod K",
-    "execute-mean": "the final refitted mean executed (PETS's CEM)",
+    "execute-mean": "the final refitted mean executed, as PETS's CEM",
     "oracle": "true dynamics",
 }
 
@@ -106,8 +106,8 @@ def summarise(runs: dict, seeds, episodes: int, oracle: float) -> tuple[list[str
     late = slice(max(episodes - 3, 0), episodes)
     lines = [
         f"| variant | {' | '.join(f'seed {s}' for s in seeds)} | median | % oracle | "
-        "median episode at 90% | wall s per run |",
-        "|---|" + "---|" * (len(seeds) + 4),
+        "median of episodes 6-8 | median episode at 90% | wall s per run |",
+        "|---|" + "---|" * (len(seeds) + 5),
     ]
     figures = []
     for variant, by_seed in runs.items():
@@ -121,8 +121,10 @@ def summarise(runs: dict, seeds, episodes: int, oracle: float) -> tuple[list[str
         wall = float(np.median([by_seed[s][-1]["wall_s"] for s in seeds]))
         cells = " | ".join(f"{v:.1f}" for v in per_seed)
         reached = reach or "not reached"
+        mid = float(np.median(ret[:, 5:8].mean(1))) if episodes >= 8 else float("nan")
+        pct = 100 * med / oracle
         lines.append(f"| {variant} ({DESCRIPTION[variant]}) | {cells} | {med:.1f} | "
-                     f"{100 * med / oracle:.0f}% | {reached} | {wall:.0f} |")  # fmt: skip
+                     f"{pct:.0f}% | {mid:.1f} | {reached} | {wall:.0f} |")  # fmt: skip
         figures.append({"name": f"{variant}/last3_over_oracle", "value": med / oracle,
                         "unit": "ratio"})  # fmt: skip
     return lines, figures
@@ -183,7 +185,8 @@ def main() -> None:
         "",
         f"Oracle (same planner, true dynamics, {len(oracle_returns)} episodes): "
         f"**{oracle:.1f}** (std {np.std(oracle_returns):.1f}). Cells: the mean return of "
-        f"episodes {max(args.episodes - 2, 1)}-{args.episodes} of {args.episodes}.",
+        f"episodes {max(args.episodes - 2, 1)}-{args.episodes} of {args.episodes}. Wall times "
+        "are comparable only between runs that shared the machine alike.",
         "",
         *table,
     ]

@@ -17,11 +17,15 @@ from mbrax.safety import (
 )
 
 RHO = 1e4
-TOL = 1e-4  # solver tolerance against scipy (float32, well-scaled feasible problems)
+TOL = 1e-4  # filter outputs (float32) against scipy (float64) on well-scaled problems
+EPS32 = float(np.finfo(np.float32).eps)
 
 
-def scipy_qp(u0, G, b, low, high, rho=RHO):
-    """The soft QP in (u, s), solved by SLSQP in float64 (slack scaled, s = t / sqrt(rho))."""
+def scipy_qp(u0, G, b, low, high, rho=RHO, strict=True):
+    """The soft QP in (u, s), solved by SLSQP in float64 (slack scaled, s = t / sqrt(rho)).
+
+    ``strict=False`` also accepts SLSQP stopping at its precision limit (status 8, on badly
+    scaled infeasible problems); its point is then only a good feasible point."""
     u0, G, b = np.asarray(u0, float), np.asarray(G, float), np.asarray(b, float)
     low, high = np.broadcast_to(low, u0.shape), np.broadcast_to(high, u0.shape)
     a, k, c = u0.size, b.size, np.sqrt(rho)
@@ -40,38 +44,173 @@ def scipy_qp(u0, G, b, low, high, rho=RHO):
         method="SLSQP",
         options={"ftol": 1e-13, "maxiter": 500},
     )
-    assert res.success, res.message
+    assert res.success or (not strict and res.status == 8), res.message
     return res.x[:a], res.x[a:] / c
+
+
+def objective(u, u0, G, b, rho=RHO):
+    """The objective at u with the smallest feasible slack max(b - G u, 0), in float64: an upper
+    bound on the optimum for any u in the box."""
+    u, u0, G, b = (np.asarray(x, float) for x in (u, u0, G, b))
+    s = np.maximum(b - G @ u, 0.0)
+    return 0.5 * np.sum((u - u0) ** 2) + rho * np.sum(s**2)
+
+
+def check_kkt(sol, u0, G, b, low, high, rho=RHO, rel=1e-6):
+    """Checks the KKT conditions of a float64 solution independently of the solver's own
+    residual: the box multipliers are whatever the gradient leaves, so it must vanish on free
+    coordinates and point outwards at active bounds; the multipliers of the constraints are
+    2 rho s and vanish where the constraint holds. Tolerance: rel times the magnitude of the
+    terms of the stationarity condition (the solver's documented tolerance, less its round-off
+    term, which is far below rel for rho = 1e4)."""
+    u, s, lam = (np.asarray(x, float) for x in (sol.u, sol.slack, sol.dual))
+    u0, G, b = (np.asarray(x, float) for x in (u0, G, b))
+    low, high = np.broadcast_to(low, u.shape), np.broadcast_to(high, u.shape)
+    tol = rel * max(np.abs(u0).max(), np.abs(u).max(), np.abs(G.T @ lam).max(), 1e-6)
+    assert np.all(u >= low) and np.all(u <= high)  # primal: the box exactly
+    assert np.all(s >= 0) and np.all(G @ u + s >= b - 1e-12 * (1 + np.abs(b)))
+    assert np.all(lam >= -tol)  # dual feasibility
+    assert np.abs(2 * rho * s - lam).max() / np.sqrt(2 * rho) <= tol  # stationarity in t
+    assert np.all(np.minimum(lam, G @ u + s - b) <= tol)  # complementarity
+    g = u - u0 - G.T @ lam  # = mu_low - mu_high
+    at_low, at_high = u - low <= tol, high - u <= tol
+    assert np.all(np.abs(g[~at_low & ~at_high]) <= tol)
+    assert np.all(g[at_low] >= -tol) and np.all(g[at_high] <= tol)
+    return tol
+
+
+def solve64(u0, G, b, low, high, **kw):
+    """solve_qp with float64 inputs (the caller in x64 mode), vmapped over problems."""
+    with jax.enable_x64(True):
+        args = (jnp.asarray(x, jnp.float64) for x in (u0, G, b))
+        sol = jax.vmap(lambda u, G, b: solve_qp(u, G, b, low, high, slack_weight=RHO, **kw))(*args)
+        return jax.tree.map(np.asarray, sol)
 
 
 # ---------------------------------------------------------------------------------------------
 # The QP solver
 
 
-def random_feasible_qps(rng, n, a, k):
-    """Problems with a strictly feasible point inside the box [-1, 1]^a, u_nom often outside."""
+def random_qps(rng, n, a, k, infeasible=False):
+    """Problems with a strictly feasible point inside the box [-1, 1]^a, u_nom often outside;
+    with ``infeasible`` the constraints are shifted up, the first one beyond its largest value
+    in the box (by 0.1 to 1), so that it needs a slack of at least 0.1."""
     G = rng.normal(size=(n, k, a))
     u_feas = rng.uniform(-0.8, 0.8, size=(n, a))
     b = np.einsum("nka,na->nk", G, u_feas) - rng.uniform(0.0, 0.3, size=(n, k))
+    if infeasible:
+        b = b + rng.uniform(0.0, 3.0, size=(n, k))
+        b[:, 0] = np.abs(G[:, 0]).sum(axis=1) + rng.uniform(0.1, 1.0, size=n)
     u0 = rng.uniform(-2.0, 2.0, size=(n, a))
     return u0.astype(np.float32), G.astype(np.float32), b.astype(np.float32)
 
 
 @pytest.mark.parametrize("a,k", [(3, 1), (2, 3), (6, 8)])
-def test_qp_matches_scipy_on_random_feasible_problems(a, k):
+def test_qp_reaches_the_optimum_on_random_problems(a, k):
+    """Objective gap against scipy, the KKT conditions checked here and the solver's own
+    residual and flag, on feasible and infeasible problems (float64 caller)."""
     rng = np.random.default_rng(a * 10 + k)
-    u0, G, b = random_feasible_qps(rng, 12, a, k)
+    feas, infeas = random_qps(rng, 16, a, k), random_qps(rng, 8, a, k, infeasible=True)
+    u0, G, b = (np.concatenate(x) for x in zip(feas, infeas, strict=True))
     low, high = -np.ones(a, np.float32), np.ones(a, np.float32)
-    sol = jax.jit(jax.vmap(lambda u, G, b: solve_qp(u, G, b, low, high, slack_weight=RHO)))(
-        u0, G, b
-    )
+    sol = solve64(u0, G, b, low, high)
+    assert sol.u.dtype == np.float64 and sol.converged.all()
+    assert np.all(sol.slack[16:, 0] >= 0.1 - 1e-9)  # the infeasible ones needed slack
     for i in range(len(u0)):
-        u_ref, s_ref = scipy_qp(u0[i], G[i], b[i], low, high)
-        np.testing.assert_allclose(sol.u[i], u_ref, atol=TOL)
-        np.testing.assert_allclose(sol.slack[i], s_ref, atol=TOL)
-    assert np.all(sol.u >= low) and np.all(sol.u <= high)
-    assert np.all(sol.slack >= 0) and np.all(sol.dual >= 0)
-    assert float(jnp.max(sol.kkt)) < 1e-4
+        u_ref, _ = scipy_qp(u0[i], G[i], b[i], low, high, strict=False)
+        f_ref = objective(np.clip(u_ref, low, high), u0[i], G[i], b[i])  # >= the optimum
+        gap = objective(sol.u[i], u0[i], G[i], b[i]) - f_ref
+        assert gap <= 1e-6 * (1.0 + f_ref), (i, gap, f_ref)
+        tol = check_kkt(jax.tree.map(lambda x, i=i: x[i], sol), u0[i], G[i], b[i], low, high)
+        assert sol.kkt[i] <= tol  # the solver's own (unscaled) residual
+
+
+def test_qp_degenerate_problems():
+    """Kinks: u_nom on a constraint boundary, on a box face and a constraint at once,
+    duplicated constraints, active box bounds together with active constraints."""
+    cases = []
+    rng = np.random.default_rng(7)
+    for _ in range(6):
+        # dyadic data: G u exact in float32 and float64, so u_nom lies exactly on the boundary
+        G = rng.integers(-8, 9, size=(4, 3)) / 8.0
+        u0 = rng.integers(-14, 15, size=3) / 16.0
+        b = G @ u0 - np.array([0.0, 0.5, 0.5, 0.5])  # u_nom on constraint 0, the rest slack
+        cases.append((u0, G, b, "u_nom is optimal"))
+        u1 = u0.copy()
+        u1[0] = 1.0  # also on the box face u_0 = 1
+        cases.append((u1, G, G @ u1 - np.array([0.0, 0.5, 0.5, 0.5]), "u_nom is optimal"))
+        Gd = np.concatenate([G[:2], G[:2]])  # duplicated rows, violated at u_nom
+        cases.append((u0, Gd, Gd @ u0 + 0.3, "scipy"))
+        u2 = rng.uniform(1.2, 2.0, size=3) * rng.choice([-1, 1], size=3)  # outside the box
+        cases.append((u2, G, G @ np.clip(u2, -1, 1) + 0.2, "scipy"))  # box + constraints
+    u0, G, b = (np.stack([c[i] for c in cases]).astype(np.float32) for i in range(3))
+    sol = solve64(u0, G, b, -1.0, 1.0)
+    assert sol.converged.all()
+    for i, (_, _, _, ref) in enumerate(cases):
+        if ref == "u_nom is optimal":
+            f_ref = 0.0
+        else:
+            u_ref, _ = scipy_qp(u0[i], G[i], b[i], -1.0, 1.0, strict=False)
+            f_ref = objective(np.clip(u_ref, -1, 1), u0[i], G[i], b[i])
+        gap = objective(sol.u[i], u0[i], G[i], b[i]) - f_ref
+        assert gap <= 1e-6 * (1.0 + f_ref), (i, ref, gap)
+        check_kkt(jax.tree.map(lambda x, i=i: x[i], sol), u0[i], G[i], b[i], -1.0, 1.0)
+        if ref == "u_nom is optimal":
+            np.testing.assert_allclose(sol.slack[i], 0.0, atol=1e-12)
+
+
+def test_qp_infeasible_within_the_box_is_solved_with_slack():
+    """u_0 >= 2 cannot hold in [-1, 1]: the optimum is u_0 = 1 with slack 1 on it (the penalty
+    pushes u_0 to the bound), the other coordinate stays at u_nom; still converged."""
+    G = np.array([[1.0, 0.0], [0.6, 0.8]], np.float32)
+    b = np.array([2.0, -5.0], np.float32)  # the second constraint holds everywhere in the box
+    u0 = np.array([[0.3, -0.4], [-2.0, 0.7]], np.float32)
+    sol = solve64(u0, np.stack([G, G]), np.stack([b, b]), -1.0, 1.0)
+    assert sol.converged.all()
+    np.testing.assert_allclose(sol.u[:, 0], 1.0, atol=0)
+    np.testing.assert_allclose(sol.u[:, 1], u0[:, 1], atol=1e-12)
+    np.testing.assert_allclose(sol.slack, [[1.0, 0.0], [1.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(sol.dual[:, 0], 2 * RHO, rtol=1e-12)
+    for i in range(2):
+        check_kkt(jax.tree.map(lambda x, i=i: x[i], sol), u0[i], G, b, -1.0, 1.0)
+
+
+def test_qp_float32_inputs_inside_an_outer_float32_jit():
+    """The solver enters float64 itself: called in float32 mode inside a jitted lax.scan and a
+    jitted vmap of one (as the PETS episode calls the filter), it returns float32 and the float64
+    solution rounded to float32. (Eager float32 calls: the filter tests below.)"""
+    rng = np.random.default_rng(3)
+    u0, G, b = random_qps(rng, 6, 4, 4)
+    ref = solve64(u0, G, b, -1.0, 1.0)
+    qp = lambda u, G, b: solve_qp(u, G, b, -1.0, 1.0, slack_weight=RHO)
+    scan = lambda u0, G, b: lax.scan(lambda c, x: (c, qp(*x)), 0.0, (u0, G, b))[1]
+    outs = {
+        "jit(scan)": jax.jit(scan)(u0, G, b),
+        "jit(vmap(scan))": jax.tree.map(
+            lambda x: x.reshape((6,) + x.shape[2:]),
+            jax.jit(jax.vmap(scan))(*(x.reshape((2, 3) + x.shape[1:]) for x in (u0, G, b))),
+        ),
+    }
+    for name, sol in outs.items():
+        assert sol.u.dtype == jnp.float32 and sol.slack.dtype == jnp.float32, name
+        assert np.asarray(sol.converged).all(), name
+        # one float32 rounding of the float64 solution
+        err = np.abs(np.asarray(sol.u, float) - ref.u).max()
+        assert err <= EPS32 * max(1.0, np.abs(ref.u).max()), (name, err)
+
+
+def test_too_few_iterations_is_reported_as_not_converged():
+    """With one interior point iteration per solve the QP solver cannot converge; it says so
+    (``info.converged`` is the solver's flag), and the filter reports the step as infeasible.
+    The box-of-walls filter (K = 4) with a nominal action that would cross two walls."""
+    x, u_nom = jnp.array([0.95, 0.95]), jnp.array([1.0, 1.0])
+    for it, conv in ((30, True), (1, False)):
+        flt = cbf_filter(h=box_barrier, dynamics_affine=single_integrator, alpha=1.0,
+                         low=-2.0, high=2.0, iterations=it)  # fmt: skip
+        _, _, info = flt.filter(flt.init(), x, u_nom)
+        assert bool(info.converged) == conv and bool(info.feasible) == conv
+        if not conv:
+            assert float(info.delta) > 0  # the filter did act (not the nominal fast path)
 
 
 def test_halfspace_projection_closed_form():

@@ -57,9 +57,11 @@ def test_ensemble_filter_is_minimally_invasive_and_enforces_the_margin(ensemble)
     assert c_safe[fix].min() > -1e-3, c_safe[fix].min()
     np.testing.assert_allclose(info.residual[:, 0], c_safe, atol=1e-4)
     assert (np.abs(u) <= 1.0).all()
-    # where it is reported infeasible, the QP needed slack or the condition is missed
+    # where it is reported infeasible, the QP needed slack, the condition is missed, or the QP
+    # did not converge; the nominal action needs no QP
     bad = ~safe_nom & ~info.feasible
-    assert ((info.slack[bad, 0] > 0) | (info.residual[bad, 0] < 0)).all()
+    assert ((info.slack[bad, 0] > 0) | (info.residual[bad, 0] < 0) | ~info.converged[bad]).all()
+    assert info.converged[safe_nom].all()
     assert int(np.asarray(state.interventions).sum()) == int(info.active.sum())
 
 
@@ -115,6 +117,28 @@ def test_margin_keeps_a_biased_model_out_of_the_wall():
     assert np.asarray(h0).min() < 0  # model error walks it through the wall
     assert np.asarray(h2).min() >= 0 and np.asarray(feas2).all()
     assert np.asarray(h2)[-1] < 0.3  # ... while it still gets close
+
+
+def test_a_qp_that_did_not_converge_is_reported_infeasible():
+    """One interior point iteration per QP solve: where the filter needs the QP, the step is
+    reported as not converged and infeasible; where the nominal action is safe it is returned
+    as it is (clipped), converged and feasible. The nominal 1.5 lies outside the bounds, so the
+    QP is solved (not the closed form of one constraint)."""
+    task = tasks.make("wall")
+    obs = jnp.array([[-0.5, 0.64], [-1.5, 0.0]])  # approaching the wall; far away and at rest
+    u_nom = jnp.array([[1.5], [1.5]])
+
+    def run(iterations):
+        flt = model_filter(task.dynamics, barrier=wall_barrier, low=-1.0, high=1.0, gamma=GAMMA,
+                           iterations=iterations)  # fmt: skip
+        return jax.vmap(lambda o, u: flt.filter(flt.init(), o, u)[2])(obs, u_nom)
+
+    full, short = run(30), run(1)
+    # far away the clipped nominal action (delta 0.5) is returned; near the wall it is not
+    assert float(full.delta[1]) == 0.5 and float(full.delta[0]) > 0.6
+    assert np.asarray(full.converged).all() and np.asarray(full.feasible).all()
+    assert np.asarray(short.converged).tolist() == [False, True]
+    assert np.asarray(short.feasible).tolist() == [False, True]
 
 
 def test_true_model_filter_never_crosses_the_wall():

@@ -6,9 +6,11 @@ all of which must stay non-negative) by changing a nominal action ``u_nom`` as l
     u_safe = argmin_{u in [low, high], s >= 0} 1/2 |u - u_nom|^2 + rho |s|^2
              subject to   a_k(x) . u / |a_k| >= b_k(x) / |a_k| - s_k   for every barrier k,
 
-a QP solved by ``mbrax.safety.qp.solve_qp``. Each constraint row is normalised by ``|a_k|`` (an
-equivalent constraint) so that the slack ``s_k`` is measured in action units and the slack weight
-does not depend on the scale of ``h`` or of ``dt``; ``info.slack`` reports it back in the units of
+a QP solved by ``mbrax.safety.qp.solve_qp`` (in float64: an interior point solve, then an exact
+solve on the active set it finds, with its KKT residual checked). Each constraint row is
+normalised by ``|a_k|`` (an equivalent constraint) so that the slack ``s_k`` is measured in
+action units and the slack weight does not depend on the scale of ``h`` or of ``dt``;
+``info.slack`` reports it back in the units of
 the barrier condition, ``|a_k| s_k``. The affine constraint depends on the form:
 
 * ``form='continuous'`` (Ames et al. 2017/2019, "Control barrier functions: theory and
@@ -34,8 +36,10 @@ Contract (optax-style factory, pure jit-able functions, batch with ``jax.vmap``)
     u_safe, state, info = flt.filter(state, x, u_nom)
 
 ``info.delta`` is ``|u_safe - u_nom|``, ``info.slack`` the slack per barrier (how much each
-condition was relaxed, in its own units), ``info.feasible`` whether the constraints could be met
-within the input bounds (every normalised slack ``s_k`` at most ``feas_tol``, in action units).
+condition was relaxed, in its own units), ``info.converged`` whether the QP solver converged
+(``QPSolution.converged``), ``info.feasible`` whether the constraints could be met within the
+input bounds (every normalised slack ``s_k`` at most ``feas_tol``, in action units) by a solution
+that converged: a QP that did not converge is reported as infeasible, never as feasible.
 With a finite slack weight the slack of an active constraint is never exactly zero: it is
 ``lam / (2 rho)``, for a single constraint ``d / (1 + 2 rho)`` where ``d`` is the distance (in
 action space) from ``u_nom`` to the constraint's half-space; hence the tolerance.
@@ -74,12 +78,14 @@ class CBFInfo(NamedTuple):
     Attributes:
       delta: ``|u_safe - u_nom|`` (Euclidean norm).
       slack: slack per barrier, [K], >= 0: the amount each barrier condition was relaxed.
-      feasible: bool, every normalised slack (``slack_k / |a_k|``, action units) at most
-        ``feas_tol``: the conditions could be met within the input bounds.
+      feasible: bool, the QP converged and every normalised slack (``slack_k / |a_k|``, action
+        units) is at most ``feas_tol``: the conditions could be met within the input bounds.
       h: barrier values ``h(x)``, [K] (``psi_1`` for a high-order filter).
       residual: barrier condition at ``u_safe`` under the filter's model, [K]:
         ``a . u_safe - b`` (>= -slack; >= 0 means satisfied).
-      kkt: QP stationarity residual (0 at the optimum).
+      kkt: the QP's KKT residual in action units (``QPSolution.kkt``, unscaled; 0 at the
+        optimum).
+      converged: bool, the QP solver converged (``QPSolution.converged``).
     """
 
     delta: Array
@@ -88,6 +94,7 @@ class CBFInfo(NamedTuple):
     h: Array
     residual: Array
     kkt: Array
+    converged: Array
 
 
 class SafetyFilter(NamedTuple):
@@ -172,7 +179,7 @@ def cbf_filter(
     margin: Barrier | None = None,
     slack_weight: float = 1e4,
     feas_tol: float = 1e-3,
-    iterations: int = 50,
+    iterations: int = 30,
 ) -> SafetyFilter:
     """Build a CBF safety filter (Ames et al. 2017/2019; Zeng, Zhang & Sreenath 2021).
 
@@ -191,8 +198,10 @@ def cbf_filter(
       margin: optional ``x -> [K]`` uncertainty margin added to the required barrier condition
         (tightening it); default zero.
       slack_weight: ``rho``, the weight of the squared slack.
-      feas_tol: ``info.feasible`` is ``max_k slack_k / |a_k| <= feas_tol`` (action units).
-      iterations: Newton steps of the QP solver.
+      feas_tol: ``info.feasible`` is ``max_k slack_k / |a_k| <= feas_tol`` (action units) and
+        the QP converged.
+      iterations: iteration cap of each interior point solve of the QP (``solve_qp``); when
+        it is hit the solve does not converge and the step is reported infeasible.
 
     Returns:
       ``SafetyFilter(init, filter)``.
@@ -256,10 +265,11 @@ def cbf_filter(
         info = CBFInfo(
             delta=delta,
             slack=sol.slack * scale,
-            feasible=jnp.all(sol.slack <= feas_tol),
+            feasible=sol.converged & jnp.all(sol.slack <= feas_tol),
             h=hx,
             residual=a @ sol.u - b,
             kkt=sol.kkt,
+            converged=sol.converged,
         )
         new_state = CBFState(
             steps=state.steps + 1,

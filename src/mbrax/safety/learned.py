@@ -17,8 +17,10 @@ reinforcement learning through barrier functions", who use a GP's predictive std
 The left-hand side is a nonlinear function ``c(u)`` of the action. It is linearised in ``u``
 by autodiff at the nominal action and the QP ``min |u - u_nom|^2`` subject to the linearised
 conditions and the input bounds is solved (``mbrax.safety.qp.solve_qp``, with a slack that
-reports infeasibility); ``sqp_steps > 1`` re-linearises at the previous solution (a few
-sequential-QP steps), which matters where ``h`` is curved in ``u``.
+reports infeasibility and a check of its KKT residual that reports non-convergence);
+``sqp_steps > 1`` re-linearises at the previous solution (a few sequential-QP steps), which
+matters where ``h`` is curved in ``u``. A step whose QP did not converge is reported as
+infeasible.
 
 Build the filter inside the jitted call from params passed as arguments (like an objective),
 so a new model does not recompile::
@@ -49,8 +51,9 @@ class MarginCBFInfo(NamedTuple):
     Attributes:
       delta: ``|u_safe - u_nom|``.
       slack: slack per barrier, [K], in the units of h (how much each condition was relaxed).
-      feasible: bool: every normalised slack (action units) at most ``feas_tol``, and the
-        returned action meets the nonlinear condition to ``feas_tol`` (units of h).
+      feasible: bool: the QP of the returned action converged, every normalised slack (action
+        units) is at most ``feas_tol``, and the returned action meets the nonlinear condition to
+        ``feas_tol`` (units of h).
       active: bool, the filter changed the action (``delta > 0``; the nominal action is
         returned exactly wherever it satisfies the condition).
       h: barrier values at the current observation, [K].
@@ -58,6 +61,8 @@ class MarginCBFInfo(NamedTuple):
       margin: ``kappa * std`` of the next barrier values at ``u_safe``, [K].
       residual: the (nonlinear) condition at ``u_safe``,
         ``h_next - margin - (1 - gamma) h``, [K] (>= 0 means satisfied under the model).
+      converged: bool, the QP solve behind ``u_safe`` converged (``QPSolution.converged``; true
+        where the nominal action is returned without a QP).
     """
 
     delta: Array
@@ -68,6 +73,7 @@ class MarginCBFInfo(NamedTuple):
     h_next: Array
     margin: Array
     residual: Array
+    converged: Array
 
 
 def _vec(v: Array) -> Array:
@@ -100,7 +106,7 @@ def margin_filter(
         a system held at the boundary does not cross it by round-off).
       slack_weight, feas_tol: as in ``mbrax.safety.cbf_filter``.
       sqp_steps: linearisations of the condition in ``u`` (the first at ``u_nom``).
-      iterations: Newton steps of the QP solver.
+      iterations: iteration cap of each interior point solve of the QP (``solve_qp``).
     """
     if sqp_steps < 1:
         raise ValueError(f"sqp_steps must be >= 1, got {sqp_steps}")
@@ -122,9 +128,9 @@ def margin_filter(
         u_clip = jnp.clip(u_nom, lo, hi)
         c_nom = cond(u_clip)
         ok_nom = jnp.all(c_nom >= 0.0)
-        # the best iterate: smallest violation of the nonlinear condition (units of h), then
-        # closest to u_nom (a step re-linearised at a curved point can jump back to a violating
-        # action); the first iterate is always taken
+        # the best iterate: converged QP first, then smallest violation of the nonlinear
+        # condition (units of h), then closest to u_nom (a step re-linearised at a curved point
+        # can jump back to a violating action); the first iterate is always taken
         best = None
         u = u_clip
         for _ in range(sqp_steps):  # a few (static) steps
@@ -134,10 +140,12 @@ def margin_filter(
             sol = solve_qp(u_nom, a / scale[:, None], b / scale, lo, hi,
                            slack_weight=slack_weight, iterations=iterations)  # fmt: skip
             u = sol.u
-            viol = jnp.max(jnp.maximum(-cond(u), 0.0))
+            # a QP that did not converge ranks behind every one that did
+            viol = jnp.where(sol.converged, jnp.max(jnp.maximum(-cond(u), 0.0)), jnp.inf)
             # infeasible: the QP needed slack, or its solution misses the nonlinear condition
+            # (or the QP did not converge: viol is then infinite)
             bad = jnp.maximum(jnp.max(sol.slack), viol)
-            cand = (u, viol, bad, sol.slack * scale)
+            cand = (u, viol, bad, sol.slack * scale, sol.converged)
             if best is None:
                 best = cand
             else:
@@ -149,6 +157,7 @@ def margin_filter(
         u = jnp.where(ok_nom, u_clip, best[0])
         bad = jnp.where(ok_nom, 0.0, best[2])
         slack = jnp.where(ok_nom, 0.0, best[3])
+        converged = ok_nom | best[4]
         mean, std = next_barrier(obs, u)
         delta = jnp.linalg.norm(u - u_nom)
         active = delta > 0
@@ -161,6 +170,7 @@ def margin_filter(
             h_next=_vec(mean),
             margin=kappa * _vec(std),
             residual=_vec(mean) - kappa * _vec(std) - req,
+            converged=converged,
         )
         new_state = CBFState(
             steps=state.steps + 1, interventions=state.interventions + active.astype(jnp.int32)

@@ -24,7 +24,7 @@ lint: $(STAMP)
 # AVX-512): what they assert must hold on any x86-64 CPU, not only on this one.
 NUMERICS_ISA ?= AVX
 test: $(STAMP) lint
-	$(VENV)/bin/pytest -n 2 --dist loadfile tests
+	$(VENV)/bin/pytest -n 2 --dist loadfile --durations=15 tests
 	XLA_FLAGS="$$XLA_FLAGS --xla_cpu_max_isa=$(NUMERICS_ISA)" $(VENV)/bin/pytest -n 2 --dist loadfile -m numerics tests
 
 # mbrax's own benchmarks (hours on 2 cores); each writes its section of BENCHMARKS.md and

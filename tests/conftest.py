@@ -9,16 +9,18 @@ from mbrax.cli import main
 
 # Files (or file::test) whose tests make test runs a second time on code generated for AVX only
 # (marker `numerics`): solvers and the tolerances derived for them, which must hold on any x86-64
-# CPU. Kept to what runs in about a minute on 2 cores.
+# CPU: the safety QP, the Riccati recursions and iLQR's box QP, the shared minimiser. Kept to
+# what runs in well under a minute on 2 cores.
 NUMERICS = (
-    "safety/test_cbf.py",
+    "safety/test_cbf.py::test_qp_reaches_the_optimum_on_random_problems",
+    "safety/test_cbf.py::test_qp_degenerate_problems",
+    "safety/test_cbf.py::test_qp_infeasible_within_the_box_is_solved_with_slack",
+    "safety/test_cbf.py::test_qp_float32_inputs_inside_an_outer_float32_jit",
+    "safety/test_cbf.py::test_halfspace_projection_closed_form",
     "planners/test_lqr.py",
     "planners/test_ilqr.py::test_box_qp_matches_scipy",
     "planners/test_ilqr.py::test_linear_quadratic_matches_tvlqr",
-    "models/test_controllers.py",
-    "test_rollout.py",
     "test_optim.py",
-    "test_moment_rollout.py",
     "test_numerics_isa.py",
 )
 

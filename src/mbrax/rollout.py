@@ -147,8 +147,10 @@ def propagate(
     s = n * particles
     m = s // k
     # stratified: particle p of every candidate goes to group p % K
-    slots = jnp.arange(s).reshape(n, particles // k if method != "mean" else 1, -1)
-    stratified = jnp.moveaxis(slots, 2, 0).reshape(-1) if method != "mean" else None
+    stratified = None
+    if method != "mean":
+        slots = jnp.arange(s).reshape(n, particles // k, k)
+        stratified = jnp.moveaxis(slots, 2, 0).reshape(-1)
 
     def ts_step(o, a_t, key):
         """One step of every slot: o [S, D], a_t [N, A] -> next obs, reward head, term head."""

@@ -36,69 +36,13 @@ import numpy as np
 from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init
 from mbrax.models.ensemble import EnsembleParams, ModelConfig, make_model
 from mbrax.models.fit import FitConfig, FitResult, fit
-from mbrax.planners import make_planner
-from mbrax.planners._common import DEFAULT_VIOLATION_PENALTY
+from mbrax.planners.config import PlannerConfig, build_planner
 from mbrax.rollout import METHODS, model_objective, oracle_objective
 from mbrax.safety.barriers import task_barrier
+from mbrax.safety.config import SafetyConfig, safety_metrics
 from mbrax.safety.learned import ensemble_cbf_filter, model_filter
 from mbrax.tasks.base import Task
-from mbrax.types import Planner, TaskSpec, Transition
-
-
-@dataclass(frozen=True)
-class PlannerConfig:
-    """The MPC planner and its main hyperparameters (unused ones are ignored by a planner)."""
-
-    name: Literal["cem", "icem", "mppi", "random"] = "icem"
-    horizon: int = 25
-    population: int = 160
-    iterations: int = 3
-    elites: int = 16
-    momentum: float = 0.1
-    beta: float = 2.0  # iCEM colored-noise exponent
-    decay: float = 1.25  # iCEM population decay per iteration
-    keep_elites: float = 0.3  # iCEM share of elites kept
-    temperature: float = 1.0  # MPPI
-    noise_std: float = 0.5  # MPPI sampling std (in action units)
-    violation_penalty: float = DEFAULT_VIOLATION_PENALTY  # 0: blind to the constraints
-    execute: Literal["best", "mean"] = "best"  # cem/icem: best candidate or final mean (PETS)
-
-    def __post_init__(self):
-        if self.execute not in ("best", "mean"):
-            raise ValueError(f"unknown plan to execute '{self.execute}'; choose best or mean")
-        if not self.violation_penalty >= 0:
-            raise ValueError(f"violation penalty must be >= 0, got {self.violation_penalty}")
-        for name in ("horizon", "population", "iterations", "elites"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"planner {name} must be positive, got {getattr(self, name)}")
-        if self.name not in ("cem", "icem", "mppi", "random"):
-            raise ValueError(
-                f"unknown planner '{self.name}'; choose one of: cem, icem, mppi, random"
-            )
-        if self.name in ("cem", "icem") and self.elites > self.population:
-            raise ValueError(
-                f"planner elites ({self.elites}) cannot exceed the population ({self.population})"
-            )
-
-
-@dataclass(frozen=True)
-class SafetyConfig:
-    """The safety filter after the planner: ``none`` or a discrete-time ``cbf`` filter,
-    ``h(x_{t+1}) - kappa std >= (1 - gamma) h(x_t)``."""
-
-    filter: Literal["none", "cbf"] = "none"
-    gamma: float = 0.3
-    kappa: float = 1.0  # margin in standard deviations of the next h over the members
-    offset: float = 1e-3  # back-off from the boundary, in units of h
-
-    def __post_init__(self):
-        if self.filter not in ("none", "cbf"):
-            raise ValueError(f"unknown safety filter '{self.filter}'; choose none or cbf")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"safety gamma must lie in (0, 1], got {self.gamma}")
-        if not self.kappa >= 0.0:
-            raise ValueError(f"safety margin must be >= 0, got {self.kappa}")
-
+from mbrax.types import TaskSpec, Transition
 
 # The default is sized for 2 CPU cores: PETS-paper sizes (200-unit layers, population 500,
 # 20 particles) cost seconds per step there. Five members of three 128-unit layers, one
@@ -147,24 +91,6 @@ class PETSConfig:
             raise ValueError(
                 f"particles ({self.particles}) must be a multiple of the members used ({n_used})"
             )
-
-
-def build_planner(cfg: PlannerConfig, spec: TaskSpec) -> Planner:
-    common = dict(horizon=cfg.horizon, low=spec.act_low, high=spec.act_high,
-                  violation_penalty=cfg.violation_penalty)  # fmt: skip
-    if cfg.name == "cem":
-        kw = dict(population=cfg.population, elites=cfg.elites, iterations=cfg.iterations,
-                  momentum=cfg.momentum, execute=cfg.execute)  # fmt: skip
-    elif cfg.name == "icem":
-        kw = dict(population=cfg.population, elites=cfg.elites, iterations=cfg.iterations,
-                  momentum=cfg.momentum, beta=cfg.beta, decay=cfg.decay,
-                  keep_elites=cfg.keep_elites, execute=cfg.execute)  # fmt: skip
-    elif cfg.name == "mppi":
-        kw = dict(population=cfg.population, iterations=cfg.iterations,
-                  temperature=cfg.temperature, noise_std=cfg.noise_std)  # fmt: skip
-    else:
-        kw = dict(population=cfg.population)
-    return make_planner(cfg.name, **common, **kw)
 
 
 class EpisodeResult(NamedTuple):
@@ -465,17 +391,3 @@ class PETS:
             "episode_s": time.perf_counter() - t0,
             **(ep.safety or {}),
         }
-
-
-def safety_metrics(h_min, active, infeasible) -> dict:
-    """The safe-control-gym metrics of one episode from per-step ``min_k h_k`` of the true
-    next state, whether the filter changed the action, and whether its QP was infeasible."""
-    h_min = np.asarray(h_min)
-    violations = int(np.sum(h_min < 0))
-    return {
-        "violations": violations,
-        "failed": int(violations > 0),
-        "min_h": float(np.min(h_min)),
-        "filter_active": int(np.sum(active)),
-        "infeasible": int(np.sum(infeasible)),
-    }

@@ -1,0 +1,42 @@
+"""The safety filter after a planner, as a configuration, and the safe-control-gym metrics of an
+episode under it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The safety filter after the planner: ``none`` or a discrete-time ``cbf`` filter,
+    ``h(x_{t+1}) - kappa std >= (1 - gamma) h(x_t)``."""
+
+    filter: Literal["none", "cbf"] = "none"
+    gamma: float = 0.3
+    kappa: float = 1.0  # margin in standard deviations of the next h over the members
+    offset: float = 1e-3  # back-off from the boundary, in units of h
+
+    def __post_init__(self):
+        if self.filter not in ("none", "cbf"):
+            raise ValueError(f"unknown safety filter '{self.filter}'; choose none or cbf")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"safety gamma must lie in (0, 1], got {self.gamma}")
+        if not self.kappa >= 0.0:
+            raise ValueError(f"safety margin must be >= 0, got {self.kappa}")
+
+
+def safety_metrics(h_min, active, infeasible) -> dict:
+    """The safe-control-gym metrics of one episode from per-step ``min_k h_k`` of the true
+    next state, whether the filter changed the action, and whether its QP was infeasible."""
+    h_min = np.asarray(h_min)
+    violations = int(np.sum(h_min < 0))
+    return {
+        "violations": violations,
+        "failed": int(violations > 0),
+        "min_h": float(np.min(h_min)),
+        "filter_active": int(np.sum(active)),
+        "infeasible": int(np.sum(infeasible)),
+    }

@@ -187,12 +187,15 @@ def propagate(
         r, alive_next = _alive_reward(r, done, alive)
         return (o_next, alive_next, ret + r, viol + v * alive, key), o_next
 
-    if method == "tsinf" and assignment == "random":
-        key, k_assign = jax.random.split(key)
-        fixed_perm = jax.random.permutation(k_assign, s)
-    else:
-        fixed_perm = stratified
-    fixed_inv = None if fixed_perm is None else jnp.argsort(fixed_perm)
+    # the assignment kept for the whole horizon (tsinf, all); ts1 draws one per step
+    fixed_perm = fixed_inv = None
+    if method in ("tsinf", "all"):
+        if assignment == "random":
+            key, k_assign = jax.random.split(key)
+            fixed_perm = jax.random.permutation(k_assign, s)
+        else:
+            fixed_perm = stratified
+        fixed_inv = jnp.argsort(fixed_perm)
     rows = n if method == "mean" else s
     o0 = jnp.broadcast_to(obs, (rows, obs.shape[-1]))
     init = (o0, jnp.ones(rows), jnp.zeros(rows), jnp.zeros(rows), key)

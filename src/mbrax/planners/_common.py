@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from mbrax.types import Array, Objective, PRNGKey
+from mbrax.types import Array, Objective, PlanInfo, PRNGKey
 
 DEFAULT_VIOLATION_PENALTY = 1e3
 """Default cost of one predicted constraint breach, subtracted from the return when ranking.
@@ -147,6 +147,31 @@ def reevaluate(objective: Objective, key: PRNGKey, seq: Array) -> tuple[Array, A
     key = jax.random.fold_in(key, REEVALUATE_SALT)
     returns, violations = objective(key, seq[None])
     return jnp.asarray(returns, jnp.float32)[0], jnp.asarray(violations, jnp.float32)[0]
+
+
+def elite_plan(
+    objective: Objective,
+    key: PRNGKey,
+    best: Best,
+    mean: Array,
+    mean_return: Array,
+    execute: str,
+    lo: np.ndarray,
+    hi: np.ndarray,
+) -> tuple[Array, PlanInfo]:
+    """The plan a cross-entropy planner (CEM, iCEM) returns and its ``PlanInfo``: the best
+    candidate evaluated (``execute='best'``) or the final sampling mean (``'mean'``, whose
+    violations are then those of its re-evaluation), re-evaluated under a key of its own."""
+    seq = best.seq if execute == "best" else jnp.clip(mean, lo, hi)
+    plan_ret, plan_viol = reevaluate(objective, key, seq)
+    info = PlanInfo(
+        best_return=best.ret,
+        mean_return=mean_return,
+        violations=best.violations if execute == "best" else plan_viol,
+        plan_return=plan_ret,
+        plan_violations=plan_viol,
+    )
+    return seq, info
 
 
 def refit_elites(

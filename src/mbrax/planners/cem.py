@@ -37,14 +37,14 @@ from mbrax.planners._common import (
     check_int,
     check_plan_state,
     check_std,
+    elite_plan,
     evaluate,
     init_best,
-    reevaluate,
     refit_elites,
     shift,
     update_best,
 )
-from mbrax.types import Array, Objective, PlanInfo, Planner, PRNGKey
+from mbrax.types import Array, Objective, Planner, PRNGKey
 
 
 class CEMState(NamedTuple):
@@ -128,15 +128,7 @@ def cem(
 
         keys = jax.random.split(sample_key, iterations)
         (mean, _, best), mean_returns = lax.scan(step, (mean0, std, init_best(mean0)), keys)
-        seq = best.seq if execute == "best" else jnp.clip(mean, lo, hi)
-        plan_ret, plan_viol = reevaluate(objective, key, seq)
-        info = PlanInfo(
-            best_return=best.ret,
-            mean_return=mean_returns[-1],
-            violations=best.violations if execute == "best" else plan_viol,
-            plan_return=plan_ret,
-            plan_violations=plan_viol,
-        )
+        seq, info = elite_plan(objective, key, best, mean, mean_returns[-1], execute, lo, hi)
         return seq, CEMState(mean=shift(seq)), info
 
     return Planner(init=init, plan=plan)

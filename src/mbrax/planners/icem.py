@@ -35,14 +35,14 @@ from mbrax.planners._common import (
     check_int,
     check_plan_state,
     check_std,
+    elite_plan,
     evaluate,
     init_best,
-    reevaluate,
     refit_elites,
     shift,
     update_best,
 )
-from mbrax.types import Array, Objective, PlanInfo, Planner, PRNGKey
+from mbrax.types import Array, Objective, Planner, PRNGKey
 
 
 class ICEMState(NamedTuple):
@@ -213,15 +213,7 @@ def icem(
             )
             kept = elite[:n_keep]
             mean_return = jnp.mean(returns)
-        seq = best.seq if execute == "best" else jnp.clip(mean, lo, hi)
-        plan_ret, plan_viol = reevaluate(objective, key, seq)
-        info = PlanInfo(
-            best_return=best.ret,
-            mean_return=mean_return,
-            violations=best.violations if execute == "best" else plan_viol,
-            plan_return=plan_ret,
-            plan_violations=plan_viol,
-        )
+        seq, info = elite_plan(objective, key, best, mean, mean_return, execute, lo, hi)
         new_state = ICEMState(mean=shift(seq), elites=shift(kept))
         return seq, new_state, info
 

@@ -82,16 +82,15 @@ def evaluate(name: str, trained: PETS, variant: str, n: int, kappa: float, gamma
     run = jax.jit(jax.vmap(ev._jax_episode_fn(False), in_axes=(None, None, 0, None)))
     keys = jax.random.split(jax.random.PRNGKey(seed), n)
     t0 = time.perf_counter()
-    out = jax.block_until_ready(run(ev.params, ev.elites, keys, jnp.int32(0)))
+    ep = jax.block_until_ready(run(ev.params, ev.elites, keys, jnp.int32(0)))
     wall = time.perf_counter() - t0
+    trs = ep.transitions  # no built-in task with constraints terminates: every step is valid
+    h = jax.vmap(jax.vmap(lambda x: task.constraints(task.observe(x))))(ep.x[:, 1:])
+    h_min = np.asarray(jnp.min(h, axis=-1))  # of the noise-free next states
     if filt == "none":
-        trs = out
-        h = jax.vmap(jax.vmap(task.constraints))(trs.next_obs)  # noise-free observations
-        h_min = np.asarray(jnp.min(h, axis=-1))
         active = infeasible = np.zeros_like(h_min, bool)
     else:
-        trs, (h_min, active, infeasible) = out
-        h_min, active, infeasible = map(np.asarray, (h_min, active, infeasible))
+        active, infeasible = map(np.asarray, ep.extras)
     viol = (h_min < 0).sum(axis=1)
     returns = np.asarray(trs.reward).sum(axis=1)
     return {

@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mbrax import acting
+from mbrax.acting import actor
 from mbrax.data.buffer import buffer_add, buffer_init
 from mbrax.models.ensemble import DynamicsModel, EnsembleParams, ModelConfig, make_model, member
 from mbrax.models.fit import FitConfig, fit
@@ -121,17 +123,10 @@ def make(cfg: DaggerConfig, task: Task | None = None):
                           episode=ep)  # fmt: skip
 
     def _one_random(key):
-        k_reset, k_act = jax.random.split(key)
-        ts, obs = task.reset(k_reset)
+        k_ep, k_act = jax.random.split(key)
         acts = jax.random.uniform(k_act, (t_len, spec.act_dim), minval=low, maxval=high)
-
-        def body(carry, a):
-            ts, obs = carry
-            ts2, obs2, r, _ = task.step(ts, a)
-            return (ts2, obs2), (obs, r, obs2)
-
-        _, (o, r, o2) = jax.lax.scan(body, (ts, obs), acts)
-        return o, acts, r, o2
+        trs = acting.episode(task, acting.sequence_actor(acts), k_ep).transitions
+        return trs.obs, trs.action, trs.reward, trs.next_obs
 
     @jax.jit
     def _explore(keys):
@@ -146,25 +141,21 @@ def make(cfg: DaggerConfig, task: Task | None = None):
     @jax.jit
     def episode(params: EnsembleParams, key, noise):
         p = member(params, 0)
-        k_reset, k_run = jax.random.split(key)
-        ts, obs = task.reset(k_reset)
+        one = jax.tree.map(lambda x: x[None], p)
 
-        def body(carry, k):
-            ts, obs, ps = carry
+        def act(ps, k, obs, ts):
             k_plan, k_noise = jax.random.split(k)
-            one = jax.tree.map(lambda x: x[None], p)
             objective = model_objective(
                 model, one, obs, reward_fn=planning_reward, method="mean", particles=1
             )
             plan, ps, _ = planner.plan(ps, k_plan, obs, objective)
             a = plan[0] + noise * jax.random.normal(k_noise, plan[0].shape)
-            a = jnp.clip(a, low, high)
-            ts2, obs2, r, _ = task.step(ts, a)
-            return (ts2, obs2, ps), (obs, a, r, obs2)
+            return jnp.clip(a, low, high), ps, ()
 
-        keys = jax.random.split(k_run, t_len)
-        _, (o, a, r, o2) = jax.lax.scan(body, (ts, obs, planner.init()), keys)
-        return jnp.sum(r), _transitions(o, a, r, o2, jnp.zeros((t_len,), jnp.int32))
+        ep = acting.episode(task, actor(act, lambda k, obs: planner.init()), key)
+        trs = ep.transitions
+        return ep.ret, _transitions(trs.obs, trs.action, trs.reward, trs.next_obs,
+                                    jnp.zeros((t_len,), jnp.int32))  # fmt: skip
 
     return task, model, fit_cfg, explore, episode
 

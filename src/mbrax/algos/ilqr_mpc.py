@@ -24,7 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mbrax import sysid
+from mbrax import acting, sysid
+from mbrax.acting import actor
 from mbrax.data import excitation
 from mbrax.models import physics
 from mbrax.planners import ilqr_mpc
@@ -123,19 +124,14 @@ class ILQRMPC:
             mpc = ilqr_mpc(dynamics=dynamics, cost=cost, final_cost=final, horizon=cfg.horizon,
                            act_dim=task.spec.act_dim, low=task.spec.act_low,
                            high=task.spec.act_high, iterations=cfg.iterations)  # fmt: skip
-            ts, _ = task.reset(key)
 
-            def body(carry, _):
-                ts, ms = carry
+            def act(ms, k, obs, ts):  # iLQR plans from the true state
                 u, ms, _ = mpc.step(ms, ts.x)
-                ts2, _, r, _ = task.step(ts, u)
-                return (ts2, ms), (r, ts.x, u)
+                return u, ms, ()
 
-            (ts_end, _), (rs, xs, us) = jax.lax.scan(
-                body, (ts, mpc.init()), None, length=task.spec.episode_len
-            )
-            xs = jnp.concatenate([xs, ts_end.x[None]])
-            return jnp.sum(rs), xs, us
+            act = actor(act, lambda k, obs: mpc.init())
+            ep = acting.episode(task, act, key)
+            return ep.ret, ep.x, ep.transitions.action
 
         return episode
 

@@ -33,6 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mbrax import acting
+from mbrax.acting import Actor, NonFiniteObservation, actor, uniform_actor  # noqa: F401
 from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init
 from mbrax.models.ensemble import EnsembleParams, ModelConfig, make_model
 from mbrax.models.fit import FitConfig, FitResult, fit
@@ -99,10 +101,6 @@ class EpisodeResult(NamedTuple):
     plan_ms: float  # mean wall time per step of the episode (planning dominates it)
     wall_s: float
     safety: dict | None = None  # the safety metrics of the episode (tasks with constraints)
-
-
-class NonFiniteObservation(RuntimeError):
-    """The environment returned a NaN or infinite observation."""
 
 
 class PETS:
@@ -172,63 +170,56 @@ class PETS:
         u, _, info = flt.filter(flt.init(), z, u_nom)
         return u, info
 
+    def actor(self, params, members, random_actions: bool) -> Actor:
+        """The acting policy of an episode: uniform random actions, or MPC through the model
+        (then the safety filter). Its extras are the filter's (active, infeasible) flags."""
+        planner, spec, safe = self.planner, self.spec, self.safe
+        none = jnp.zeros((), bool)
+        if random_actions:
+            rand = uniform_actor(spec.act_low, spec.act_high)
+            if not safe:
+                return rand
+
+            def act_random(state, key, obs, task_state):
+                a, state, _ = rand.act(state, key, obs, task_state)
+                return a, state, (none, none)
+
+            return actor(act_random)
+
+        def act(pstate, key, obs, task_state):
+            x = None if task_state is None else task_state.x
+            objective = self._objective(params, members, obs, x)
+            seq, pstate, _ = planner.plan(pstate, key, obs, objective)
+            action = seq[0]
+            if not safe:
+                return action, pstate, ()
+            action, info = self._filter(params, members, obs, x, action)
+            return action, pstate, (info.active, ~info.feasible)
+
+        return actor(act, lambda key, obs: planner.init())
+
     def _jax_episode_fn(self, random_actions: bool):
-        """A compiled function running one whole episode of the pure-JAX task."""
+        """A compiled ``(params, members, key, episode_id) -> Episode`` of the pure-JAX task."""
         name = f"episode_random={random_actions}"
-        if name in self._compiled:
-            return self._compiled[name]
-        task, planner, spec = self.task, self.planner, self.spec
-        low = jnp.asarray(spec.act_low, jnp.float32)
-        high = jnp.asarray(spec.act_high, jnp.float32)
-        ep_len = spec.episode_len
-        safe = self.safe
-
-        @jax.jit
-        def run(params, members, key, episode_id):
-            k_reset, k_steps = jax.random.split(key)
-            state, obs = task.reset(k_reset)
-            pstate = planner.init()
-
-            def step(carry, k):
-                state, obs, pstate = carry
-                if random_actions:
-                    action = jax.random.uniform(k, low.shape, minval=low, maxval=high)
-                else:
-                    objective = self._objective(params, members, obs, state.x)
-                    seq, pstate, _ = planner.plan(pstate, k, obs, objective)
-                    action = seq[0]
-                if safe:
-                    if random_actions:
-                        active = infeasible = jnp.zeros((), bool)
-                    else:
-                        action, info = self._filter(params, members, obs, state.x, action)
-                        active, infeasible = info.active, ~info.feasible
-                state2, obs2, r, done = task.step(state, action)
-                tr = Transition(obs, action, r, obs2, done, state2.t >= ep_len, episode_id)
-                if not safe:
-                    return (state2, obs2, pstate), tr
-                # a violation is the true h < 0 (noise-free state)
-                h = task.constraints(task.observe(state2.x))
-                return (state2, obs2, pstate), (tr, (jnp.min(h), active, infeasible))
-
-            keys = jax.random.split(k_steps, ep_len)
-            _, trs = jax.lax.scan(step, (state, obs, pstate), keys)
-            return trs
-
-        self._compiled[name] = run
-        return run
-
-    def _gym_plan_fn(self):
-        if "plan" not in self._compiled:
-            planner = self.planner
+        if name not in self._compiled:
 
             @jax.jit
-            def plan(params, members, pstate, key, obs):
-                objective = self._objective(params, members, obs)
-                seq, pstate, _ = planner.plan(pstate, key, obs, objective)
-                return seq[0], pstate
+            def run(params, members, key, episode_id):
+                act = self.actor(params, members, random_actions)
+                return acting.episode(self.task, act, key, episode_id=episode_id)
 
-            self._compiled["plan"] = plan
+            self._compiled[name] = run
+        return self._compiled[name]
+
+    def _gym_act_fn(self):
+        if "plan" not in self._compiled:
+
+            @jax.jit
+            def act(params, members, pstate, key, obs):
+                a, pstate, _ = self.actor(params, members, False).act(pstate, key, obs, None)
+                return a, pstate
+
+            self._compiled["plan"] = act
         return self._compiled["plan"]
 
     def collect(self, random_actions: bool) -> EpisodeResult:
@@ -238,81 +229,51 @@ class PETS:
         safety = None
         if self.is_jax:
             run = self._jax_episode_fn(random_actions)
-            trs = run(self.params, self.elites, k_ep, jnp.int32(self.episode))
-            trs = jax.tree.map(np.asarray, trs)
+            ep = run(self.params, self.elites, k_ep, jnp.int32(self.episode))
+            trs = self._keep_finite(acting.check_finite, ep.kept(), self.episode)
             if self.safe:
-                trs, (h_min, active, infeasible) = trs
-                safety = safety_metrics(h_min, active, infeasible)
-            trs = self._check_finite(trs)
-            # a pure-JAX episode runs to its end; the reward stops counting after termination
-            alive = np.cumprod(np.concatenate([[1.0], 1.0 - trs.terminated[:-1]]))
-            ret = float(np.sum(trs.reward * alive))
+                n = trs.obs.shape[0]
+                active, infeasible = (np.asarray(a)[:n] for a in ep.extras)
+                safety = safety_metrics(self._true_h_min(ep.x[1 : n + 1]), active, infeasible)
         else:
-            trs, ret = self._gym_episode(k_ep, random_actions)
+            trs = self._keep_finite(self._gym_episode, k_ep, random_actions)
+        ret = float(np.sum(trs.reward))
         wall = time.perf_counter() - t0
         steps = trs.obs.shape[0]
         return EpisodeResult(trs, ret, 1e3 * wall / max(steps, 1), wall, safety)
 
-    def _gym_episode(self, key, random_actions):
+    def _true_h_min(self, xs):
+        """min_k h_k of the noise-free observations of states xs[T, S] (a violation is h < 0)."""
+        task = self.task
+        h = jax.vmap(lambda x: task.constraints(task.observe(x)))(jnp.asarray(xs))
+        return np.asarray(jnp.min(h, axis=-1))
+
+    def _keep_finite(self, fn, *args):
+        """``fn(*args)``; on a non-finite observation the steps before it go into the buffer."""
+        try:
+            return fn(*args)
+        except acting.NonFiniteObservation as err:
+            if err.partial is not None and err.partial.obs.shape[0]:
+                self.add(err.partial)
+            raise
+
+    def _gym_episode(self, key, random_actions) -> Transition:
         env, spec = self.task, self.spec
-        low, high = np.asarray(spec.act_low), np.asarray(spec.act_high)
-        obs = env.reset(seed=int(jax.random.randint(key, (), 0, 2**31 - 1)))
-        pstate = self.planner.init()
-        plan = self._gym_plan_fn()
-        rows, ret = [], 0.0
-        rng = np.random.default_rng(int(jax.random.randint(key, (), 0, 2**31 - 1)))
-        for t in range(spec.episode_len):
-            key, k = jax.random.split(key)
-            if random_actions:
-                action = rng.uniform(low, high).astype(np.float32)
-            else:
-                action, pstate = plan(self.params, self.elites, pstate, k, jnp.asarray(obs))
-                action = np.asarray(action)
-            obs2, r, term, trunc = env.step(action)
-            if self.frames is not None:
-                self.frames.append(env.env.render())
-            trunc = trunc or t == spec.episode_len - 1
-            if not np.all(np.isfinite(obs2)):
-                self._save_partial(rows)
-                raise NonFiniteObservation(
-                    f"non-finite observation from the environment in episode {self.episode} "
-                    f"at step {t}"
-                )
-            rows.append((obs, action, r, obs2, term, trunc))
-            ret += float(r)
-            obs = obs2
-            if term or trunc:
-                break
-        trs = Transition(
-            obs=np.asarray([r[0] for r in rows], np.float32),
-            action=np.asarray([r[1] for r in rows], np.float32),
-            reward=np.asarray([r[2] for r in rows], np.float32),
-            next_obs=np.asarray([r[3] for r in rows], np.float32),
-            terminated=np.asarray([r[4] for r in rows], bool),
-            truncated=np.asarray([r[5] for r in rows], bool),
-            episode=np.full((len(rows),), self.episode, np.int32),
-        )
-        return trs, ret
-
-    def _check_finite(self, trs: Transition) -> Transition:
-        bad = ~np.all(np.isfinite(trs.next_obs), axis=-1)
-        if bad.any():
-            t = int(np.argmax(bad))
-            self._save_partial_transitions(jax.tree.map(lambda x: x[:t], trs))
-            raise NonFiniteObservation(
-                f"non-finite observation from the environment in episode {self.episode} at step {t}"
-            )
+        if random_actions:
+            rng = np.random.default_rng(int(jax.random.randint(key, (), 0, 2**31 - 1)))
+            low, high = np.asarray(spec.act_low), np.asarray(spec.act_high)
+            act = lambda s, k, obs: (rng.uniform(low, high).astype(np.float32), s)
+            state = None
+        else:
+            plan = self._gym_act_fn()
+            act = lambda s, k, obs: plan(self.params, self.elites, s, k, jnp.asarray(obs))
+            state = self.planner.init()
+        on_step = None
+        if self.frames is not None:
+            on_step = lambda: self.frames.append(env.env.render())
+        trs, _ = acting.gym_episode(env, act, state, key, episode_id=self.episode,
+                                    on_step=on_step)  # fmt: skip
         return trs
-
-    def _save_partial(self, rows):
-        if rows:
-            trs = Transition(*(np.asarray([r[i] for r in rows]) for i in range(6)),
-                             episode=np.full((len(rows),), self.episode, np.int32))  # fmt: skip
-            self._save_partial_transitions(trs)
-
-    def _save_partial_transitions(self, trs: Transition):
-        if trs.obs.shape[0]:
-            self.buffer = buffer_add(self.buffer, trs)
 
     def evaluate(self, episodes: int) -> list[EpisodeResult]:
         """Run ``episodes`` MPC episodes with the current model, learning nothing."""

@@ -47,6 +47,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mbrax import acting
+from mbrax.acting import actor
 from mbrax.models.controllers import linear_init, rbf_init
 from mbrax.models.gp import GPParams, fit_gp
 from mbrax.models.moment_matching import pair_weights
@@ -182,23 +184,20 @@ class PILCO:
     # -- real trials -------------------------------------------------------------------------
 
     def _rollout_fn(self, ctrl, key, *, random: bool):
-        task, prob = self.task, self.prob
-        k0, k1 = jax.random.split(key)
-        state, _ = task.reset(k0)
+        prob = self.prob
         u_max = jnp.asarray(prob.u_max)
 
-        def step(state, k):
-            x = state.x.astype(jnp.float64)
+        def act(state, k, obs, task_state):  # state feedback on the true (float64) state
             if random:
                 u = jax.random.uniform(k, u_max.shape, jnp.float64, -u_max, u_max)
             else:
-                u = policy_action(prob, ctrl, x)
-            state2, _, r, _ = task.step(state, u.astype(jnp.float32))
-            x2 = state2.x.astype(jnp.float64)
-            return state2, (x, u, r, x2, saturating_cost(prob, x2))
+                u = policy_action(prob, ctrl, task_state.x.astype(jnp.float64))
+            return u.astype(jnp.float32), state, u
 
-        _, (xs, us, rs, x2s, cs) = jax.lax.scan(step, state, jax.random.split(k1, self.horizon))
-        return jnp.concatenate([xs, x2s[-1:]]), us, rs, cs
+        ep = acting.episode(self.task, actor(act), key, length=self.horizon)
+        xs = ep.x.astype(jnp.float64)
+        costs = jax.vmap(partial(saturating_cost, prob))(xs[1:])
+        return xs, ep.extras, ep.transitions.reward, costs
 
     def apply(self, *, random: bool = False, key=None) -> TrialResult:
         """One trial on the real task with the current controller (or random actions)."""

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mbrax import acting
 from mbrax.tasks.base import Task
 from mbrax.types import Array, PRNGKey
 
@@ -35,19 +36,11 @@ def collect(
 
 @jax.jit(static_argnums=0)
 def _collect(task, key, actions, x0):
-    state, _ = task.reset(key)
-    if x0 is not None:
-        state = state._replace(x=jnp.asarray(x0, state.x.dtype))
     low = jnp.asarray(task.spec.act_low, jnp.float32)
     high = jnp.asarray(task.spec.act_high, jnp.float32)
     actions = jnp.clip(actions, low, high)
-
-    def one(s, a):
-        s, *_ = task.step(s, a)
-        return s, s.x
-
-    _, xs = jax.lax.scan(one, state, actions)
-    return jnp.concatenate([state.x[None], xs], axis=0), actions
+    ep = acting.episode(task, acting.sequence_actor(actions), key, length=actions.shape[0], x0=x0)
+    return ep.x, actions
 
 
 def make_dataset(xs: Array, us: Array, horizon: int = 1, stride: int | None = None) -> Dataset:

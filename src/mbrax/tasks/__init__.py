@@ -5,7 +5,7 @@ from __future__ import annotations
 from mbrax.tasks.base import Task, TaskState, make_task, rk4
 from mbrax.tasks.car import car_obstacles
 from mbrax.tasks.cartpole import cartpole_swingup
-from mbrax.tasks.cartpole_track import cartpole_track
+from mbrax.tasks.cartpole_track import cartpole_track, cartpole_track_terminal
 from mbrax.tasks.pendulum import pendulum_swingup
 from mbrax.tasks.rally import rally_task
 from mbrax.tasks.wall import wall_task
@@ -16,6 +16,7 @@ BUILTIN_TASKS = {
     "car-obstacles": car_obstacles,
     "cartpole-swingup": cartpole_swingup,
     "cartpole-track": cartpole_track,
+    "cartpole-track-terminal": cartpole_track_terminal,
     "pendulum-swingup": pendulum_swingup,
     "rally": rally_task,
     "wall": wall_task,

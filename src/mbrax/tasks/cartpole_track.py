@@ -9,6 +9,10 @@ also stay on the track, ``|p| <= TRACK``. The constraints are
 so a violation is the cart past either end. The swing-up pumps the cart back and forth, and with
 a bounded force a cart that is fast near an end cannot stop in time: a barrier on the position
 alone ignores that (see ``mbrax.safety.barriers.braking_barrier``).
+
+With ``terminate=True`` (the built-in ``cartpole-track-terminal``) the episode ends when the cart
+leaves the track: ``terminated`` is true on the first step with ``|p| > track``, and the data of
+an episode stops there (``mbrax.acting``).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ def cartpole_track(
     heteroskedastic: bool = False,
     init_noise: float = 0.02,
     substeps: int = 4,
+    terminate: bool = False,
 ) -> Task:
     """Cart-pole swing-up with the cart confined to ``|p| <= track`` (see the module docstring)."""
     if track <= 0:
@@ -43,7 +48,26 @@ def cartpole_track(
     task = cartpole_swingup(dt=dt, episode_len=episode_len, process_noise=process_noise,
                             obs_noise=obs_noise, heteroskedastic=heteroskedastic,
                             init_noise=init_noise, substeps=substeps)  # fmt: skip
+    constraints = lambda obs: cartpole_track_constraints(obs, track)
+    task = task._replace(spec=task.spec._replace(name="cartpole-track"), constraints=constraints)
+    if not terminate:
+        return task
+    base_terminated, base_step, observe = task.terminated, task.step, task.observe
+
+    def terminated(next_obs):
+        return base_terminated(next_obs) | jnp.any(constraints(next_obs) < 0.0)
+
+    def step(state, action):
+        state2, obs2, r, done = base_step(state, action)
+        return state2, obs2, r, done | terminated(observe(state2.x))
+
     return task._replace(
-        spec=task.spec._replace(name="cartpole-track"),
-        constraints=lambda obs: cartpole_track_constraints(obs, track),
+        spec=task.spec._replace(name="cartpole-track-terminal"),
+        step=step,
+        terminated=terminated,
     )
+
+
+def cartpole_track_terminal(**options) -> Task:
+    """:func:`cartpole_track` that ends when the cart leaves the track."""
+    return cartpole_track(terminate=True, **options)

@@ -61,19 +61,21 @@ def test_braking_barrier_stays_feasible_and_the_position_barrier_does_not():
     key = jax.random.PRNGKey(1)
     x = random_states(key, 800)
     u_nom = jax.random.uniform(jax.random.PRNGKey(2), (800, 1), minval=-1.0, maxval=1.0)
-    obs = jax.vmap(cartpole_observe)(x)
-
-    def run(barrier):
-        _, flt = cartpole_filter(barrier)
-        fn = jax.jit(jax.vmap(lambda x, u: flt.filter(flt.init(), x, u)))
-        return fn(x, u_nom)
-
     brake = lambda o: cartpole_track_barrier(o, TRACK)
     plain = lambda o: position_barrier(o, TRACK)
-    safe_b = np.all(np.asarray(jax.vmap(brake)(obs)) >= 0, axis=1)
-    safe_p = np.all(np.asarray(jax.vmap(plain)(obs)) >= 0, axis=1)
-    _, _, info_b = run(brake)
-    _, _, info_p = run(plain)
+
+    @jax.jit
+    def run(x, u_nom, braking):
+        # both filters in one compiled function (compiling is most of the cost): the barrier
+        # is picked by a traced flag, jnp.where passing the chosen one's values and derivatives
+        barrier = lambda o: jnp.where(braking, brake(o), plain(o))
+        _, flt = cartpole_filter(barrier)
+        info = jax.vmap(lambda x, u: flt.filter(flt.init(), x, u)[2])(x, u_nom)
+        safe = jnp.all(jax.vmap(lambda z: barrier(cartpole_observe(z)))(x) >= 0, axis=1)
+        return safe, info
+
+    (safe_b, info_b), (safe_p, info_p) = run(x, u_nom, True), run(x, u_nom, False)
+    safe_b, safe_p = np.asarray(safe_b), np.asarray(safe_p)
     feas_b, feas_p = np.asarray(info_b.feasible), np.asarray(info_p.feasible)
     assert safe_b.sum() > 80
     assert feas_b[safe_b].all(), np.asarray(x)[safe_b & ~feas_b][:5]
@@ -125,20 +127,22 @@ def test_car_filter_keeps_clear_of_the_obstacles():
     flt = model_filter(task.dynamics, barrier=lambda x: task.constraints(task.observe(x)),
                        low=-1.0, high=1.0, gamma=0.3, offset=1e-3)  # fmt: skip
 
-    def step(x, _, filtered=True):
+    def step(x, _, filtered):
         # full speed, turn towards the goal, with a slight left bias to break the symmetry
         bearing = jnp.arctan2(-x[1], GOAL_X - x[0]) - x[2] + 0.3
         u_nom = jnp.array([1.0, jnp.clip(2.0 * bearing, -1.0, 1.0)])
         u, _, info = flt.filter(flt.init(), x, u_nom)
-        if not filtered:
-            u = u_nom
+        u = jnp.where(filtered, u, u_nom)
         x2 = task.dynamics(x, u)
         return x2, (task.constraints(task.observe(x2)), info.feasible, x2)
 
-    run = lambda f: jax.lax.scan(lambda x, t: step(x, t, f), jnp.zeros(3), None, length=120)[1]
-    h_nom = np.asarray(jax.jit(lambda: run(False))()[0])
+    # one compiled function for both runs (a traced flag) instead of two compilations
+    run = jax.jit(
+        lambda f: jax.lax.scan(lambda x, t: step(x, t, f), jnp.zeros(3), None, length=120)[1]
+    )
+    h_nom = np.asarray(run(False)[0])
     assert h_nom.min() < 0  # unfiltered, it drives into an obstacle
-    h, feas, xs = jax.jit(lambda: run(True))()
+    h, feas, xs = run(True)
     h, xs = np.asarray(h), np.asarray(xs)
     assert np.asarray(feas).all()
     assert h.min() >= 0, h.min(axis=0)

@@ -52,11 +52,18 @@ def test_fit_gp_recovers_sin_and_noise():
     np.testing.assert_allclose(var_n, var[0] + sn**2, rtol=1e-10)
 
 
-def test_fit_gp_adam_matches_bounds():
+@pytest.fixture(scope="module")
+def adam_fit():
+    """An Adam fit on 2-D inputs with two outputs; the padded-fit test compares against it."""
     rng = np.random.default_rng(1)
     X = rng.uniform(-3.0, 3.0, (30, 2))
     Y = np.stack([np.sin(X[:, 0]), np.cos(X[:, 1])], 1) + 0.05 * rng.standard_normal((30, 2))
-    params = fit_gp(X, Y, method="adam", iterations=60, lr=0.1)
+    with jax.enable_x64(True):
+        return X, Y, fit_gp(X, Y, method="adam", iterations=60, lr=0.1)
+
+
+def test_fit_gp_adam_matches_bounds(adam_fit):
+    X, Y, params = adam_fit
     assert params.log_ell.shape == (2, 2) and params.alpha.shape == (2, 30)
     snr = np.exp(params.log_sf - params.log_sn)
     assert np.all(snr < 1e4) and np.all(np.isfinite(params.L))
@@ -124,14 +131,16 @@ def test_moment_match_jit_and_gradients():
     np.testing.assert_allclose(g_S[0, 2] + g_S[2, 0], fd_S, rtol=1e-5, atol=1e-8)
 
 
-def test_padded_training_set_with_mask_matches_the_unpadded_gp():
-    params, m, S = _random_gp(5, N=20)
+def test_padded_training_set_with_mask_matches_the_unpadded_gp(adam_fit):
+    # 18 points padded to 30: the padded GP has the shapes of the other tests' GPs (N = 30), so
+    # it reuses their compiled prediction and moment matching
+    params, m, S = _random_gp(5, N=18)
     X, Y = params.X, params.Y
     rng = np.random.default_rng(5)
     pad = 12
     Xp = jnp.concatenate([X, jnp.asarray(rng.standard_normal((pad, 3)))])  # garbage rows
     Yp = jnp.concatenate([Y, jnp.asarray(10.0 * rng.standard_normal((pad, 2)))])
-    mask = jnp.arange(20 + pad) < 20
+    mask = jnp.arange(18 + pad) < 18
     hyp = (params.log_ell, params.log_sf, params.log_sn)
     padded = make_gp(*hyp, Xp, Yp, mask=mask)
     np.testing.assert_allclose(padded.y_mean, params.y_mean, rtol=1e-12)
@@ -144,8 +153,14 @@ def test_padded_training_set_with_mask_matches_the_unpadded_gp():
     mm_w = jax.jit(lambda p, m, S, W: moment_match(p, m, S, weights=W))
     for a, b in zip(mm_w(padded, m, S, W), _moment_match(params, m, S), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
-    # fitting the padded set with its mask finds the hyperparameters of the unpadded fit
-    f0 = fit_gp(X, Y, iterations=20)
-    f1 = fit_gp(Xp, Yp, iterations=20, mask=mask)
+    # fitting the padded set with its mask finds the hyperparameters of the unpadded fit (the
+    # Adam fit above, 2-D inputs and two outputs: the masked loss and its gradient equal the
+    # unpadded ones, so both runs take the same steps up to rounding)
+    X, Y, f0 = adam_fit
+    Xp = np.concatenate([X, rng.standard_normal((pad, 2))])
+    Yp = np.concatenate([Y, 10.0 * rng.standard_normal((pad, 2))])
+    mask = np.arange(len(X) + pad) < len(X)
+    f1 = fit_gp(Xp, Yp, method="adam", iterations=60, lr=0.1, mask=mask)
     np.testing.assert_allclose(f1.log_ell, f0.log_ell, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(f1.log_sf, f0.log_sf, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(f1.log_sn, f0.log_sn, rtol=1e-6, atol=1e-6)

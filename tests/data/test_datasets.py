@@ -60,8 +60,11 @@ def test_cli_export_fit_model_eval_and_train_from_it(tiny_run_dir, tmp_path, cap
     assert info["env_id"] == "mbrax/pendulum-swingup-v0"
 
     model_dir = tmp_path / "model"
+    # the model and fit settings of the tiny run, on a buffer of its size: the compiled fit of
+    # that run is reused
     assert main(["fit-model", "--dataset", "mbrax/pend/tiny-v0", "--out", str(model_dir),
-                 "--hidden", "16", "--members", "2", "--max-epochs", "10"]) == 0  # fmt: skip
+                 "--hidden", "16", "--members", "2", "--max-epochs", "5",
+                 "--patience", "10"]) == 0  # fmt: skip
     fit = json.loads((model_dir / "fit.json").read_text())
     assert fit["steps"] == 400 and np.isfinite(fit["elite_score"])
     assert main(["eval", str(model_dir), "--episodes", "1"]) == 0

@@ -231,7 +231,7 @@ def plain_objective(model, params, x0):
         def one(seq):
             def step(carry, a):
                 x, ret = carry
-                v_next, _ = model.predict(p, x[3:], a)
+                v_next = model.predict(p, x[3:], a).mean
                 x2 = jnp.concatenate([kinematics(x, x[3:]), v_next])
                 return (x2, ret + rally_reward(x, a, x2)), None
 

@@ -51,7 +51,7 @@ def test_train_end_to_end(tmp_path, capsys):
     assert cfg["pets"]["planner"]["population"] == 16 and cfg["task"] == "pendulum-swingup"
     assert cfg["pets"]["fitting"]["max_epochs"] == 2  # resolved: every default written out
     model, params, elites = load_model(out)
-    mean, var = model.predict(member(params, int(elites[0])), jnp.zeros(3), jnp.zeros(1))
+    mean, var = model.predict(member(params, int(elites[0])), jnp.zeros(3), jnp.zeros(1))[:2]
     assert mean.shape == (3,) and np.all(np.isfinite(mean)) and np.all(np.asarray(var) > 0)
 
     # the same directory again: refused, nothing overwritten

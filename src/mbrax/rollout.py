@@ -1,4 +1,7 @@
-"""Uncertainty propagation through a learned ensemble, and the objectives planners optimise.
+"""Uncertainty propagation through any dynamics model, and the objectives planners optimise.
+
+The model is anything that satisfies the model contract (:mod:`mbrax.models.base`): the MLP
+ensemble, the GP, an identified physics model; ``params`` carry a leading member axis.
 
 Methods (Chua et al. 2018, PETS, section 5):
 
@@ -36,8 +39,8 @@ from typing import Literal, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mbrax.models.ensemble import DynamicsModel, EnsembleParams
-from mbrax.types import Array, Objective, PRNGKey, RewardFn, TerminationFn
+from mbrax.models.base import Model, n_members
+from mbrax.types import Array, Objective, PRNGKey, PyTree, RewardFn, TerminationFn
 
 Method = Literal["ts1", "tsinf", "mean", "all"]
 METHODS = ("ts1", "tsinf", "mean", "all")
@@ -57,8 +60,8 @@ def _alive_reward(reward, done, alive):
 
 
 def propagate(
-    model: DynamicsModel,
-    params: EnsembleParams,
+    model: Model,
+    params: PyTree,
     key: PRNGKey,
     obs: Array,
     actions: Array,
@@ -88,13 +91,11 @@ def propagate(
     if assignment not in ASSIGNMENTS:
         raise ValueError(f"unknown assignment '{assignment}'; choose random or stratified")
     n, h, _ = actions.shape
-    n_members = jax.tree.leaves(params)[0].shape[0]
     if members is None:
-        members = jnp.arange(n_members)
+        members = jnp.arange(n_members(params))
     k = members.shape[0]
-    cfg = model.config
     if sample is None:
-        sample = cfg.kind == "gaussian"
+        sample = model.probabilistic
     if method in ("mean", "all"):
         sample = False
     if method == "all":
@@ -105,9 +106,9 @@ def propagate(
         raise ValueError(f"particles ({particles}) must be a multiple of the members used ({k})")
 
     use_learned_reward = reward_fn is None
-    if use_learned_reward and not cfg.learn_reward:
+    if use_learned_reward and not model.has_reward:
         raise ValueError("no reward function given and the model has no reward head")
-    learned_term = terminated_fn is None and cfg.learn_termination
+    learned_term = terminated_fn is None and model.has_termination
 
     def step_terms(o, a, out_mean, out_reward, out_term_logit):
         r = out_reward if use_learned_reward else reward_fn(o, a, out_mean)
@@ -127,7 +128,7 @@ def propagate(
     group_params = jax.tree.map(lambda x: x[members], params)  # [K, ...]
 
     def member_step(p, o, a, z):
-        out = model.forward(p, o, a)
+        out = model.predict(p, o, a)
         mean = out.mean
         if sample:
             mean = mean + jnp.sqrt(out.var) * z
@@ -174,7 +175,7 @@ def propagate(
         a_t = xs  # [N, A]
         key, k_step = jax.random.split(key)
         if method == "mean":
-            outs = jax.vmap(lambda p: jax.vmap(lambda oo, aa: model.forward(p, oo, aa))(o, a_t))(
+            outs = jax.vmap(lambda p: jax.vmap(lambda oo, aa: model.predict(p, oo, aa))(o, a_t))(
                 group_params
             )
             o_next = outs.mean.mean(0)
@@ -211,8 +212,8 @@ def propagate(
 
 
 def model_objective(
-    model: DynamicsModel,
-    params: EnsembleParams,
+    model: Model,
+    params: PyTree,
     obs: Array,
     *,
     reward_fn: RewardFn | None,

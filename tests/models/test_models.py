@@ -67,7 +67,7 @@ def test_ensemble_is_one_pytree_with_member_axis():
     # members differ (independent initialisation)
     assert not np.allclose(mean[0], mean[1])
     # a key samples around the mean
-    s, _ = model.predict(member(params, 0), jnp.ones(3), jnp.ones(2), key=jax.random.PRNGKey(1))
+    s = model.predict(member(params, 0), jnp.ones(3), jnp.ones(2), key=jax.random.PRNGKey(1)).mean
     assert not np.allclose(s, mean[0])
 
 
@@ -87,7 +87,7 @@ def test_deterministic_mlp_fits_a_smooth_map():
     rmse = float(jnp.sqrt(jnp.mean((pred - true) ** 2)))
     assert rmse < 0.02, rmse  # the targets have std ~0.3
     # the fixed variance of a deterministic model is its own holdout MSE (in data units)
-    _, var = model.predict(member(params, 0), xt[0], at[0])
+    var = model.predict(member(params, 0), xt[0], at[0]).var
     assert np.all(np.asarray(var) < 1e-2)
     assert res.elite_mse < 0.01
 
@@ -235,5 +235,5 @@ def test_a_fit_that_turns_non_finite_is_rolled_back_and_reported():
     assert res.diverged
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(params))
     assert np.all(np.isfinite(res.holdout_mse))
-    mean, var = model.predict(member(params, 0), jnp.zeros(5), jnp.zeros(1))
+    mean, var = model.predict(member(params, 0), jnp.zeros(5), jnp.zeros(1))[:2]
     assert np.all(np.isfinite(np.asarray(mean))) and np.all(np.isfinite(np.asarray(var)))

@@ -28,14 +28,9 @@ from mbrax import acting, sysid
 from mbrax.acting import actor
 from mbrax.data import excitation
 from mbrax.models import physics
+from mbrax.models.physics_model import SYSTEM_PARAMS, task_params
 from mbrax.planners import ilqr_mpc
 from mbrax.tasks.base import Task
-
-# Identified parameters per task (the actuator gear is known), and the model's RK4 substeps.
-FREE = {
-    "cartpole-swingup": ("cart_mass", "pole_mass", "pole_length", "cart_friction"),
-    "pendulum-swingup": ("mass", "length", "damping"),
-}
 
 
 @dataclass(frozen=True)
@@ -62,9 +57,9 @@ class ILQRConfig:
             raise ValueError(f"unknown model '{self.model}'; choose true or identified")
 
 
-def _cost(task_name: str, cfg: ILQRConfig) -> Callable:
+def _cost(system: str, cfg: ILQRConfig) -> Callable:
     """Quadratic cost on the task's state, with the angle measured from upright (theta = pi)."""
-    if task_name == "cartpole-swingup":
+    if system == "cartpole":
 
         def cost(x, u):
             p, v, th, w = x[0], x[1], x[2], x[3]
@@ -87,12 +82,12 @@ class ILQRMPC:
 
     def __init__(self, task: Task, cfg: ILQRConfig, *, seed: int = 0):
         name = task.spec.name
-        if name not in FREE:
-            raise ValueError(f"ilqr supports the tasks {', '.join(FREE)}; got '{name}'")
+        if getattr(task, "system", None) not in SYSTEM_PARAMS or not task.free_params:
+            raise ValueError(f"ilqr supports the pure-JAX tasks with a physical model "
+                             f"(cartpole-swingup, pendulum-swingup); got '{name}'")  # fmt: skip
         self.task, self.cfg = task, cfg
-        self.true = physics.CartPoleParams() if name == "cartpole-swingup" else (
-            physics.PendulumParams())  # fmt: skip
-        self.free = FREE[name]
+        self.true = task_params(task)
+        self.free = task.free_params
         self.params = self.true._replace(
             **{f: getattr(self.true, f) * cfg.guess_scale for f in self.free}
         )
@@ -114,7 +109,7 @@ class ILQRMPC:
 
     def _build_episode(self):
         task, cfg = self.task, self.cfg
-        cost = _cost(task.spec.name, cfg)
+        cost = _cost(task.system, cfg)
         final = lambda x: cfg.final_weight * cost(x, jnp.zeros(task.spec.act_dim))
         use_true = cfg.model == "true"
 

@@ -36,15 +36,17 @@ import numpy as np
 from mbrax import acting
 from mbrax.acting import Actor, NonFiniteObservation, actor, uniform_actor  # noqa: F401
 from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init
-from mbrax.models.ensemble import EnsembleParams, ModelConfig, make_model
+from mbrax.models.ensemble import EnsembleParams, ModelConfig, make_model, member
 from mbrax.models.fit import FitConfig, FitResult, fit
+from mbrax.models.gp_dynamics import GPDynamics
+from mbrax.models.physics_model import physics_dynamics, read_params
 from mbrax.planners.config import PlannerConfig, build_planner
 from mbrax.rollout import METHODS, model_objective, oracle_objective
 from mbrax.safety.barriers import task_barrier
 from mbrax.safety.config import SafetyConfig, safety_metrics
 from mbrax.safety.learned import ensemble_cbf_filter, model_filter
 from mbrax.tasks.base import Task
-from mbrax.types import TaskSpec, Transition
+from mbrax.types import Array, PyTree, TaskSpec, Transition
 
 # The default is sized for 2 CPU cores: PETS-paper sizes (200-unit layers, population 500,
 # 20 particles) cost seconds per step there. Five members of three 128-unit layers, one
@@ -59,7 +61,10 @@ class PETSConfig:
 
     episodes: int = 15  # real episodes, the random seed episodes included
     seed_episodes: int = 1
-    model: Literal["learned", "oracle"] = "learned"
+    # what the planner plans through: the MLP ensemble, a GP (capped at ``gp_points``), the
+    # task's physics with identified parameters (``physics_params``: a `mbrax sysid --out`
+    # file; None: the true ones), or the task's true dynamics from the true state (oracle)
+    model: Literal["ensemble", "gp", "physics", "oracle"] = "ensemble"
     propagation: Literal["ts1", "tsinf", "mean", "all"] = "tsinf"
     particles: int = 5
     # tsinf: members assigned to particles at random in every planning call (PETS), or
@@ -72,8 +77,12 @@ class PETSConfig:
     ensemble: ModelConfig = field(default_factory=lambda: DEFAULT_ENSEMBLE)
     fitting: FitConfig = field(default_factory=lambda: DEFAULT_FITTING)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    gp_points: int = 256
+    physics_params: str | None = None
 
     def __post_init__(self):
+        if self.model == "learned":  # the name before GPs and physics models could be planned
+            object.__setattr__(self, "model", "ensemble")
         if self.episodes <= 0:
             raise ValueError(f"episodes must be positive, got {self.episodes}")
         if self.seed_episodes < 0:
@@ -86,13 +95,38 @@ class PETSConfig:
             )
         if self.assignment not in ("random", "stratified"):
             raise ValueError(f"unknown assignment '{self.assignment}'; choose random or stratified")
-        if self.model not in ("learned", "oracle"):
-            raise ValueError(f"unknown model '{self.model}'; choose learned or oracle")
-        n_used = self.ensemble.members if self.fitting.elites is None else self.fitting.elites
+        if self.model not in MODELS:
+            raise ValueError(f"unknown model '{self.model}'; choose one of: {', '.join(MODELS)}")
+        if self.gp_points <= 0:
+            raise ValueError(f"gp points must be positive, got {self.gp_points}")
+        if self.physics_params is not None and self.model != "physics":
+            raise ValueError("physics params are for the physics model (model='physics')")
+        n_used = self.members_used
         if self.propagation in ("ts1", "tsinf") and self.particles % n_used:
             raise ValueError(
                 f"particles ({self.particles}) must be a multiple of the members used ({n_used})"
             )
+
+    @property
+    def members_used(self) -> int:
+        """How many members the planner propagates: the elites of the ensemble, else 1."""
+        if self.model != "ensemble":
+            return 1
+        return self.ensemble.members if self.fitting.elites is None else self.fitting.elites
+
+
+MODELS = ("ensemble", "gp", "physics", "oracle")
+
+
+class PETSState(NamedTuple):
+    """Everything a PETS run carries from one iteration to the next. The optimiser and
+    planner states are rebuilt at every fit and every episode, so this is the whole state."""
+
+    params: PyTree  # the model's, with the member axis first
+    elites: Array  # [K] int32: the members the planner propagates
+    buffer: ReplayBuffer
+    key: Array  # the run's PRNG key
+    episode: Array  # int32: episodes done
 
 
 class EpisodeResult(NamedTuple):
@@ -116,18 +150,13 @@ class PETS:
         self.spec: TaskSpec = task.spec
         self.is_jax = isinstance(task, Task)
         spec = self.spec
-        self.model = make_model(cfg.ensemble, spec.obs_dim, spec.act_dim)
         self.planner = build_planner(cfg.planner, spec)
-        self.key = jax.random.PRNGKey(seed)
-        self.key, k_init = jax.random.split(self.key)
-        self.params: EnsembleParams = self.model.init(k_init)
-        n_used = cfg.ensemble.members if cfg.fitting.elites is None else cfg.fitting.elites
-        self.elites = jnp.arange(n_used)
-        self.buffer: ReplayBuffer = buffer_init(
-            cfg.episodes * spec.episode_len, spec.obs_dim, spec.act_dim
-        )
+        key, k_init = jax.random.split(jax.random.PRNGKey(seed))
+        self.model, params = _build_model(task, cfg, k_init)
+        buffer = buffer_init(cfg.episodes * spec.episode_len, spec.obs_dim, spec.act_dim)
+        self.state = PETSState(params, jnp.arange(cfg.members_used, dtype=jnp.int32), buffer,
+                               key, jnp.zeros((), jnp.int32))  # fmt: skip
         self.last_fit: FitResult | None = None
-        self.episode = 0
         self.frames: list | None = None  # set to a list to record Gymnasium render() frames
         constraints = getattr(task, "constraints", None)
         self.safe = cfg.safety.filter != "none"
@@ -279,36 +308,23 @@ class PETS:
         """Run ``episodes`` MPC episodes with the current model, learning nothing."""
         return [self.collect(random_actions=False) for _ in range(episodes)]
 
-    def state_arrays(self) -> dict[str, np.ndarray]:
-        """Everything the loop carries between episodes, as named arrays (for checkpoints).
+    # The loop's state is one value, ``self.state`` (a PETSState); these are views of it.
+    params = property(lambda self: self.state.params, lambda self, v: self._set(params=v))
+    elites = property(lambda self: self.state.elites, lambda self, v: self._set(elites=v))
+    buffer = property(lambda self: self.state.buffer, lambda self, v: self._set(buffer=v))
+    key = property(lambda self: self.state.key, lambda self, v: self._set(key=v))
+    episode = property(lambda self: int(self.state.episode),
+                       lambda self, v: self._set(episode=jnp.asarray(v, jnp.int32)))  # fmt: skip
 
-        The optimiser and planner states are rebuilt at every fit and every episode, so the
-        params, the elites, the buffer, the key and the episode count are the whole state.
-        """
-        arrays = {f"param_{i:03d}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(
-            self.params))}  # fmt: skip
-        for name, x in self.buffer.data._asdict().items():
-            arrays[f"buffer_{name}"] = np.asarray(x)
-        arrays["buffer_size"] = np.asarray(self.buffer.size)
-        arrays["buffer_ptr"] = np.asarray(self.buffer.ptr)
-        arrays["key"] = np.asarray(self.key)
-        arrays["elites"] = np.asarray(self.elites)
-        arrays["episode"] = np.asarray(self.episode)
-        return arrays
+    def _set(self, **fields) -> None:
+        self.state = self.state._replace(**fields)
 
-    def load_state_arrays(self, arrays: dict[str, np.ndarray]) -> None:
-        """Restore what :meth:`state_arrays` saved (shapes must match this run's config)."""
-        leaves = jax.tree.leaves(self.params)
-        new = [jnp.asarray(arrays[f"param_{i:03d}"]) for i in range(len(leaves))]
-        if any(a.shape != b.shape for a, b in zip(leaves, new, strict=True)):
-            raise ValueError("checkpoint params do not match this run's model")
-        self.params = jax.tree.unflatten(jax.tree.structure(self.params), new)
-        data = Transition(**{k: jnp.asarray(arrays[f"buffer_{k}"]) for k in Transition._fields})
-        self.buffer = ReplayBuffer(data, jnp.asarray(arrays["buffer_size"]),
-                                   jnp.asarray(arrays["buffer_ptr"]))  # fmt: skip
-        self.key = jnp.asarray(arrays["key"], jnp.uint32)
-        self.elites = jnp.asarray(arrays["elites"], jnp.int32)
-        self.episode = int(arrays["episode"])
+    def iterate(self, state: PETSState) -> tuple[PETSState, dict]:
+        """One iteration of the loop as a function of the state: fit, collect, add. The state
+        passed in is a value and is left as it was; returns the new one and the metrics row."""
+        self.state = state
+        row = self.run_episode()
+        return self.state, row
 
     def add(self, trs: Transition) -> None:
         self.buffer = buffer_add(self.buffer, jax.tree.map(jnp.asarray, trs))
@@ -319,11 +335,28 @@ class PETS:
         self.elites = jnp.asarray(np.sort(np.asarray(elites)), jnp.int32)
 
     def fit_model(self) -> FitResult:
+        """Fit the model on all the data so far (the ensemble, or the GP's hyperparameters and
+        posterior); a physics model is identified beforehand and not refit here."""
         self.key, k_fit = jax.random.split(self.key)
-        params, res = fit(self.model, self.params, self.buffer, k_fit, self.cfg.fitting)
-        self.set_model(params, res.elites)
+        if self.cfg.model == "gp":
+            res = self._fit_gp(k_fit)
+        else:
+            params, res = fit(self.model, self.params, self.buffer, k_fit, self.cfg.fitting)
+            self.set_model(params, res.elites)
         self.last_fit = res
         return res
+
+    def _fit_gp(self, key) -> FitResult:
+        n = int(self.buffer.size)
+        d = jax.tree.map(lambda a: np.asarray(a)[:n], self.buffer.data)
+        seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
+        fitted = int(self.buffer.size) > 0 and self.last_fit is not None
+        params, _ = self.model.fit(d.obs, d.action, d.next_obs, seed=seed,
+                                   init=self.params if fitted else None)  # fmt: skip
+        self.set_model(params, [0])
+        pred = jax.jit(jax.vmap(lambda o, a: self.model.predict(member(params, 0), o, a).mean))
+        mse = float(np.mean(np.sum((np.asarray(pred(d.obs, d.action)) - d.next_obs) ** 2, -1)))
+        return FitResult(np.asarray([mse]), np.asarray([0]), 0, mse, not np.isfinite(mse))
 
     def run_episode(self) -> dict:
         """One iteration of the loop: fit (after the seed episodes), collect, add. Returns the
@@ -332,7 +365,8 @@ class PETS:
         random_actions = self.episode < self.cfg.seed_episodes
         fit_s, loss, epochs, diverged = 0.0, float("nan"), 0, False
         # with no data yet (no seed episodes, a model given to start from) plan with it as it is
-        if not random_actions and self.cfg.model == "learned" and int(self.buffer.size) > 0:
+        learned = self.cfg.model in ("ensemble", "gp")
+        if not random_actions and learned and int(self.buffer.size) > 0:
             t_fit = time.perf_counter()
             res = self.fit_model()
             fit_s, loss, epochs = time.perf_counter() - t_fit, res.elite_mse, res.epochs
@@ -352,3 +386,20 @@ class PETS:
             "episode_s": time.perf_counter() - t0,
             **(ep.safety or {}),
         }
+
+
+def _build_model(task, cfg: PETSConfig, key):
+    """The model the planner plans through and its first params (member axis first)."""
+    spec = task.spec
+    if cfg.model == "gp":
+        model = GPDynamics(spec.obs_dim, spec.act_dim, cfg.gp_points)
+        return model, model.init()
+    if cfg.model == "physics":
+        if not isinstance(task, Task):
+            raise ValueError(f"the physics model needs a built-in pure-JAX task; "
+                             f"'{spec.name}' is a Gymnasium id")  # fmt: skip
+        model = physics_dynamics(task)
+        values = None if cfg.physics_params is None else read_params(cfg.physics_params, task)
+        return model, model.params(values)
+    model = make_model(cfg.ensemble, spec.obs_dim, spec.act_dim)
+    return model, model.init(key)

@@ -11,11 +11,6 @@ import jax.numpy as jnp
 
 from mbrax.cli.common import UsageError
 
-SYSID_FREE = {
-    "cartpole-swingup": ("cart_mass", "pole_mass", "pole_length", "cart_friction"),
-    "pendulum-swingup": ("mass", "length", "damping"),
-}
-
 
 @dataclass(frozen=True)
 class SysidArgs:
@@ -47,22 +42,27 @@ def sysid_cmd(args: SysidArgs) -> dict:
     from mbrax import sysid, tasks
     from mbrax.data import excitation
     from mbrax.models import physics
+    from mbrax.models.physics_model import task_params
 
-    if args.task not in SYSID_FREE:
-        raise UsageError(f"sysid supports the built-in tasks {', '.join(SYSID_FREE)}; "
-                         f"got '{args.task}'")  # fmt: skip
+    if args.task not in tasks.BUILTIN_TASKS:
+        raise UsageError(f"unknown task '{args.task}'; built-in tasks: "
+                         f"{', '.join(sorted(tasks.BUILTIN_TASKS))}")  # fmt: skip
+    task = tasks.make(args.task, process_noise=args.process_noise)
+    if not task.free_params:
+        with_physics = [n for n in sorted(tasks.BUILTIN_TASKS) if tasks.make(n).free_params]
+        raise UsageError(f"sysid supports the built-in tasks with a physical model "
+                         f"({', '.join(with_physics)}); got '{args.task}'")  # fmt: skip
     for name in ("steps", "horizon", "substeps"):
         if getattr(args, name) <= 0:
             raise UsageError(f"{name} must be positive, got {getattr(args, name)}")
     if args.guess_scale <= 0:
         raise UsageError(f"guess scale must be positive, got {args.guess_scale}")
-    true = physics.CartPoleParams() if args.task == "cartpole-swingup" else physics.PendulumParams()
-    free = args.free or SYSID_FREE[args.task]
+    true = task_params(task)
+    free = args.free or task.free_params
     unknown = [f for f in free if f not in true._fields]
     if unknown:
         raise UsageError(f"unknown parameter(s) {', '.join(unknown)}; "
                          f"{args.task} has {', '.join(true._fields)}")  # fmt: skip
-    task = tasks.make(args.task, process_noise=args.process_noise)
     key = jax.random.PRNGKey(args.seed)
     k_sig, k_run, k_noise = jax.random.split(key, 3)
     if args.signal == "random-steps":
@@ -86,7 +86,8 @@ def sysid_cmd(args: SysidArgs) -> dict:
         res = sysid.identify(step, (xs, us), guess, free, horizon=args.horizon)
     print(f"{args.task}: {args.steps} steps of {args.signal} excitation, seed {args.seed}")
     print(sysid.format_table(res, true))
-    summary = {"task": args.task, "signal": args.signal, "steps": args.steps,
+    summary = {"task": args.task, "system": task.system, "substeps": args.substeps,
+               "signal": args.signal, "steps": args.steps,
                "names": list(res.names),
                "estimates": {n: float(getattr(res.params, n)) for n in res.names},
                "std_errors": dict(zip(res.names, map(float, res.std_errors), strict=True)),

@@ -37,8 +37,15 @@ class TrainArgs:
     seed_episodes: int = PETSConfig.seed_episodes
     out: Path | None = None
     """run directory (default: runs/<algo>-<task>-<time>)"""
-    model: Literal["learned", "oracle"] = "learned"
-    """'oracle' plans with the task's true dynamics (pure-JAX tasks only)"""
+    model: Literal["ensemble", "gp", "physics", "oracle"] = "ensemble"
+    """what to plan through: the MLP ensemble (--model-kind), a GP on at most --gp-points
+    points, the task's physics with the parameters of --params (built-in tasks with a physical
+    model), or the task's true dynamics from the true state (oracle, pure-JAX tasks)"""
+    params: Path | None = None
+    """with --model physics: the parameters `mbrax sysid --out FILE` saved (default: the true
+    ones)"""
+    gp_points: int = PETSConfig.gp_points
+    """with --model gp: the most training points the GP keeps (chosen greedily beyond)"""
     planner: str = PlannerConfig.name
     """cem, icem, mppi or random"""
     horizon: int = PlannerConfig.horizon
@@ -138,6 +145,8 @@ def _pets_config(args: TrainArgs):
             episodes=args.episodes,
             seed_episodes=args.seed_episodes,
             model=args.model,
+            gp_points=args.gp_points,
+            physics_params=None if args.params is None else str(args.params),
             propagation=args.propagation,
             particles=args.particles,
             assignment=args.assignment,
@@ -295,9 +304,18 @@ def _tensorboard_writer(out: Path):
 
 def train(algo: str, args: TrainArgs) -> Path:
     """Run one experiment (or continue one with ``--resume``); returns the run directory."""
+    import jax
+    import jax.numpy as jnp
+
     from mbrax.algos.pets import PETS, NonFiniteObservation
     from mbrax.data.buffer import save_buffer
-    from mbrax.runs.checkpoint import CheckpointError, config_hash, load_latest, save_checkpoint
+    from mbrax.runs.checkpoint import (
+        CheckpointError,
+        config_hash,
+        load_latest,
+        restore_tree,
+        save_tree_checkpoint,
+    )
     from mbrax.runs.rundir import (
         RunDirError,
         append_metrics,
@@ -336,7 +354,8 @@ def train(algo: str, args: TrainArgs) -> Path:
                 raise UsageError(f"cannot resume {out}: its config.json does not match its run")
             arrays, header, _ = load_latest(out, run_hash, warn=lambda m: print(m,
                                             file=sys.stderr))  # fmt: skip
-            pets.load_state_arrays(arrays)
+            restored = restore_tree(pets.state, arrays, header.get("layout"))
+            pets.state = jax.tree.map(jnp.asarray, restored)
         except (CheckpointError, ValueError) as err:
             raise UsageError(f"cannot resume: {err}") from None
         rows = header["rows"]
@@ -367,7 +386,7 @@ def train(algo: str, args: TrainArgs) -> Path:
                     if isinstance(v, (int, float)) and k != "episode":
                         writer.add_scalar(k, float(v), global_step=row["episode"])
                 writer.flush()
-            save_checkpoint(out, pets.state_arrays(), {"config_hash": run_hash,
+            save_tree_checkpoint(out, pets.state, {"config_hash": run_hash,
                             "task": args.task, "episode": pets.episode, "rows": rows})  # fmt: skip
             if row.get("fit_diverged"):
                 progress.console.print(
@@ -380,7 +399,7 @@ def train(algo: str, args: TrainArgs) -> Path:
     if writer is not None:
         writer.close()
     save_buffer(pets.buffer, out / "buffer.npz")
-    if cfg.model == "learned":
+    if cfg.model == "ensemble":
         save_model(out, pets.model, pets.params, np.asarray(pets.elites))
     plot_learning_curve(out, f"{algo} ({cfg.model} model) on {args.task}, seed {args.seed}")
     best = max(r["return"] for r in rows)

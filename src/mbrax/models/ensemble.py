@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from mbrax.data.normalizer import Normalizer
+from mbrax.models.base import Prediction, member_predictions, sample
 from mbrax.types import Array, PRNGKey
 
 ACTIVATIONS = {"silu": jax.nn.silu, "relu": jax.nn.relu, "tanh": jnp.tanh, "elu": jax.nn.elu}
@@ -77,11 +78,12 @@ class ModelOutput(NamedTuple):
 
 
 class DynamicsModel(NamedTuple):
-    """Functions of one model family; build with :func:`make_model`.
+    """Functions of one model family; build with :func:`make_model`. Satisfies the model
+    contract (:mod:`mbrax.models.base`).
 
     init(key) -> EnsembleParams
-    forward(member_params, obs[D], action[A]) -> ModelOutput
-    predict(member_params, obs[D], action[A], *, key=None) -> (mean[D], var[D]); with a key,
+    forward(member_params, obs[D], action[A]) -> ModelOutput (what the losses need)
+    predict(member_params, obs[D], action[A], *, key=None) -> Prediction; with a key,
         ``mean`` is a sample of the next observation instead (aleatoric noise drawn).
     """
 
@@ -91,6 +93,18 @@ class DynamicsModel(NamedTuple):
     init: object
     forward: object
     predict: object
+
+    @property
+    def probabilistic(self) -> bool:
+        return self.config.kind == "gaussian"
+
+    @property
+    def has_reward(self) -> bool:
+        return self.config.learn_reward
+
+    @property
+    def has_termination(self) -> bool:
+        return self.config.learn_termination
 
 
 def member(params: EnsembleParams, e) -> EnsembleParams:
@@ -161,13 +175,13 @@ def make_model(config: ModelConfig, obs_dim: int, act_dim: int) -> DynamicsModel
 
     def predict(p: EnsembleParams, obs: Array, action: Array, *, key: PRNGKey | None = None):
         out = forward(p, obs, action)
-        if key is None:
-            return out.mean, out.var
-        return out.mean + jnp.sqrt(out.var) * jax.random.normal(key, out.mean.shape), out.var
+        pred = Prediction(out.mean, out.var, out.reward, out.reward_var, out.term_logit)
+        return sample(pred, key)
 
     return DynamicsModel(config, obs_dim, act_dim, init, forward, predict)
 
 
 def ensemble_predict(model: DynamicsModel, params: EnsembleParams, obs: Array, action: Array):
     """Every member's (mean[E, D], var[E, D]) for one example."""
-    return jax.vmap(lambda p: model.predict(p, obs, action))(params)
+    pred = member_predictions(model, params, obs, action)
+    return pred.mean, pred.var

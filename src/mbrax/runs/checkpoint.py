@@ -10,6 +10,13 @@ under either name.
 On load a checkpoint is refused, with a one-line reason, when it is unreadable (truncated,
 bytes flipped: the zip CRC or the digest disagrees) or when it belongs to another run (its
 config hash differs). :func:`load_latest` then falls back to the previous checkpoint.
+
+An algorithm's state is a pytree (``PETSState``, ...): :func:`tree_arrays` names each leaf by
+its key path (``jax.tree_util.keystr``, e.g. ``.params.layers[0][0]``), and the header keeps
+every path's shape and dtype (``layout``). :func:`restore_tree` puts the arrays back into the
+structure of a state built from this run's config and refuses, naming the path, a leaf that is
+missing, extra, or of another shape or dtype (matching by order alone would load a changed
+structure silently).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import json
 import zipfile
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from mbrax.data.files import save_npz
@@ -82,6 +90,51 @@ def load_checkpoint(path: Path, expected_hash: str) -> tuple[dict[str, np.ndarra
             f"{header.get('config_hash')}; this run is {expected_hash})"
         )
     return arrays, header
+
+
+def tree_arrays(tree) -> dict[str, np.ndarray]:
+    """The leaves of a pytree as numpy arrays named by their key paths."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in flat}
+
+
+def tree_layout(arrays: dict[str, np.ndarray]) -> dict[str, list]:
+    """``{path: [shape, dtype]}`` of named arrays (what the header keeps)."""
+    return {k: [list(a.shape), str(a.dtype)] for k, a in sorted(arrays.items())}
+
+
+def save_tree_checkpoint(run_dir: Path, tree, header: dict) -> Path:
+    """:func:`save_checkpoint` of a pytree, each leaf under its key path, with its layout."""
+    arrays = tree_arrays(tree)
+    return save_checkpoint(run_dir, arrays, {**header, "layout": tree_layout(arrays)})
+
+
+def _more(names: list[str]) -> str:
+    return f"{names[0]}" + (f" (and {len(names) - 1} more)" if len(names) > 1 else "")
+
+
+def restore_tree(like, arrays: dict[str, np.ndarray], layout: dict | None = None):
+    """``like`` (a state of this run's structure) with its leaves read from ``arrays`` by key
+    path; raises :class:`CheckpointError` naming the first path that is missing, extra, or
+    of another shape or dtype. ``layout`` (the header's) must agree with the arrays too."""
+    flat, treedef = jax.tree_util.tree_flatten_with_path(like)
+    want = {jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in flat}
+    if layout is not None and layout != tree_layout(arrays):
+        raise CheckpointError("checkpoint is corrupt (its layout does not match its arrays)")
+    missing = [k for k in want if k not in arrays]
+    if missing:
+        raise CheckpointError(f"the checkpoint has no state at {_more(missing)}, which this "
+                              f"run's state has (another version wrote it)")  # fmt: skip
+    extra = [k for k in arrays if k not in want]
+    if extra:
+        raise CheckpointError(f"the checkpoint holds state at {_more(extra)}, which this run's "
+                              f"state does not have")  # fmt: skip
+    for k, leaf in want.items():
+        a = arrays[k]
+        if a.shape != leaf.shape or a.dtype != leaf.dtype:
+            raise CheckpointError(f"the checkpoint's {k} is {a.dtype}{list(a.shape)}, this run's "
+                                  f"is {leaf.dtype}{list(leaf.shape)}")  # fmt: skip
+    return jax.tree_util.tree_unflatten(treedef, [arrays[k] for k in want])
 
 
 def load_latest(run_dir: Path, expected_hash: str, warn=print):

@@ -70,7 +70,7 @@ def one_step_predictive(model: DynamicsModel, params: EnsembleParams, elites, ob
     sub = jax.tree.map(lambda x: x[jnp.asarray(elites)], params)
 
     def f(p):
-        return jax.vmap(lambda o, a: model.predict(p, o, a))(obs, act)
+        return jax.vmap(lambda o, a: model.predict(p, o, a)[:2])(obs, act)
 
     means, vars_ = jax.vmap(f)(sub)  # [K, T, D]
     mean = means.mean(0)

@@ -205,7 +205,8 @@ def ensemble_cbf_filter(
     hfun = lambda o: _vec(barrier(o))
 
     def next_barrier(obs, u):
-        means, var = jax.vmap(lambda p: model.predict(p, obs, u))(sub)  # [E, D]
+        pred = jax.vmap(lambda p: model.predict(p, obs, u))(sub)
+        means, var = pred.mean, pred.var  # [E, D]
         hs = jax.vmap(hfun)(means)  # [E, K]
         v = jnp.var(hs, axis=0)
         if aleatoric:

@@ -30,6 +30,12 @@ class Task(NamedTuple):
     dynamics(x[S], action[A]) -> x'[S], the noise-free physics (used by the oracle planner).
     observe(x[S]) -> obs[D], noise-free.
     Actions are normalised to the spec's bounds (the built-in tasks use [-1, 1]).
+
+    What is specific to a task lives in its fields, not in switches on its name:
+    state_from_obs(obs[D]) -> x[S], the physical state of a noise-free observation (None when
+    the observation does not determine it); ``system``, the name of its physical system in
+    ``mbrax.models.physics`` (None: no physical model); ``free_params``, the physical
+    parameters identifiable from its data with the actuator gear known.
     """
 
     spec: TaskSpec
@@ -40,6 +46,9 @@ class Task(NamedTuple):
     dynamics: Callable[[Array, Array], Array]
     observe: Callable[[Array], Array]
     constraints: Callable[[Array], Array] | None = None
+    state_from_obs: Callable[[Array], Array] | None = None
+    system: str | None = None
+    free_params: tuple[str, ...] = ()
 
 
 def rk4(f: Callable[[Array, Array], Array], x: Array, u: Array, dt: float, substeps: int) -> Array:
@@ -69,6 +78,9 @@ def make_task(
     obs_noise: float = 0.0,
     noise_scale: Callable[[Array], Array] | None = None,
     constraints: Callable[[Array], Array] | None = None,
+    state_from_obs: Callable[[Array], Array] | None = None,
+    system: str | None = None,
+    free_params: tuple[str, ...] = (),
 ) -> Task:
     """Assemble a :class:`Task` from its physics.
 
@@ -118,4 +130,7 @@ def make_task(
         dynamics=dynamics,
         observe=observe,
         constraints=constraints,
+        state_from_obs=state_from_obs,
+        system=system,
+        free_params=tuple(free_params),
     )

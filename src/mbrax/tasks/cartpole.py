@@ -54,6 +54,11 @@ def cartpole_observe(x):
     return jnp.stack([x[0], x[1], jnp.sin(x[2]), jnp.cos(x[2]), x[3]])
 
 
+def cartpole_state(obs):
+    """The physical state [p, v, theta, omega] of an observation (theta in (-pi, pi])."""
+    return jnp.stack([obs[0], obs[1], jnp.arctan2(obs[2], obs[3]), obs[4]])
+
+
 def cartpole_tip(obs):
     """Pole tip position (m) from an observation."""
     return jnp.stack([obs[0] + POLE_LENGTH * obs[2], -POLE_LENGTH * obs[3]])
@@ -93,6 +98,9 @@ def cartpole_swingup(
         spec=spec,
         dynamics=dynamics,
         observe=cartpole_observe,
+        state_from_obs=cartpole_state,
+        system="cartpole",
+        free_params=("cart_mass", "pole_mass", "pole_length", "cart_friction"),
         sample_initial=sample_initial,
         reward=cartpole_reward,
         terminated=lambda next_obs: jnp.zeros((), bool),

@@ -35,6 +35,11 @@ def pendulum_observe(x):
     return jnp.stack([jnp.sin(x[0]), jnp.cos(x[0]), x[1]])
 
 
+def pendulum_state(obs):
+    """The physical state [theta, omega] of an observation (theta in (-pi, pi])."""
+    return jnp.stack([jnp.arctan2(obs[0], obs[1]), obs[2]])
+
+
 def pendulum_reward(obs, action, next_obs):
     del obs
     tip = LENGTH * jnp.stack([next_obs[0], -next_obs[1]])
@@ -70,6 +75,9 @@ def pendulum_swingup(
         spec=spec,
         dynamics=dynamics,
         observe=pendulum_observe,
+        state_from_obs=pendulum_state,
+        system="pendulum",
+        free_params=("mass", "length", "damping"),
         sample_initial=sample_initial,
         reward=pendulum_reward,
         terminated=lambda next_obs: jnp.zeros((), bool),

@@ -1,0 +1,91 @@
+"""Checkpoints store each leaf of a state under its key path and refuse a changed structure by
+name."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mbrax import tasks
+from mbrax.algos.pets import PETS, PETSConfig
+from mbrax.cli import main
+from mbrax.models import ModelConfig
+from mbrax.runs.checkpoint import (
+    CheckpointError,
+    config_hash,
+    load_checkpoint,
+    restore_tree,
+    save_checkpoint,
+    tree_arrays,
+    tree_layout,
+)
+
+
+def pets(hidden=(8,)):
+    cfg = PETSConfig(episodes=2, particles=2, ensemble=ModelConfig(members=2, hidden=hidden))
+    return PETS(tasks.make("pendulum-swingup"), cfg, seed=0)
+
+
+def test_leaves_are_named_by_key_path_and_come_back_equal():
+    p = pets()
+    arrays = tree_arrays(p.state)
+    assert ".params.layers[0][0]" in arrays and ".buffer.data.obs" in arrays and ".key" in arrays
+    assert arrays[".params.layers[0][0]"].shape == (2, 4, 8)
+    back = restore_tree(p.state, arrays, tree_layout(arrays))
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(p.state), strict=True):
+        np.testing.assert_array_equal(a, b)
+        assert np.asarray(a).dtype == np.asarray(b).dtype
+
+
+def test_a_changed_structure_is_refused_with_its_key_path():
+    arrays = tree_arrays(pets().state)
+    with pytest.raises(CheckpointError, match=r"\.params\.layers\[0\]\[0\] is float32\[2, 4, 8\]"):
+        restore_tree(pets(hidden=(16,)).state, arrays)  # reshaped
+    with pytest.raises(CheckpointError, match=r"has no state at \.params\.layers\[2\]\[0\]"):
+        restore_tree(pets(hidden=(8, 8)).state, arrays)  # a layer more in this run
+    with pytest.raises(CheckpointError, match=r"holds state at \.params\.layers\[1\]\[0\]"):
+        restore_tree(pets(hidden=()).state, arrays)  # a layer fewer in this run
+    bad = {**arrays, ".key": arrays[".key"].astype(np.int32)}
+    with pytest.raises(CheckpointError, match=r"\.key is int32\[2\], this run's is uint32\[2\]"):
+        restore_tree(pets().state, bad)
+    with pytest.raises(CheckpointError, match="layout does not match"):
+        restore_tree(pets().state, arrays, tree_layout(bad))
+
+
+def test_resume_refuses_a_checkpoint_of_another_structure_by_name(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "pets", "--task", "pendulum-swingup", "--episodes", "2", "--population",
+            "8", "--elites", "2", "--horizon", "3", "--iterations", "1", "--hidden", "8",
+            "--members", "1", "--particles", "1", "--max-epochs", "1", "--quiet"]  # fmt: skip
+    assert main([*args, "--out", str(out)]) == 0
+    arrays, header = load_checkpoint(out / "checkpoint.npz", header_hash(out))
+    assert set(header["layout"]) == set(arrays)
+    # a checkpoint as another version of the state would write it: a leaf renamed
+    arrays = dict(arrays)
+    arrays[".model_params"] = arrays.pop(".params.layers[0][0]")
+    layout = tree_layout(arrays)
+    save_checkpoint(out, arrays, {**header, "layout": layout})
+    (out / "checkpoint.prev.npz").unlink()
+    capsys.readouterr()
+    assert main(["train", "pets", "--resume", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and ".params.layers[0][0]" in err[0], err
+
+
+def header_hash(out):
+    return config_hash(json.loads((out / "config.json").read_text()))
+
+
+def test_the_loop_is_a_function_of_its_state():
+    p = pets()
+    s0 = p.state
+    s1, row = p.iterate(s0)
+    assert row["episode"] == 1 and int(s1.episode) == 1 and int(s0.episode) == 0
+    assert int(s1.buffer.size) == 200 and int(s0.buffer.size) == 0  # s0 is a value, unchanged
+    # the same state in gives the same state out
+    s1b, _ = pets().iterate(s0)
+    for a, b in zip(jax.tree.leaves(s1), jax.tree.leaves(s1b), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert jnp.all(s1.key != s0.key)

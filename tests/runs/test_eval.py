@@ -1,9 +1,13 @@
 """`mbrax eval`: the saved controller runs without learning, and writes a video."""
 
+import contextlib
+import io
 import json
+import shutil
 
 import imageio.v2 as imageio
 import numpy as np
+import pytest
 from PIL import Image, ImageSequence
 
 from mbrax.cli import main
@@ -13,11 +17,21 @@ def cfg_dt(run_dir):
     return json.loads((run_dir / "config.json").read_text())["task_spec"]["dt"]
 
 
-def test_eval_reports_returns_and_writes_a_gif(tiny_run_copy, capsys):
-    out = tiny_run_copy
+@pytest.fixture(scope="module")
+def video_eval(tiny_run_dir, tmp_path_factory):
+    """One `mbrax eval --video` of a copy of the tiny run (every eval compiles its planner):
+    the run directory, what it printed and the buffer before it."""
+    out = tmp_path_factory.mktemp("eval") / "run"
+    shutil.copytree(tiny_run_dir, out)
     buffer_before = (out / "buffer.npz").read_bytes()
-    assert main(["eval", str(out), "--episodes", "2", "--video"]) == 0
-    text = capsys.readouterr().out
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        assert main(["eval", str(out), "--episodes", "2", "--seed", "7", "--video"]) == 0
+    return out, text.getvalue(), buffer_before
+
+
+def test_eval_reports_returns_and_writes_a_gif(video_eval):
+    out, text, buffer_before = video_eval
     assert "over 2 episodes" in text
     summary = json.loads((out / "eval.json").read_text())
     assert len(summary["returns"]) == 2 and np.isfinite(summary["mean"])
@@ -33,10 +47,11 @@ def test_eval_reports_returns_and_writes_a_gif(tiny_run_copy, capsys):
     assert (out / "buffer.npz").read_bytes() == buffer_before  # nothing learned or added
 
 
-def test_eval_same_seed_same_returns(tiny_run_copy, capsys):
-    assert main(["eval", str(tiny_run_copy), "--episodes", "1", "--seed", "7"]) == 0
-    first = json.loads((tiny_run_copy / "eval.json").read_text())["returns"]
-    assert main(["eval", str(tiny_run_copy), "--episodes", "1", "--seed", "7"]) == 0
+def test_eval_same_seed_same_returns(video_eval, tiny_run_copy):
+    """A second eval with the seed of the one above (in a fresh copy of the run, without the
+    video, which only renders the first episode afterwards) gives the same returns."""
+    first = json.loads((video_eval[0] / "eval.json").read_text())["returns"]
+    assert main(["eval", str(tiny_run_copy), "--episodes", "2", "--seed", "7"]) == 0
     assert json.loads((tiny_run_copy / "eval.json").read_text())["returns"] == first
 
 

@@ -36,10 +36,9 @@ import numpy as np
 from mbrax import acting
 from mbrax.acting import Actor, NonFiniteObservation, actor, uniform_actor  # noqa: F401
 from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init
-from mbrax.models.ensemble import EnsembleParams, ModelConfig, make_model, member
+from mbrax.models.build import build_model
+from mbrax.models.ensemble import EnsembleParams, ModelConfig, member
 from mbrax.models.fit import FitConfig, FitResult, fit
-from mbrax.models.gp_dynamics import GPDynamics
-from mbrax.models.physics_model import physics_dynamics, read_params
 from mbrax.planners.config import PlannerConfig, build_planner
 from mbrax.rollout import METHODS, model_objective, oracle_objective
 from mbrax.safety.barriers import task_barrier
@@ -152,7 +151,9 @@ class PETS:
         spec = self.spec
         self.planner = build_planner(cfg.planner, spec)
         key, k_init = jax.random.split(jax.random.PRNGKey(seed))
-        self.model, params = _build_model(task, cfg, k_init)
+        self.model, params = build_model(task, cfg.model, cfg.ensemble, k_init,
+                                         gp_points=cfg.gp_points,
+                                         physics_params=cfg.physics_params)  # fmt: skip
         buffer = buffer_init(cfg.episodes * spec.episode_len, spec.obs_dim, spec.act_dim)
         self.state = PETSState(params, jnp.arange(cfg.members_used, dtype=jnp.int32), buffer,
                                key, jnp.zeros((), jnp.int32))  # fmt: skip
@@ -386,20 +387,3 @@ class PETS:
             "episode_s": time.perf_counter() - t0,
             **(ep.safety or {}),
         }
-
-
-def _build_model(task, cfg: PETSConfig, key):
-    """The model the planner plans through and its first params (member axis first)."""
-    spec = task.spec
-    if cfg.model == "gp":
-        model = GPDynamics(spec.obs_dim, spec.act_dim, cfg.gp_points)
-        return model, model.init()
-    if cfg.model == "physics":
-        if not isinstance(task, Task):
-            raise ValueError(f"the physics model needs a built-in pure-JAX task; "
-                             f"'{spec.name}' is a Gymnasium id")  # fmt: skip
-        model = physics_dynamics(task)
-        values = None if cfg.physics_params is None else read_params(cfg.physics_params, task)
-        return model, model.params(values)
-    model = make_model(cfg.ensemble, spec.obs_dim, spec.act_dim)
-    return model, model.init(key)

@@ -17,9 +17,10 @@ import sys
 from mbrax.cli.common import UsageError, _parse
 from mbrax.cli.datasets import ExportArgs, FitModelArgs, export_run, fit_model_cmd
 from mbrax.cli.evaluate import DiagnoseArgs, EvalArgs, diagnose_run, eval_run
+from mbrax.cli.ilqr import ILQRArgs, train_ilqr
 from mbrax.cli.pilco import PILCOArgs, train_pilco
 from mbrax.cli.sysid import SysidArgs, sysid_cmd
-from mbrax.cli.train import ALGOS, ILQRArgs, TrainArgs, train, train_ilqr
+from mbrax.cli.train import ALGOS, TrainArgs, train
 
 
 def list_tasks() -> None:

@@ -18,7 +18,8 @@ from collections.abc import Callable, Sequence
 
 from mbrax.planners.cem import CEMState, cem
 from mbrax.planners.icem import ICEMState, colored_noise, icem
-from mbrax.planners.ilqr import ILQRMPC, ILQRInfo, ILQRMPCState, ilqr, ilqr_mpc
+from mbrax.planners.ilqr import ILQRInfo, ilqr
+from mbrax.planners.ilqr_mpc import ILQRMPC, ILQRMPCState, ilqr_mpc
 from mbrax.planners.lqr import dlqr, linearize, tvlqr
 from mbrax.planners.mppi import MPPIState, mppi
 from mbrax.planners.random_shooting import RandomShootingState, random_shooting

@@ -223,3 +223,15 @@ def update_best(
         ret=jnp.where(better, returns[i], best.ret),
         violations=jnp.where(better, violations[i], best.violations),
     )
+
+
+def parse_bounds(low, high, act_dim: int):
+    """Bounds as float numpy [A] arrays (±inf when absent) and whether any is finite."""
+    lo = np.full(act_dim, -np.inf) if low is None else np.asarray(low, np.float64)
+    hi = np.full(act_dim, np.inf) if high is None else np.asarray(high, np.float64)
+    lo, hi = np.broadcast_to(lo, (act_dim,)).copy(), np.broadcast_to(hi, (act_dim,)).copy()
+    if lo.shape != (act_dim,) or hi.shape != (act_dim,):
+        raise ValueError(f"low and high must be scalars or have shape ({act_dim},)")
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
+        raise ValueError(f"low must be <= high elementwise, got low={lo} and high={hi}")
+    return lo, hi, bool(np.any(np.isfinite(lo)) or np.any(np.isfinite(hi)))

@@ -1,4 +1,5 @@
-"""Iterative LQR (iLQR) with control limits, and a receding-horizon (MPC) wrapper.
+"""Iterative LQR (iLQR) with control limits and state constraints (MPC over it:
+:mod:`mbrax.planners.ilqr_mpc`).
 
 iLQR (Li & Todorov 2004, "Iterative linear quadratic regulator design for nonlinear biological
 movement systems") minimises
@@ -33,8 +34,7 @@ which stays positive definite even where ``f_u`` loses rank. ``k, K`` come from 
 terms, the value update from the plain ones. When ``Q̃_uu`` is not positive definite at some step
 or no step size decreases the cost, ``μ`` is multiplied by ``reg_factor`` and the iteration
 repeats from the same trajectory; after an accepted step ``μ`` is divided by it (floored at
-``reg_min``). The solve gives up (returns the best trajectory so far) once ``μ > reg_max``.
-This is a plain multiplicative schedule, not the paper's quadratic one.
+``reg_min``; multiplicative, not quadratic). Past ``μ > reg_max`` it returns the best so far.
 
 Control limits (Tassa, Mansard & Todorov 2014, "Control-limited differential dynamic
 programming"): the feedforward solves the box QP
@@ -71,10 +71,6 @@ Usage::
     solve = jax.jit(ilqr(dynamics=task.dynamics, cost=cost, horizon=50, act_dim=1,
                          low=[-1.0], high=[1.0]))
     xs, us, info = solve(x0, jnp.zeros((50, 1)))   # xs[H+1, S], us[H, A]
-
-    mpc = ilqr_mpc(dynamics=task.dynamics, cost=cost, horizon=30, act_dim=1, low=[-1.0],
-                   high=[1.0], iterations=3)
-    u, state, info = mpc.step(mpc.init(), x)     # scan-able over an episode
 """
 
 from __future__ import annotations
@@ -87,7 +83,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from mbrax.planners._common import check_float, check_int, check_plan_state, shift
+from mbrax.planners._common import check_float, check_int, check_plan_state, parse_bounds
 from mbrax.planners.box_qp import _box_qp
 from mbrax.types import Array
 
@@ -103,24 +99,6 @@ class ILQRInfo(NamedTuple):
     converged: Array  # bool: stopped by the tolerance (not by the iteration cap or reg_max)
     reg: Array  # regularisation μ at exit
     violation: Array = 0.0  # max over the trajectory of max(0, -h(x_t)) (0 without constraints)
-
-
-class ILQRMPCState(NamedTuple):
-    """Warm start of the receding-horizon solver."""
-
-    us: Array  # [H, A] previous solution shifted one step (last control repeated)
-    reg: Array  # [] regularisation to start the next solve with
-
-
-class ILQRMPC(NamedTuple):
-    """Receding-horizon iLQR: ``init(us=None) -> state``, ``step(state, x) -> (u[A], state, info)``.
-
-    ``solve(x0, u_init, reg=None) -> (xs, us, info)`` is the underlying trajectory optimiser.
-    """
-
-    init: Callable[..., ILQRMPCState]
-    step: Callable[[ILQRMPCState, Array], tuple[Array, ILQRMPCState, ILQRInfo]]
-    solve: Callable[..., tuple[Array, Array, ILQRInfo]]
 
 
 class _Derivs(NamedTuple):
@@ -146,18 +124,6 @@ class _Carry(NamedTuple):
     mu: Array  # [] regularisation
     i: Array  # [] int32 iterations run
     converged: Array  # [] bool
-
-
-def _parse_bounds(low, high, act_dim: int):
-    """Bounds as float numpy [A] arrays (±inf when absent) and whether any is finite."""
-    lo = np.full(act_dim, -np.inf) if low is None else np.asarray(low, np.float64)
-    hi = np.full(act_dim, np.inf) if high is None else np.asarray(high, np.float64)
-    lo, hi = np.broadcast_to(lo, (act_dim,)).copy(), np.broadcast_to(hi, (act_dim,)).copy()
-    if lo.shape != (act_dim,) or hi.shape != (act_dim,):
-        raise ValueError(f"low and high must be scalars or have shape ({act_dim},)")
-    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
-        raise ValueError(f"low must be <= high elementwise, got low={lo} and high={hi}")
-    return lo, hi, bool(np.any(np.isfinite(lo)) or np.any(np.isfinite(hi)))
 
 
 def ilqr(
@@ -232,7 +198,7 @@ def ilqr(
         raise ValueError(f"line_search must be a non-empty sequence in (0, 1], got {line_search}")
     if reg_type not in ("state", "control"):
         raise ValueError(f"reg_type must be 'state' or 'control', got {reg_type!r}")
-    lo_np, hi_np, bounded = _parse_bounds(low, high, act_dim)
+    lo_np, hi_np, bounded = parse_bounds(low, high, act_dim)
     if qp_iterations is None:
         qp_iterations = 0 if act_dim == 1 else 2 * act_dim + 4
     qp_iterations = check_int("qp_iterations", qp_iterations, minimum=0)
@@ -430,71 +396,4 @@ def ilqr(
     return solve
 
 
-def ilqr_mpc(
-    *,
-    dynamics: Callable[[Array, Array], Array],
-    cost: Callable[[Array, Array], Array],
-    final_cost: Callable[[Array], Array] | None = None,
-    horizon: int,
-    act_dim: int,
-    low: float | Sequence[float] | Array | None = None,
-    high: float | Sequence[float] | Array | None = None,
-    iterations: int = 5,
-    **kwargs,
-) -> ILQRMPC:
-    """Receding-horizon iLQR: re-solve from each measured state, warm-started by the shifted plan.
-
-    Takes the arguments of :func:`ilqr` (``iterations`` is the per-step budget, default 5).
-    ``step(state, x)`` solves from ``x`` starting at ``state.us`` and regularisation
-    ``state.reg``, returns the first control of the solution, and the new state holds the
-    solution shifted one step (last control repeated) and ``min(μ_exit, reg_init)`` (floored at
-    ``reg_min``), so a hard previous step keeps its damping but never starts above ``reg_init``.
-    ``init(us=None)`` starts from ``us[H, A]`` or, by default, the bounds' midpoint (zero when
-    unbounded); from an exactly symmetric state (a pole at rest hanging down) that guess has a
-    zero gradient, so real use relies on a little state noise or a symmetry-breaking ``us``.
-    All pure, so an episode can run inside ``lax.scan``::
-
-        def body(carry, _):
-            x, s = carry
-            u, s, info = mpc.step(s, x)
-            return (dynamics(x, u), s), u
-
-    Costs: with the cart-pole's true dynamics a quadratic cost on ``[p, v, theta - pi, omega]``
-    (angle not wrapped) or with ``2 (1 + cos theta)`` swings up and balances at horizon 40 and
-    5 iterations per step (benchmarks/ilqr_cartpole.py); ``-task.reward`` also works but is
-    weaker, its gradient vanishing far from upright.
-    """
-    solve = ilqr(
-        dynamics=dynamics,
-        cost=cost,
-        final_cost=final_cost,
-        horizon=horizon,
-        act_dim=act_dim,
-        low=low,
-        high=high,
-        iterations=iterations,
-        **kwargs,
-    )
-    reg_init = float(kwargs.get("reg_init", 1.0))
-    reg_min = float(kwargs.get("reg_min", 1e-6))
-    lo_np, hi_np, _ = _parse_bounds(low, high, act_dim)
-    mid = np.where(np.isfinite(lo_np) & np.isfinite(hi_np), (lo_np + hi_np) / 2, 0.0)
-    mid = np.clip(mid, lo_np, hi_np)
-
-    def init(us: Array | None = None) -> ILQRMPCState:
-        if us is None:
-            us = jnp.broadcast_to(jnp.asarray(mid, jnp.float32), (horizon, act_dim))
-        check_plan_state("us", us, horizon, act_dim)
-        us = jnp.asarray(us)
-        return ILQRMPCState(us=us, reg=jnp.asarray(reg_init, us.dtype))
-
-    def step(state: ILQRMPCState, x: Array):
-        _, us, info = solve(x, state.us, state.reg)
-        reg = jnp.clip(info.reg, reg_min, reg_init).astype(state.reg.dtype)
-        new_state = ILQRMPCState(us=shift(us).astype(state.us.dtype), reg=reg)
-        return us[0], new_state, info
-
-    return ILQRMPC(init=init, step=step, solve=solve)
-
-
-__all__ = ["ILQRInfo", "ILQRMPC", "ILQRMPCState", "ilqr", "ilqr_mpc"]
+__all__ = ["ILQRInfo", "ilqr"]

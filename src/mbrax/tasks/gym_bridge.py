@@ -235,7 +235,7 @@ class JaxTaskEnv(gymnasium.Env):
 
 def make_builtin_jax_env(task_name: str, render_mode: str | None = None, **options) -> JaxTaskEnv:
     """Gymnasium entry point: the built-in task ``task_name`` (built with ``options``)."""
-    from mbrax.tasks import BUILTIN_TASKS  # lazily: mbrax.tasks imports this module
+    from mbrax.tasks.registry import BUILTIN_TASKS
 
     if task_name not in BUILTIN_TASKS:
         raise _unknown_task(task_name)
@@ -249,7 +249,7 @@ def register_jax_tasks_with_gymnasium() -> list[str]:
     the given options. The ids set no ``max_episode_steps``: the environment truncates itself at
     its task's ``episode_len``, which may depend on the options. Returns the ids.
     """
-    from mbrax.tasks import BUILTIN_TASKS  # lazily: mbrax.tasks imports this module
+    from mbrax.tasks.registry import BUILTIN_TASKS
 
     ids = []
     for name in sorted(BUILTIN_TASKS):

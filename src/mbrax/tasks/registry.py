@@ -1,0 +1,40 @@
+"""The built-in pure-JAX tasks by name."""
+
+from __future__ import annotations
+
+from mbrax.tasks.base import Task
+from mbrax.tasks.car import car_obstacles
+from mbrax.tasks.cartpole import cartpole_swingup
+from mbrax.tasks.cartpole_track import cartpole_track, cartpole_track_terminal
+from mbrax.tasks.pendulum import pendulum_swingup
+from mbrax.tasks.rally import rally_task
+from mbrax.tasks.wall import wall_task
+
+# name -> factory(**options) -> Task. Options every factory takes: process_noise, obs_noise and
+# heteroskedastic (process noise on the velocities, proportional to the angular speed).
+BUILTIN_TASKS = {
+    "car-obstacles": car_obstacles,
+    "cartpole-swingup": cartpole_swingup,
+    "cartpole-track": cartpole_track,
+    "cartpole-track-terminal": cartpole_track_terminal,
+    "pendulum-swingup": pendulum_swingup,
+    "rally": rally_task,
+    "wall": wall_task,
+}
+
+
+def make(
+    name: str,
+    *,
+    process_noise: float = 0.0,
+    obs_noise: float = 0.0,
+    heteroskedastic: bool = False,
+) -> Task:
+    """Build a built-in pure-JAX task by name (see :data:`BUILTIN_TASKS`)."""
+    if name not in BUILTIN_TASKS:
+        raise ValueError(
+            f"unknown task '{name}'; built-in tasks: {', '.join(sorted(BUILTIN_TASKS))}"
+        )
+    return BUILTIN_TASKS[name](
+        process_noise=process_noise, obs_noise=obs_noise, heteroskedastic=heteroskedastic
+    )

@@ -109,8 +109,10 @@ def test_policy_search_lowers_the_predicted_cost_and_particles_agree(run_dir):
     # a wide cost: in 0.8 s the pole cannot come near the top, and the 0.25 m cost is flat there
     cfg = PILCOConfig(trials=2, controller="linear", optimizer="adam", policy_iterations=10,
                       gp_iterations=10, width=1.0)  # fmt: skip
+    # the GP of the CLI run's random trial (saved), searched from another seed's controller
     agent = PILCO(task, cfg, seed=1)
-    agent.add(agent.apply(random=True))
+    saved = np.load(run_dir / "pilco.npz")
+    agent.X, agent.Y = saved["X"][:H], saved["Y"][:H]
     agent.fit_model()
     with jax.enable_x64(True):
         before = agent.predicted_cost()

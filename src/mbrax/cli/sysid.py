@@ -44,11 +44,9 @@ def sysid_cmd(args: SysidArgs) -> dict:
     from mbrax.models import physics
     from mbrax.models.physics_model import task_params
 
-    if args.task not in tasks.BUILTIN_TASKS:
-        raise UsageError(f"unknown task '{args.task}'; built-in tasks: "
-                         f"{', '.join(sorted(tasks.BUILTIN_TASKS))}")  # fmt: skip
-    task = tasks.make(args.task, process_noise=args.process_noise)
-    if not task.free_params:
+    known = args.task in tasks.BUILTIN_TASKS
+    task = tasks.make(args.task, process_noise=args.process_noise) if known else None
+    if task is None or not task.free_params:
         with_physics = [n for n in sorted(tasks.BUILTIN_TASKS) if tasks.make(n).free_params]
         raise UsageError(f"sysid supports the built-in tasks with a physical model "
                          f"({', '.join(with_physics)}); got '{args.task}'")  # fmt: skip

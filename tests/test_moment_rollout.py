@@ -21,7 +21,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbrax.models.controllers import LinearController, rbf_init, sin_squash_moments
 from mbrax.models.gp import make_gp
 from mbrax.moment_rollout import (
     PILCOProblem,
@@ -35,6 +34,7 @@ from mbrax.moment_rollout import (
     propagate_mm,
     propagate_particles,
 )
+from mbrax.policies.controllers import LinearController, rbf_init, sin_squash_moments
 
 N_MC = 200_000
 Z = 5.0  # standard errors

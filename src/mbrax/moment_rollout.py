@@ -18,15 +18,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mbrax.models.controllers import (
+from mbrax.models.gp import GPParams, _se_kernel, gp_predict
+from mbrax.models.moment_matching import moment_match, pair_weights
+from mbrax.policies.controllers import (
     LinearController,
     RBFController,
     _rbf_gp,
     sin_squash_moments,
     trig_moments,
 )
-from mbrax.models.gp import GPParams, _se_kernel, gp_predict
-from mbrax.models.moment_matching import moment_match, pair_weights
 from mbrax.types import Array
 
 # --------------------------------------------------------------------------------------------

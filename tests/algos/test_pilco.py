@@ -63,8 +63,8 @@ def run_dir(tmp_path_factory):
 
 
 def test_train_pilco_writes_the_run_directory(run_dir):
-    from mbrax.models.controllers import LinearController
     from mbrax.models.moment_matching import pair_weights
+    from mbrax.policies.controllers import LinearController
 
     cfg = json.loads((run_dir / "config.json").read_text())
     assert cfg["algo"] == "pilco" and cfg["task_spec"]["dt"] == 0.1

@@ -102,3 +102,20 @@ def test_normalizer_ignores_masked_rows_and_constant_dims():
 def test_capacity_must_be_positive():
     with pytest.raises(ValueError, match="capacity"):
         buffer_init(0, 2, 1)
+
+
+def test_grow_keeps_the_transitions_oldest_first():
+    from mbrax.data.buffer import buffer_grow
+
+    buf = buffer_init(4, 1, 1)
+    for t in range(6):  # a ring of 4 that wrapped: it holds steps 2, 3, 4, 5
+        one = Transition(jnp.full((1, 1), t, jnp.float32), jnp.zeros((1, 1)), jnp.zeros(1),
+                         jnp.zeros((1, 1)), jnp.zeros(1, bool), jnp.zeros(1, bool),
+                         jnp.zeros(1, jnp.int32))  # fmt: skip
+        buf = buffer_add(buf, one)
+    big = buffer_grow(buf, 7)
+    assert big.capacity == 7 and int(big.size) == 4 and int(big.ptr) == 4
+    np.testing.assert_array_equal(np.asarray(big.data.obs[:4, 0]), [2, 3, 4, 5])
+    assert np.all(np.asarray(big.data.episode[4:]) == -1)  # the rest is empty
+    with pytest.raises(ValueError, match="cannot shrink"):
+        buffer_grow(buf, 3)

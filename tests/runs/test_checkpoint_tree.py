@@ -11,6 +11,7 @@ import pytest
 from mbrax import tasks
 from mbrax.algos.pets import PETS, PETSConfig
 from mbrax.cli import main
+from mbrax.cli.train import _identity
 from mbrax.models import ModelConfig
 from mbrax.runs.checkpoint import (
     CheckpointError,
@@ -75,7 +76,8 @@ def test_resume_refuses_a_checkpoint_of_another_structure_by_name(tmp_path, caps
 
 
 def header_hash(out):
-    return config_hash(json.loads((out / "config.json").read_text()))
+    """The run's identity hash, as `train` computes it from its config."""
+    return config_hash(_identity(json.loads((out / "config.json").read_text())))
 
 
 def test_the_loop_is_a_function_of_its_state():

@@ -119,3 +119,24 @@ def test_checkpoint_header_records_the_rows(reference):
     with np.load(reference / LATEST) as z:
         header = json.loads(z["__header__"].tobytes().decode())
     assert header["episode"] == 4 and len(header["rows"]) == 4
+
+
+def test_resume_with_more_episodes_extends_a_finished_run(tmp_path, reference, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    for p in reference.iterdir():
+        (out / p.name).write_bytes(p.read_bytes())
+    assert main(["train", "pets", "--resume", str(out), "--episodes", "5"]) == 0
+    rows, ref = metrics(out), metrics(reference)
+    same_rows(rows[:4], ref)  # the finished episodes are kept as they were
+    assert rows[4]["episode"] == "5" and int(rows[4]["env_steps"]) == 5 * 200
+    assert np.isfinite(float(rows[4]["return"]))
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["pets"]["episodes"] == 5 and cfg["args"]["episodes"] == 5
+    # the buffer grew to hold the fifth episode, after the four restored ones
+    with np.load(out / "buffer.npz") as z:
+        assert z["data_obs"].shape[0] == 5 * 200 and int(z["size"]) == 5 * 200
+    capsys.readouterr()
+    assert main(["train", "pets", "--resume", str(out), "--episodes", "3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "it has 5 already" in err[0]

@@ -23,6 +23,7 @@ argument, so refitting does not recompile.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -193,8 +194,15 @@ def _evaluate(episode, model, params, key, n: int):
     return rets, path, one_step_error(model, params, path)
 
 
+@functools.lru_cache(maxsize=4)
+def _made(cfg: DaggerConfig):
+    """:func:`make` once per config, so both methods of :func:`compare` share its compiled
+    episode and exploration functions."""
+    return make(cfg)
+
+
 def _setup(cfg: DaggerConfig):
-    task, model, fit_cfg, explore, episode = make(cfg)
+    task, model, fit_cfg, explore, episode = _made(cfg)
     key = jax.random.PRNGKey(cfg.seed)
     k_init, k_explore, k_eval, k_loop = jax.random.split(key, 4)
     params0 = model.init(k_init)

@@ -49,7 +49,6 @@ import optax
 
 from mbrax import acting
 from mbrax.acting import actor
-from mbrax.models.controllers import linear_init, rbf_init
 from mbrax.models.gp import GPParams, fit_gp
 from mbrax.models.moment_matching import pair_weights
 from mbrax.models.sparse_gp import fit_sparse_gp, greedy_subset
@@ -64,6 +63,7 @@ from mbrax.moment_rollout import (
     saturating_cost,
 )
 from mbrax.optim import minimise
+from mbrax.policies.controllers import linear_init, rbf_init
 from mbrax.tasks.base import Task
 
 # --------------------------------------------------------------------------------------------

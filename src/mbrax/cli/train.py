@@ -32,8 +32,9 @@ class TrainArgs:
     task: str = "cartpole-swingup"
     """built-in task (see `mbrax tasks`) or a Gymnasium id with a registered reward"""
     seed: int = 0
-    episodes: int = PETSConfig.episodes
-    """real episodes, the random seed episodes included"""
+    episodes: int | None = None
+    """real episodes, the random seed episodes included (default 15); with --resume, continue
+    the run up to this many (more than it was started with extends it)"""
     seed_episodes: int = PETSConfig.seed_episodes
     out: Path | None = None
     """run directory (default: runs/<algo>-<task>-<time>)"""
@@ -142,7 +143,7 @@ def _pets_config(args: TrainArgs):
 
     try:
         return PETSConfig(
-            episodes=args.episodes,
+            episodes=PETSConfig.episodes if args.episodes is None else args.episodes,
             seed_episodes=args.seed_episodes,
             model=args.model,
             gp_points=args.gp_points,
@@ -207,6 +208,15 @@ _NEW_ARGS = {"violation_penalty": PlannerConfig.violation_penalty, "safety": Saf
              "safety_gamma": SafetyConfig.gamma, "safety_margin": SafetyConfig.kappa}  # fmt: skip
 
 
+def _identity(resolved: dict) -> dict:
+    """What makes two runs the same run: the resolved config without its episode count (a run
+    resumed with more episodes is the same run, extended)."""
+    out = json.loads(json.dumps(resolved))
+    out["args"].pop("episodes", None)
+    out["pets"].pop("episodes", None)
+    return out
+
+
 def _drop_new_defaults(resolved: dict) -> None:
     args, pets = resolved["args"], resolved["pets"]
     for k, default in _NEW_ARGS.items():
@@ -234,7 +244,7 @@ def train(algo: str, args: TrainArgs) -> Path:
     import jax.numpy as jnp
 
     from mbrax.algos.pets import PETS, NonFiniteObservation
-    from mbrax.data.buffer import save_buffer
+    from mbrax.data.buffer import buffer_grow, buffer_init, save_buffer
     from mbrax.runs.checkpoint import (
         CheckpointError,
         config_hash,
@@ -247,6 +257,7 @@ def train(algo: str, args: TrainArgs) -> Path:
         append_metrics,
         plot_learning_curve,
         prepare_run_dir,
+        rewrite_config,
         rewrite_metrics,
         save_model,
         to_jsonable,
@@ -255,8 +266,13 @@ def train(algo: str, args: TrainArgs) -> Path:
     if algo not in ALGOS:
         raise UsageError(f"unknown algorithm '{algo}'; choose one of: {', '.join(ALGOS)}")
     resume_dir = args.resume
+    started_with = None  # the episodes a resumed run was started with, when extended
     if resume_dir is not None:
+        extend_to = args.episodes
         args = _stored_args(resume_dir)
+        started_with = _pets_config(args).episodes
+        if extend_to is not None:
+            args = dataclasses.replace(args, episodes=extend_to)
     cfg = _pets_config(args)
     task = _make_task(args)
     out = args.out or Path("runs") / f"{algo}-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
@@ -271,19 +287,29 @@ def train(algo: str, args: TrainArgs) -> Path:
                 "seed": args.seed, "args": to_jsonable(stored_args),
                 "pets": to_jsonable(cfg)}  # fmt: skip
     _drop_new_defaults(resolved)
-    run_hash = config_hash(resolved)
+    run_hash = config_hash(_identity(resolved))
     rows: list[dict] = []
     if resume_dir is not None:
         try:
             stored = json.loads((out / "config.json").read_text())
-            if config_hash(stored) != run_hash:
+            if config_hash(_identity(stored)) != run_hash:
                 raise UsageError(f"cannot resume {out}: its config.json does not match its run")
             arrays, header, _ = load_latest(out, run_hash, warn=lambda m: print(m,
                                             file=sys.stderr))  # fmt: skip
-            restored = restore_tree(pets.state, arrays, header.get("layout"))
-            pets.state = jax.tree.map(jnp.asarray, restored)
+            if header["episode"] > cfg.episodes:
+                raise UsageError(f"cannot resume {out} to {cfg.episodes} episodes: it has "
+                                 f"{header['episode']} already")  # fmt: skip
+            # the buffer holds the episodes the run was started with; it grows when extended
+            spec = task.spec
+            like = pets.state._replace(buffer=buffer_init(started_with * spec.episode_len,
+                                                          spec.obs_dim, spec.act_dim))  # fmt: skip
+            restored = jax.tree.map(jnp.asarray, restore_tree(like, arrays, header.get("layout")))
+            grown = buffer_grow(restored.buffer, pets.buffer.capacity)
+            pets.state = restored._replace(buffer=grown)
         except (CheckpointError, ValueError) as err:
             raise UsageError(f"cannot resume: {err}") from None
+        if stored != json.loads(json.dumps(resolved)):
+            rewrite_config(out, resolved)  # extended: the config now says how far it goes
         rows = header["rows"]
         rewrite_metrics(out, rows)  # drops a row of an episode whose checkpoint never landed
     else:

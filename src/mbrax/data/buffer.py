@@ -60,6 +60,17 @@ def buffer_add(buf: ReplayBuffer, batch: Transition) -> ReplayBuffer:
     )
 
 
+def buffer_grow(buf: ReplayBuffer, capacity: int) -> ReplayBuffer:
+    """The same transitions, oldest first, in a buffer of a larger ``capacity``."""
+    if capacity < buf.capacity:
+        raise ValueError(f"cannot shrink a buffer of {buf.capacity} to {capacity}")
+    n = int(buf.size)
+    order = (int(buf.ptr) - n + np.arange(n)) % buf.capacity
+    new = buffer_init(capacity, buf.data.obs.shape[-1], buf.data.action.shape[-1])
+    data = jax.tree.map(lambda d, old: d.at[:n].set(jnp.asarray(old)[order]), new.data, buf.data)
+    return ReplayBuffer(data, jnp.asarray(n, jnp.int32), jnp.asarray(n % capacity, jnp.int32))
+
+
 def valid_mask(buf: ReplayBuffer) -> Array:
     """[C] bool: which entries hold data."""
     return jnp.arange(buf.capacity) < buf.size

@@ -95,6 +95,12 @@ def prepare_run_dir(out: Path, config: dict) -> None:
     _atomic_write(cfg_path, (json.dumps(config, indent=2, sort_keys=True) + "\n").encode())
 
 
+def rewrite_config(out: Path, config: dict) -> None:
+    """Replace ``config.json`` atomically (a resumed run extended to more episodes)."""
+    text = json.dumps(config, indent=2, sort_keys=True) + "\n"
+    _atomic_write(out / "config.json", text.encode())
+
+
 def append_metrics(out: Path, row: dict) -> None:
     path = out / "metrics.csv"
     new = not path.exists()

@@ -35,7 +35,9 @@ class Task(NamedTuple):
     state_from_obs(obs[D]) -> x[S], the physical state of a noise-free observation (None when
     the observation does not determine it); ``system``, the name of its physical system in
     ``mbrax.models.physics`` (None: no physical model); ``free_params``, the physical
-    parameters identifiable from its data with the actuator gear known.
+    parameters identifiable from its data with the actuator gear known; ``barrier(obs) -> h[K]``,
+    what a safety filter should enforce when the constraints alone are not enough (None: the
+    constraints).
     """
 
     spec: TaskSpec
@@ -49,6 +51,7 @@ class Task(NamedTuple):
     state_from_obs: Callable[[Array], Array] | None = None
     system: str | None = None
     free_params: tuple[str, ...] = ()
+    barrier: Callable[[Array], Array] | None = None
 
 
 def rk4(f: Callable[[Array, Array], Array], x: Array, u: Array, dt: float, substeps: int) -> Array:
@@ -81,6 +84,7 @@ def make_task(
     state_from_obs: Callable[[Array], Array] | None = None,
     system: str | None = None,
     free_params: tuple[str, ...] = (),
+    barrier: Callable[[Array], Array] | None = None,
 ) -> Task:
     """Assemble a :class:`Task` from its physics.
 
@@ -133,4 +137,5 @@ def make_task(
         state_from_obs=state_from_obs,
         system=system,
         free_params=tuple(free_params),
+        barrier=barrier,
     )

@@ -8,7 +8,8 @@ also stay on the track, ``|p| <= TRACK``. The constraints are
 
 so a violation is the cart past either end. The swing-up pumps the cart back and forth, and with
 a bounded force a cart that is fast near an end cannot stop in time: a barrier on the position
-alone ignores that (see ``mbrax.safety.barriers.braking_barrier``).
+alone ignores that, so the task's ``barrier`` is the braking-distance one
+(:mod:`mbrax.tasks.barriers`).
 
 With ``terminate=True`` (the built-in ``cartpole-track-terminal``) the episode ends when the cart
 leaves the track: ``terminated`` is true on the first step with ``|p| > track``, and the data of
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from mbrax.tasks.barriers import cartpole_track_barrier
 from mbrax.tasks.base import Task
 from mbrax.tasks.cartpole import cartpole_swingup
 
@@ -49,7 +51,11 @@ def cartpole_track(
                             obs_noise=obs_noise, heteroskedastic=heteroskedastic,
                             init_noise=init_noise, substeps=substeps)  # fmt: skip
     constraints = lambda obs: cartpole_track_constraints(obs, track)
-    task = task._replace(spec=task.spec._replace(name="cartpole-track"), constraints=constraints)
+    task = task._replace(
+        spec=task.spec._replace(name="cartpole-track"),
+        constraints=constraints,
+        barrier=lambda obs: cartpole_track_barrier(obs, track),
+    )
     if not terminate:
         return task
     base_terminated, base_step, observe = task.terminated, task.step, task.observe

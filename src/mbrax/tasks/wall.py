@@ -12,13 +12,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from mbrax.tasks.barriers import braking_barrier
 from mbrax.tasks.base import Task, make_task
-from mbrax.types import TaskSpec
+from mbrax.types import Array, TaskSpec
 
 GOAL = 0.5
 WALL = 0.0
 EPS = 0.05
 MAX_ACCEL = 1.0
+WALL_A_BRAKE = 0.8 * MAX_ACCEL  # the deceleration full braking always gives (20 % spare)
 
 
 def wall_constraints(obs):
@@ -29,6 +31,11 @@ def wall_constraints(obs):
 def wall_reward(obs, action, next_obs):
     del obs
     return -((next_obs[0] - GOAL) ** 2) - 0.01 * jnp.sum(action**2)
+
+
+def wall_barrier(obs: Array, a_brake: float = WALL_A_BRAKE) -> Array:
+    """h[1] for the wall task: the braking distance at ``a_brake`` is kept from the wall."""
+    return braking_barrier(obs[0], obs[1], WALL - EPS, a_brake)[None]
 
 
 def wall_task(
@@ -61,4 +68,5 @@ def wall_task(
         obs_noise=obs_noise,
         noise_scale=(lambda x: jnp.array([0.0, 1.0]) * jnp.abs(x[1])) if heteroskedastic else None,
         constraints=wall_constraints,
+        barrier=wall_barrier,
     )

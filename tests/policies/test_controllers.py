@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbrax.models.controllers import (
+from mbrax.policies.controllers import (
     LinearController,
     controller_apply,
     linear_moments,

@@ -1,11 +1,45 @@
-"""Fixtures shared across the test files."""
+"""Fixtures shared across the test files, and the suite's compilation cache."""
 
+import hashlib
+import os
+import re
 import shutil
 from pathlib import Path
 
-import pytest
 
-from mbrax.cli import main
+def _cpu_flags() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown"
+    found = re.search(r"^flags\s*:(.*)$", text, re.M)
+    return " ".join(sorted(found.group(1).split())) if found else "unknown"
+
+
+# JAX's persistent compilation cache, set before JAX is imported (and inherited by the CLI runs
+# the tests start as subprocesses): the many tests that build the same small planners and
+# models then compile each executable once per suite instead of once per test. The directory is
+# named after this CPU's instruction-set flags, so an executable is never loaded on a CPU it was
+# not compiled for; XLA_FLAGS are part of JAX's cache key, so the numerics pass compiles its own.
+_CACHE = (
+    Path(__file__).resolve().parent.parent
+    / ".pytest_cache"
+    / ("jax-" + hashlib.sha256(_cpu_flags().encode()).hexdigest()[:12])
+)
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+# in case a plugin imported JAX before this file set the environment
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update(
+    "jax_persistent_cache_min_compile_time_secs",
+    float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+)
+
+from mbrax.cli import main  # noqa: E402
 
 # Files (or file::test) whose tests make test runs a second time on code generated for AVX only
 # (marker `numerics`): solvers and the tolerances derived for them, which must hold on any x86-64

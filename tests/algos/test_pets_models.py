@@ -10,7 +10,6 @@ import pytest
 from mbrax import acting, tasks
 from mbrax.algos.pets import PETS, PETSConfig, PlannerConfig
 from mbrax.cli import main
-from mbrax.models.gp_dynamics import GPDynamics
 from mbrax.models.physics_model import physics_dynamics, read_params, task_params
 from mbrax.rollout import model_objective, oracle_objective
 
@@ -65,37 +64,7 @@ def test_bad_physics_params_are_refused_in_one_line(tmp_path, capsys):
     assert code == 2 and len(err) == 1 and "no parameter file" in err[0]
 
 
-@pytest.fixture(scope="module")
-def pendulum_data():
-    task = tasks.make("pendulum-swingup")
-    act = acting.uniform_actor(task.spec.act_low, task.spec.act_high)
-    eps = [acting.episode(task, act, k).kept() for k in jax.random.split(jax.random.PRNGKey(0), 2)]
-    return task, eps
-
-
-def test_planning_through_a_gp_agrees_with_the_true_dynamics(pendulum_data):
-    task, (train, test) = pendulum_data
-    model = GPDynamics(task.spec.obs_dim, task.spec.act_dim, points=64)
-    params, idx = model.fit(train.obs, train.action, train.next_obs)
-    assert len(idx) == 64  # 200 points cut to the 64 chosen greedily
-    # one-step predictions on another episode: far better than predicting no change
-    p = jax.tree.map(lambda a: a[0], params)
-    pred = jax.vmap(lambda o, a: model.predict(p, o, a))(jnp.asarray(test.obs), test.action)
-    err = np.mean((np.asarray(pred.mean) - test.next_obs) ** 2)
-    still = np.mean((test.obs - test.next_obs) ** 2)
-    assert err < 0.01 * still, (err, still)
-    # the objective through the GP ranks action sequences as the true dynamics does
-    x0 = jnp.zeros(2)
-    acts = jax.random.uniform(jax.random.PRNGKey(1), (64, 20, 1), minval=-1.0, maxval=1.0)
-    gp_obj = model_objective(model, params, task.observe(x0), reward_fn=task.reward,
-                             method="mean", particles=1)  # fmt: skip
-    true_obj = oracle_objective(task.dynamics, task.observe, x0, reward_fn=task.reward)
-    r_gp, r_true = (np.asarray(f(jax.random.PRNGKey(2), acts)[0]) for f in (gp_obj, true_obj))
-    assert np.corrcoef(r_gp, r_true)[0, 1] > 0.95
-    np.testing.assert_allclose(r_gp, r_true, atol=0.05 * np.ptp(r_true))
-
-
-def test_pets_loop_through_a_gp():
+def test_pets_through_a_gp_fits_replans_and_agrees_with_the_true_dynamics():
     task = tasks.pendulum_swingup(episode_len=40)
     cfg = PETSConfig(episodes=3, seed_episodes=1, model="gp", gp_points=64,
                      propagation="mean", particles=1,
@@ -104,9 +73,27 @@ def test_pets_loop_through_a_gp():
     pets = PETS(task, cfg, seed=0)
     rows = [pets.run_episode() for _ in range(3)]
     assert [r["env_steps"] for r in rows] == [40, 80, 120]
-    # the GP was fit after the seed episode and again (to 64 of 80 points) after the first
-    # MPC one; its training error is that of noise-free data
+    # the GP was fit after the seed episode (40 points, padded to 64) and again after the
+    # first MPC one (80 points, 64 of them chosen greedily); its error is that of noise-free data
     assert rows[1]["fit_s"] > 0 and rows[2]["fit_s"] > 0
     assert all(r["model_holdout_loss"] < 1e-2 for r in rows[1:])
     assert pets.params.X.shape == (1, 64, 4)  # static: the planner compiled once
-    assert np.isfinite([r["return"] for r in rows]).all()
+    assert pets._compiled["episode_random=False"]._cache_size() == 1
+    model, params = pets.model, pets.params
+    # one-step predictions on an episode it never saw: far better than predicting no change
+    act = acting.uniform_actor(task.spec.act_low, task.spec.act_high)
+    test = acting.episode(task, act, jax.random.PRNGKey(9)).kept()
+    p = jax.tree.map(lambda a: a[0], params)
+    pred = jax.vmap(lambda o, a: model.predict(p, o, a))(jnp.asarray(test.obs), test.action)
+    err = np.mean((np.asarray(pred.mean) - test.next_obs) ** 2)
+    still = np.mean((test.obs - test.next_obs) ** 2)
+    assert err < 0.01 * still, (err, still)
+    # the objective through the GP ranks action sequences as the true dynamics does
+    x0 = jnp.zeros(2)
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (64, 10, 1), minval=-1.0, maxval=1.0)
+    gp_obj = model_objective(model, params, task.observe(x0), reward_fn=task.reward,
+                             method="mean", particles=1)  # fmt: skip
+    true_obj = oracle_objective(task.dynamics, task.observe, x0, reward_fn=task.reward)
+    r_gp, r_true = (np.asarray(f(jax.random.PRNGKey(2), acts)[0]) for f in (gp_obj, true_obj))
+    assert np.corrcoef(r_gp, r_true)[0, 1] > 0.95
+    np.testing.assert_allclose(r_gp, r_true, atol=0.05 * np.ptp(r_true))

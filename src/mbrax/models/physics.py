@@ -42,6 +42,7 @@ import jax.numpy as jnp
 
 from mbrax.tasks import cartpole as _cartpole
 from mbrax.tasks import pendulum as _pendulum
+from mbrax.tasks.base import rk4
 from mbrax.types import Array
 
 COULOMB_EPS = 1e-2  # velocity scale (rad/s or m/s) of the tanh-smoothed Coulomb friction
@@ -311,29 +312,17 @@ def step(
     h = dt / substeps
     f = lambda x: derivative(params, x, action)
 
-    a_coef = jnp.array([0.0, 0.5, 0.5, 1.0], jnp.result_type(x, float))
-    b_coef = jnp.array([1.0, 2.0, 2.0, 1.0], jnp.result_type(x, float)) / 6.0
-
-    def rk4(x, _):
-        # The four stages as a scan, so the dynamics appear once in the compiled graph
-        # (about half the compile time of the unrolled form, under jacfwd and vmap too).
-        def stage(carry, ab):
-            acc, k = carry
-            k = f(x + ab[0] * h * k)
-            return (acc + ab[1] * k, k), None
-
-        zero = jnp.zeros_like(x)
-        (acc, _), _ = jax.lax.scan(stage, (zero, zero), (a_coef, b_coef))
-        return x + h * acc, None
-
     def semi_implicit_euler(x, _):
         qd = x[nq:] + h * f(x)[nq:]
         return jnp.concatenate([x[:nq] + h * qd, qd]), None
 
-    one = rk4 if integrator == "rk4" else semi_implicit_euler
+    if integrator == "rk4":
+        # the stages rolled: identification differentiates through it, and compiles faster
+        return rk4(lambda x, a: derivative(params, x, a), x, action, dt, substeps,
+                   unroll_stages=False)  # fmt: skip
     if substeps == 1:
-        return one(x, None)[0]
-    x, _ = jax.lax.scan(one, x, None, length=substeps)
+        return semi_implicit_euler(x, None)[0]
+    x, _ = jax.lax.scan(semi_implicit_euler, x, None, length=substeps)
     return x
 
 

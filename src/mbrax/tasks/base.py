@@ -54,17 +54,35 @@ class Task(NamedTuple):
     barrier: Callable[[Array], Array] | None = None
 
 
-def rk4(f: Callable[[Array, Array], Array], x: Array, u: Array, dt: float, substeps: int) -> Array:
-    """Integrate dx/dt = f(x, u) over dt with ``substeps`` classical RK4 steps (u held)."""
+def rk4(
+    f: Callable[[Array, Array], Array], x: Array, u: Array, dt: float, substeps: int,
+    *, unroll_stages: bool = True,
+) -> Array:  # fmt: skip
+    """Integrate dx/dt = f(x, u) over dt with ``substeps`` classical RK4 steps (u held).
+
+    The one RK4 of mbrax (the tasks' simulators and the physics models use it). The four stages
+    are a ``lax.scan``; ``unroll_stages=False`` keeps it rolled, so ``f`` appears once in the
+    compiled graph (about half the compile time, under ``jacfwd`` and ``vmap`` too, for slower
+    steps: what identification wants), and the default unrolls it (the fastest steps, for
+    simulators and planners).
+    """
     h = dt / substeps
+    dtype = jnp.result_type(x, float)
+    a_coef = jnp.array([0.0, 0.5, 0.5, 1.0], dtype)
+    b_coef = jnp.array([1.0, 2.0, 2.0, 1.0], dtype) / 6.0
 
     def one(x, _):
-        k1 = f(x, u)
-        k2 = f(x + 0.5 * h * k1, u)
-        k3 = f(x + 0.5 * h * k2, u)
-        k4 = f(x + h * k3, u)
-        return x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4), None
+        def stage(carry, ab):
+            acc, k = carry
+            k = f(x + ab[0] * h * k, u)
+            return (acc + ab[1] * k, k), None
 
+        zero = jnp.zeros_like(x)
+        (acc, _), _ = jax.lax.scan(stage, (zero, zero), (a_coef, b_coef), unroll=unroll_stages)
+        return x + h * acc, None
+
+    if substeps == 1:
+        return one(x, None)[0]
     x, _ = jax.lax.scan(one, x, None, length=substeps)
     return x
 

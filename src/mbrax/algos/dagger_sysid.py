@@ -34,7 +34,8 @@ import numpy as np
 from mbrax import acting
 from mbrax.acting import actor
 from mbrax.data.buffer import buffer_add, buffer_init
-from mbrax.models.ensemble import DynamicsModel, EnsembleParams, ModelConfig, make_model, member
+from mbrax.models.base import one_step_error
+from mbrax.models.ensemble import EnsembleParams, ModelConfig, make_model, member
 from mbrax.models.fit import FitConfig, fit
 from mbrax.planners import make_planner
 from mbrax.rollout import model_objective
@@ -116,25 +117,15 @@ def make(cfg: DaggerConfig, task: Task | None = None):
     low, high = jnp.asarray(spec.act_low), jnp.asarray(spec.act_high)
     t_len = spec.episode_len
 
-    def _transitions(obs, acts, rews, next_obs, ep):
-        n = obs.shape[0]
-        return Transition(obs=obs, action=acts, reward=rews, next_obs=next_obs,
-                          terminated=jnp.zeros((n,), bool),
-                          truncated=jnp.arange(n) % t_len == t_len - 1,
-                          episode=ep)  # fmt: skip
-
     def _one_random(key):
         k_ep, k_act = jax.random.split(key)
         acts = jax.random.uniform(k_act, (t_len, spec.act_dim), minval=low, maxval=high)
-        trs = acting.episode(task, acting.sequence_actor(acts), k_ep).transitions
-        return trs.obs, trs.action, trs.reward, trs.next_obs
+        return acting.episode(task, acting.sequence_actor(acts), k_ep).transitions
 
     @jax.jit
     def _explore(keys):
-        o, a, r, o2 = jax.vmap(_one_random)(keys)
-        flat = lambda x: x.reshape((-1, *x.shape[2:]))
-        ep = jnp.repeat(jnp.arange(keys.shape[0], dtype=jnp.int32), t_len)
-        return _transitions(flat(o), flat(a), flat(r), flat(o2), ep)
+        trs = jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), jax.vmap(_one_random)(keys))
+        return trs._replace(episode=jnp.repeat(jnp.arange(keys.shape[0], dtype=jnp.int32), t_len))
 
     def explore(key, n_episodes: int) -> Transition:
         return _explore(jax.random.split(key, n_episodes))
@@ -154,24 +145,9 @@ def make(cfg: DaggerConfig, task: Task | None = None):
             return jnp.clip(a, low, high), ps, ()
 
         ep = acting.episode(task, actor(act, lambda k, obs: planner.init()), key)
-        trs = ep.transitions
-        return ep.ret, _transitions(trs.obs, trs.action, trs.reward, trs.next_obs,
-                                    jnp.zeros((t_len,), jnp.int32))  # fmt: skip
+        return ep.ret, ep.transitions
 
     return task, model, fit_cfg, explore, episode
-
-
-@jax.jit
-def _errors(mean_fn_out, next_obs):
-    return jnp.mean(jnp.sum((mean_fn_out - next_obs) ** 2, axis=-1))
-
-
-def one_step_error(model: DynamicsModel, params: EnsembleParams, batch: Transition) -> float:
-    """Mean squared one-step prediction error, ``mean_t |f(o_t, a_t) - o_{t+1}|^2``, in the
-    observation's units, over the transitions of ``batch``."""
-    p = member(params, 0)
-    pred = jax.vmap(lambda o, a: model.predict(p, o, a)[0])(batch.obs, batch.action)
-    return float(_errors(pred, batch.next_obs))
 
 
 def _concat(batches: list[Transition]) -> Transition:

@@ -36,8 +36,9 @@ import numpy as np
 from mbrax import acting
 from mbrax.acting import Actor, NonFiniteObservation, actor, uniform_actor  # noqa: F401
 from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init
+from mbrax.models.base import one_step_error
 from mbrax.models.build import build_model
-from mbrax.models.ensemble import EnsembleParams, ModelConfig, member
+from mbrax.models.ensemble import EnsembleParams, ModelConfig
 from mbrax.models.fit import FitConfig, FitResult, fit
 from mbrax.planners.config import PlannerConfig, build_planner
 from mbrax.rollout import METHODS, model_objective, oracle_objective
@@ -351,12 +352,10 @@ class PETS:
         n = int(self.buffer.size)
         d = jax.tree.map(lambda a: np.asarray(a)[:n], self.buffer.data)
         seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
-        fitted = int(self.buffer.size) > 0 and self.last_fit is not None
-        params, _ = self.model.fit(d.obs, d.action, d.next_obs, seed=seed,
-                                   init=self.params if fitted else None)  # fmt: skip
+        init = self.params if self.last_fit is not None else None  # the last fit's
+        params, _ = self.model.fit(d.obs, d.action, d.next_obs, seed=seed, init=init)
         self.set_model(params, [0])
-        pred = jax.jit(jax.vmap(lambda o, a: self.model.predict(member(params, 0), o, a).mean))
-        mse = float(np.mean(np.sum((np.asarray(pred(d.obs, d.action)) - d.next_obs) ** 2, -1)))
+        mse = one_step_error(self.model, params, d)  # on all the data (the GP saw a subset)
         return FitResult(np.asarray([mse]), np.asarray([0]), 0, mse, not np.isfinite(mse))
 
     def run_episode(self) -> dict:

@@ -80,6 +80,11 @@ def single(params: PyTree) -> PyTree:
     return jax.tree.map(lambda x: jnp.asarray(x)[None], params)
 
 
+def member(params: PyTree, e) -> PyTree:
+    """The params of member ``e`` (no member axis)."""
+    return jax.tree.map(lambda x: x[e], params)
+
+
 def n_members(params: PyTree) -> int:
     """E, the leading axis of every leaf."""
     return jax.tree.leaves(params)[0].shape[0]
@@ -88,3 +93,16 @@ def n_members(params: PyTree) -> int:
 def member_predictions(model: Model, params: PyTree, obs: Array, action: Array) -> Prediction:
     """Every member's prediction for one example (fields ``[E, ...]``)."""
     return jax.vmap(lambda p: model.predict(p, obs, action))(params)
+
+
+@jax.jit
+def _mean_squared(pred: Array, target: Array) -> Array:
+    return jnp.mean(jnp.sum((pred - target) ** 2, axis=-1))
+
+
+def one_step_error(model: Model, params: PyTree, batch) -> float:
+    """Mean squared one-step prediction error of member 0, ``mean_t |f(o_t, a_t) - o_{t+1}|^2``,
+    in the observation's units, over the transitions of ``batch`` (fields ``[T, ...]``)."""
+    p = member(params, 0)
+    pred = jax.vmap(lambda o, a: model.predict(p, o, a).mean)(batch.obs, batch.action)
+    return float(_mean_squared(pred, jnp.asarray(batch.next_obs)))

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from mbrax.data.normalizer import Normalizer
-from mbrax.models.base import Prediction, member_predictions, sample
+from mbrax.models.base import Prediction, member, member_predictions, sample  # noqa: F401
 from mbrax.types import Array, PRNGKey
 
 ACTIVATIONS = {"silu": jax.nn.silu, "relu": jax.nn.relu, "tanh": jnp.tanh, "elu": jax.nn.elu}
@@ -105,11 +105,6 @@ class DynamicsModel(NamedTuple):
     @property
     def has_termination(self) -> bool:
         return self.config.learn_termination
-
-
-def member(params: EnsembleParams, e) -> EnsembleParams:
-    """The params of member ``e`` (no member axis)."""
-    return jax.tree.map(lambda x: x[e], params)
 
 
 @functools.cache

@@ -48,17 +48,10 @@ class GPDynamics(NamedTuple):
     act_dim: int
     points: int = DEFAULT_POINTS
 
-    @property
-    def probabilistic(self) -> bool:
-        return True
-
-    @property
-    def has_reward(self) -> bool:
-        return False
-
-    @property
-    def has_termination(self) -> bool:
-        return False
+    # class attributes, not fields: what the model contract asks of every model
+    probabilistic = True
+    has_reward = False
+    has_termination = False
 
     def predict(
         self, p: GPModelParams, obs: Array, action: Array, *, key: PRNGKey | None = None
@@ -89,7 +82,8 @@ class GPDynamics(NamedTuple):
     ) -> tuple[GPModelParams, np.ndarray]:  # fmt: skip
         """Hyperparameters and posterior on the data (arrays ``[N, ...]``), padded or cut to
         ``points`` rows. Returns (params with the member axis, float32; the rows used).
-        ``init``: start the hyperparameters from these params (the last fit's)."""
+        ``init``: start the hyperparameters from these params (the last fit's); used when the
+        data fit in ``points`` (a greedy subset is chosen with a fit of its own)."""
         X = np.concatenate([np.asarray(obs), np.asarray(action)], axis=-1).astype(np.float64)
         Y = (np.asarray(next_obs) - np.asarray(obs)).astype(np.float64)
         n, m = X.shape[0], self.points

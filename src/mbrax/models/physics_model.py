@@ -45,17 +45,10 @@ class PhysicsDynamics(NamedTuple):
     dt: float
     substeps: int = 2
 
-    @property
-    def probabilistic(self) -> bool:
-        return False
-
-    @property
-    def has_reward(self) -> bool:
-        return False
-
-    @property
-    def has_termination(self) -> bool:
-        return False
+    # class attributes, not fields: what the model contract asks of every model
+    probabilistic = False
+    has_reward = False
+    has_termination = False
 
     def predict(self, p, obs: Array, action: Array, *, key: PRNGKey | None = None) -> Prediction:
         del key  # deterministic

@@ -92,11 +92,12 @@ def prepare_run_dir(out: Path, config: dict) -> None:
     if out.exists() and any(p.name in ("metrics.csv", "model.npz") for p in out.iterdir()):
         raise RunDirError(f"output directory {out} already holds run files; choose another --out")
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(cfg_path, (json.dumps(config, indent=2, sort_keys=True) + "\n").encode())
+    rewrite_config(out, config)
 
 
 def rewrite_config(out: Path, config: dict) -> None:
-    """Replace ``config.json`` atomically (a resumed run extended to more episodes)."""
+    """Write ``config.json`` atomically (a new run, or a resumed run extended to more
+    episodes)."""
     text = json.dumps(config, indent=2, sort_keys=True) + "\n"
     _atomic_write(out / "config.json", text.encode())
 

@@ -27,6 +27,8 @@ from mbrax.policies.controllers import (
     sin_squash_moments,
     trig_moments,
 )
+from mbrax.tasks.base import Task
+from mbrax.tasks.cartpole import POLE_LENGTH, cartpole_pilco_problem
 from mbrax.types import Array
 
 # --------------------------------------------------------------------------------------------
@@ -56,18 +58,18 @@ class PILCOProblem:
         return len(self.u_max)
 
 
-def cartpole_problem(width: float = 0.25, pole_length: float = 0.6) -> PILCOProblem:
-    """The cart-pole of :mod:`mbrax.tasks.cartpole`: x = [p, v, theta, omega], theta = pi up.
+def task_problem(task: Task, width: float) -> PILCOProblem:
+    """The PILCO problem a task carries (``task.pilco_problem``) for a cost width."""
+    hook = getattr(task, "pilco_problem", None)
+    if hook is None:
+        raise ValueError(f"PILCO needs a task with a PILCO problem (Task.pilco_problem); "
+                         f"'{task.spec.name}' has none")  # fmt: skip
+    return PILCOProblem(**hook(width))
 
-    z = [p, v, th, w, sin th, cos th]; the controller and the GP see [p, v, w, sin, cos] (and u);
-    the cost is the distance of the pole tip (p + l sin th, -l cos th) to (0, l), PILCO's.
-    """
-    ln = pole_length
-    return PILCOProblem(
-        state_dim=4, angles=(2,), policy_idx=(0, 1, 3, 4, 5), gp_idx=(0, 1, 3, 4, 5, 6),
-        u_max=(1.0,), cost_idx=(0, 4, 5), cost_target=(0.0, 0.0, -1.0),
-        cost_A=((1.0, ln, 0.0), (0.0, 0.0, -ln)), width=width,
-    )  # fmt: skip
+
+def cartpole_problem(width: float = 0.25, pole_length: float = POLE_LENGTH) -> PILCOProblem:
+    """The cart-pole's problem (:func:`mbrax.tasks.cartpole.cartpole_pilco_problem`)."""
+    return PILCOProblem(**cartpole_pilco_problem(width, pole_length))
 
 
 def augment(prob: PILCOProblem, x: Array) -> Array:

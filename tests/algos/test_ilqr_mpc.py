@@ -2,12 +2,14 @@
 
 import csv
 
+import jax
 import numpy as np
 import pytest
 
 from mbrax import tasks
 from mbrax.algos.ilqr_mpc import ILQRMPC, ILQRConfig
 from mbrax.cli import main
+from mbrax.tasks.pendulum import pendulum_swingup
 
 
 def _balanced(xs: np.ndarray, steps: int) -> dict:
@@ -59,6 +61,47 @@ def test_config_and_task_checks():
         ILQRConfig(horizon=0)
     with pytest.raises(ValueError, match="ilqr supports"):
         ILQRMPC(tasks.make_gym_task("Pendulum-v1"), ILQRConfig())
+
+
+def test_a_task_without_an_ilqr_cost_is_refused():
+    with pytest.raises(ValueError, match="iLQR cost"):
+        ILQRMPC(tasks.make("cartpole-swingup")._replace(ilqr_cost=None), ILQRConfig())
+
+
+def _same(a, b) -> bool:
+    """Two pytrees of one structure with bitwise equal leaves."""
+    (la, ta), (lb, tb) = jax.tree.flatten(a), jax.tree.flatten(b)
+    if ta != tb:
+        return False
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True))
+
+
+def test_iterate_is_a_function_of_the_state():
+    """Same state in, same state out, the input left as it was; the data buffer holds the
+    excitation run and every episode."""
+    cfg = ILQRConfig(model="identified", horizon=10, iterations=2, excitation_steps=60)
+    agent = ILQRMPC(pendulum_swingup(episode_len=30), cfg, seed=0)
+    s0 = agent.state
+    kept0 = jax.tree.map(np.array, s0)
+    s1, row1 = agent.iterate(s0)  # excitation, identification, episode
+    s1b, row1b = agent.iterate(s0)
+    kept1 = jax.tree.map(np.array, s1)
+    s2, row2 = agent.iterate(s1)  # refit on all data, episode
+    assert agent.state is s0
+    assert _same(s0, kept0) and _same(s1, kept1) and _same(s1, s1b)
+    timing = ("plan_ms", "fit_s", "episode_s")
+    assert {k: v for k, v in row1.items() if k not in timing} == {
+        k: v for k, v in row1b.items() if k not in timing
+    }
+    assert int(s1.data.size) == 60 + 30 and int(s2.data.size) == 60 + 2 * 30
+    assert (row1["env_steps"], row2["env_steps"], int(s2.episode)) == (90, 120, 2)
+    agent.state = s2
+    runs = agent.data
+    assert [us.shape[0] for _, us in runs] == [60, 30, 30]
+    assert all(xs.shape == (us.shape[0] + 1, 2) for xs, us in runs)
+    # consecutive transitions of a run chain: each next state is the next step's state
+    d = s2.data
+    np.testing.assert_array_equal(np.asarray(d.x)[61:90], np.asarray(d.x_next)[60:89])
 
 
 def test_train_ilqr_cli(tmp_path, capsys):

@@ -17,8 +17,11 @@ from mbrax.moment_rollout import (
     propagate_mm,
     propagate_particles,
     state_cost,
+    task_problem,
 )
 from mbrax.tasks.cartpole import cartpole_swingup
+from mbrax.tasks.cartpole_track import cartpole_track, cartpole_track_terminal
+from mbrax.tasks.pendulum import pendulum_swingup
 
 H = 8  # short trials keep compilation and running cheap
 # Adam and the linear controller compile faster than L-BFGS and the RBF network (the RBF
@@ -145,6 +148,49 @@ def test_policy_search_lowers_the_predicted_cost_and_particles_agree(run_dir):
     # the applied policy differs from random actions and keeps within the bounds
     tr = agent.apply()
     assert np.all(np.abs(tr.u) <= 1.0) and np.std(tr.u) > 1e-3
+
+
+def _same(a, b) -> bool:
+    """Two pytrees of one structure with bitwise equal leaves."""
+    (la, ta), (lb, tb) = jax.tree.flatten(a), jax.tree.flatten(b)
+    if ta != tb:
+        return False
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True))
+
+
+def test_iterate_is_a_function_of_the_state(run_dir):
+    """Same state in, same state out, the input left as it was (the CLI run's shapes and
+    options, so the compiled fit and search are reused)."""
+    cfg = PILCOConfig(trials=2, controller="linear", optimizer="adam", policy_iterations=10,
+                      gp_iterations=10, width=1.0)  # fmt: skip
+    agent = PILCO(cartpole_swingup(dt=0.1, episode_len=H), cfg, seed=0)
+    s0 = agent.state
+    kept0 = jax.tree.map(np.array, s0)
+    s1, row1 = agent.iterate(s0)  # the random trial
+    kept1 = jax.tree.map(np.array, s1)
+    s2, row2 = agent.iterate(s1)  # fit, search, trial
+    s2b, row2b = agent.iterate(s1)
+    assert agent.state is s0  # iterate leaves the object's state alone too
+    assert _same(s0, kept0) and _same(s1, kept1)
+    assert _same(s2, s2b)
+    timing = ("fit_s", "policy_s", "episode_s")
+    assert {k: v for k, v in row2.items() if k not in timing} == {
+        k: v for k, v in row2b.items() if k not in timing
+    }
+    assert int(s1.n) == H and int(s2.n) == 2 * H and int(s2.trial) == 2 and s1.gp is None
+    assert row1["episode"] == 1 and row2["episode"] == 2 and row2["env_steps"] == 2 * H
+    # the run on the object is the same iteration (same seed, same trials as the CLI run)
+    saved = np.load(run_dir / "pilco.npz")
+    np.testing.assert_array_equal(np.asarray(s2.X)[: 2 * H], saved["X"])
+    np.testing.assert_array_equal(np.asarray(s2.ctrl.W), saved["ctrl_W"])
+
+
+def test_the_pilco_problem_is_the_tasks():
+    assert task_problem(cartpole_swingup(), 0.3) == cartpole_problem(0.3)
+    assert task_problem(cartpole_track(), 0.3) == cartpole_problem(0.3)
+    for task in (pendulum_swingup(), cartpole_track_terminal()):
+        with pytest.raises(ValueError, match="needs a task with a PILCO problem"):
+            PILCO(task, PILCOConfig())
 
 
 @pytest.mark.parametrize(

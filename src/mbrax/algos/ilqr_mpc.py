@@ -18,7 +18,7 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -31,6 +31,7 @@ from mbrax.models import physics
 from mbrax.models.physics_model import SYSTEM_PARAMS, task_params
 from mbrax.planners import ilqr_mpc
 from mbrax.tasks.base import Task
+from mbrax.types import Array
 
 
 @dataclass(frozen=True)
@@ -57,121 +58,184 @@ class ILQRConfig:
             raise ValueError(f"unknown model '{self.model}'; choose true or identified")
 
 
-def _cost(system: str, cfg: ILQRConfig) -> Callable:
-    """Quadratic cost on the task's state, with the angle measured from upright (theta = pi)."""
-    if system == "cartpole":
+class IdentificationData(NamedTuple):
+    """The transitions so far (the excitation run, then every episode), in a buffer."""
 
-        def cost(x, u):
-            p, v, th, w = x[0], x[1], x[2], x[3]
-            upright = cfg.angle_weight * (th - jnp.pi) ** 2
-            speed = cfg.velocity_weight * (v**2 + w**2)
-            return cfg.position_weight * p**2 + upright + speed + cfg.action_weight * u[0] ** 2
-
-    else:
-
-        def cost(x, u):
-            th, w = x[0], x[1]
-            return (cfg.angle_weight * (th - jnp.pi) ** 2 + cfg.velocity_weight * w**2
-                    + cfg.action_weight * u[0] ** 2)  # fmt: skip
-
-    return cost
+    x: Array  # [capacity, S]
+    u: Array  # [capacity, A]
+    x_next: Array  # [capacity, S]
+    size: Array  # int32: transitions held
 
 
-class ILQRMPC:
-    """iLQR-MPC on a built-in task; :meth:`run_episode` is one step of the loop."""
+class ILQRMPCState(NamedTuple):
+    """Everything an iLQR-MPC run carries from one episode to the next."""
 
-    def __init__(self, task: Task, cfg: ILQRConfig, *, seed: int = 0):
-        name = task.spec.name
-        if getattr(task, "system", None) not in SYSTEM_PARAMS or not task.free_params:
-            raise ValueError(f"ilqr supports the pure-JAX tasks with a physical model "
-                             f"(cartpole-swingup, pendulum-swingup); got '{name}'")  # fmt: skip
-        self.task, self.cfg = task, cfg
-        self.true = task_params(task)
-        self.free = task.free_params
-        self.params = self.true._replace(
-            **{f: getattr(self.true, f) * cfg.guess_scale for f in self.free}
-        )
-        self.step_fn = physics.make_step(task.spec.dt, "rk4", cfg.substeps)
-        self.key = jax.random.PRNGKey(seed)
-        self.data: list[tuple[np.ndarray, np.ndarray]] = []  # (xs[T+1, S], us[T, A]) per run
-        self.episode = 0
-        self.env_steps = 0
-        self.last_fit: sysid.SysIdResult | None = None
-        self._episode_fn = self._build_episode()
+    key: Array  # the run's PRNG key
+    params: NamedTuple  # the model's physical parameters (the identified ones, or the guess)
+    data: IdentificationData
+    episode: Array  # int32: MPC episodes done
+    env_steps: Array  # int32: real transitions, the excitation run included
 
-    def _model_dynamics(self, params):
-        true, step = self.true, self.step_fn
 
+def _weights(cfg: ILQRConfig) -> dict[str, float]:
+    return {"position": cfg.position_weight, "angle": cfg.angle_weight,
+            "velocity": cfg.velocity_weight, "action": cfg.action_weight}  # fmt: skip
+
+
+def _episode_fn(task: Task, cfg: ILQRConfig, true: NamedTuple, step_fn: Callable) -> Callable:
+    """One MPC episode as a compiled function of (params, key) -> (return, xs, us)."""
+    weights = _weights(cfg)
+    cost = lambda x, u: task.ilqr_cost(x, u, weights)
+    final = lambda x: cfg.final_weight * cost(x, jnp.zeros(task.spec.act_dim))
+
+    def model(params):
         def f(x, u):  # the task's state layout in and out
-            return physics.to_task_state(true, step(params, physics.from_task_state(true, x), u))
+            return physics.to_task_state(true, step_fn(params, physics.from_task_state(true, x), u))
 
         return f
 
-    def _build_episode(self):
-        task, cfg = self.task, self.cfg
-        cost = _cost(task.system, cfg)
-        final = lambda x: cfg.final_weight * cost(x, jnp.zeros(task.spec.act_dim))
-        use_true = cfg.model == "true"
+    @jax.jit
+    def episode(params, key):
+        dynamics = task.dynamics if cfg.model == "true" else model(params)
+        mpc = ilqr_mpc(dynamics=dynamics, cost=cost, final_cost=final, horizon=cfg.horizon,
+                       act_dim=task.spec.act_dim, low=task.spec.act_low,
+                       high=task.spec.act_high, iterations=cfg.iterations)  # fmt: skip
 
-        @jax.jit
-        def episode(params, key):
-            dynamics = task.dynamics if use_true else self._model_dynamics(params)
-            mpc = ilqr_mpc(dynamics=dynamics, cost=cost, final_cost=final, horizon=cfg.horizon,
-                           act_dim=task.spec.act_dim, low=task.spec.act_low,
-                           high=task.spec.act_high, iterations=cfg.iterations)  # fmt: skip
+        def act(ms, k, obs, ts):  # iLQR plans from the true state
+            u, ms, _ = mpc.step(ms, ts.x)
+            return u, ms, ()
 
-            def act(ms, k, obs, ts):  # iLQR plans from the true state
-                u, ms, _ = mpc.step(ms, ts.x)
-                return u, ms, ()
+        act = actor(act, lambda k, obs: mpc.init())
+        ep = acting.episode(task, act, key)
+        return ep.ret, ep.x, ep.transitions.action
 
-            act = actor(act, lambda k, obs: mpc.init())
-            ep = acting.episode(task, act, key)
-            return ep.ret, ep.x, ep.transitions.action
+    return episode
 
-        return episode
 
-    def identify(self) -> sysid.SysIdResult:
-        x = np.concatenate([xs[:-1] for xs, _ in self.data])
-        x_next = np.concatenate([xs[1:] for xs, _ in self.data])
-        u = np.concatenate([us for _, us in self.data])
-        to_model = lambda a: physics.from_task_state(self.true, jnp.asarray(a))
-        data = sysid.transitions_dataset(to_model(x), jnp.asarray(u), to_model(x_next))
+def _append(data: IdentificationData, xs, us) -> IdentificationData:
+    """``data`` with one run's transitions (xs[T + 1, S], us[T, A]) appended (a new buffer,
+    grown when full)."""
+    n, k = int(data.size), len(us)
+    parts = []
+    for buf, rows in ((data.x, xs[:-1]), (data.u, us), (data.x_next, xs[1:])):
+        a = np.asarray(buf)
+        a = np.concatenate([a, np.zeros((max(n + k - len(a), 0), a.shape[1]), a.dtype)])
+        a[n : n + k] = rows
+        parts.append(jnp.asarray(a))
+    return IdentificationData(*parts, jnp.asarray(n + k, jnp.int32))
+
+
+class ILQRMPC:
+    """iLQR-MPC on a built-in task with a physical model and an iLQR cost.
+
+    The run's state is one value, ``self.state`` (an :class:`ILQRMPCState`); :meth:`iterate`
+    is one episode as a function of it, and ``params``, ``key``, ``episode``, ``env_steps``
+    and ``data`` (the runs so far as (xs, us) pairs) are views of it."""
+
+    def __init__(self, task: Task, cfg: ILQRConfig, *, seed: int = 0):
+        name = task.spec.name
+        if (getattr(task, "system", None) not in SYSTEM_PARAMS or not task.free_params
+                or getattr(task, "ilqr_cost", None) is None):  # fmt: skip
+            raise ValueError(f"ilqr supports the pure-JAX tasks with a physical model and an "
+                             f"iLQR cost (cartpole-swingup, pendulum-swingup, ...); got "
+                             f"'{name}'")  # fmt: skip
+        self.task, self.cfg = task, cfg
+        self.true = task_params(task)
+        self.free = task.free_params
+        params = self.true._replace(
+            **{f: getattr(self.true, f) * cfg.guess_scale for f in self.free}
+        )
+        self.step_fn = physics.make_step(task.spec.dt, "rk4", cfg.substeps)
+        x = jax.eval_shape(lambda k: task.reset(k)[0].x, jax.random.PRNGKey(0))
+        cap = cfg.excitation_steps + cfg.episodes * task.spec.episode_len
+        xbuf, ubuf = (jnp.zeros((cap, d), x.dtype) for d in (x.shape[0], task.spec.act_dim))
+        empty = IdentificationData(xbuf, ubuf, xbuf, jnp.zeros((), jnp.int32))
+        zero = jnp.zeros((), jnp.int32)
+        self.state = ILQRMPCState(jax.random.PRNGKey(seed), params, empty, zero, zero)
+        self.last_fit: sysid.SysIdResult | None = None
+        self._episode_fn = _episode_fn(task, cfg, self.true, self.step_fn)
+
+    # -- views of the state ------------------------------------------------------------------
+
+    key = property(lambda self: self.state.key, lambda self, v: self._set(key=v))
+    params = property(lambda self: self.state.params, lambda self, v: self._set(params=v))
+    episode = property(lambda self: int(self.state.episode))
+    env_steps = property(lambda self: int(self.state.env_steps))
+
+    def _set(self, **fields) -> None:
+        self.state = self.state._replace(**fields)
+
+    @property
+    def data(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The runs so far, (xs[T + 1, S], us[T, A]) each: the excitation run (identified
+        model) and every episode."""
+        d = self.state.data
+        x, u, x_next = (np.asarray(a)[: int(d.size)] for a in (d.x, d.u, d.x_next))
+        lengths = [self.task.spec.episode_len] * self.episode
+        if self.cfg.model == "identified" and len(u) > sum(lengths):
+            lengths.insert(0, self.cfg.excitation_steps)
+        runs, at = [], 0
+        for k in lengths:
+            runs.append((np.concatenate([x[at : at + k], x_next[at + k - 1 : at + k]]),
+                         u[at : at + k]))  # fmt: skip
+            at += k
+        return runs
+
+    def identified(self, state: ILQRMPCState) -> sysid.SysIdResult:
+        """The parameters identified on all of ``state``'s data, from ``state.params``."""
+        d = state.data
+        x, u, x_next = (jnp.asarray(np.asarray(a)[: int(d.size)]) for a in d[:3])
+        to_model = lambda a: physics.from_task_state(self.true, a)
+        data = sysid.transitions_dataset(to_model(x), u, to_model(x_next))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", sysid.SysIdWarning)  # kept in the result
-            res = sysid.identify(self.step_fn, data, self.params, self.free)
+            return sysid.identify(self.step_fn, data, state.params, self.free)
+
+    def identify(self) -> sysid.SysIdResult:
+        res = self.last_fit = self.identified(self.state)
         self.params = res.params
-        self.last_fit = res
         return res
 
-    def param_errors(self) -> dict[str, float]:
-        return {f: float(getattr(self.params, f) / getattr(self.true, f) - 1) for f in self.free}
+    def param_errors(self, params=None) -> dict[str, float]:
+        params = self.params if params is None else params
+        return {f: float(getattr(params, f) / getattr(self.true, f) - 1) for f in self.free}
 
-    def run_episode(self) -> dict:
-        """The excitation run first (identified model), then one MPC episode per call."""
+    def iterate(self, state: ILQRMPCState) -> tuple[ILQRMPCState, dict]:
+        """One episode as a function of the state: the excitation run first (identified
+        model), identification, one MPC episode; its transitions join the data. ``state`` is
+        left as it was; returns the new state and the metrics row."""
         t0 = time.perf_counter()
+        cfg, spec = self.cfg, self.task.spec
         fit_s, residual = 0.0, float("nan")
-        if self.cfg.model == "identified" and (not self.data or self.cfg.refit):
-            if not self.data:
-                self.key, k_sig, k_run = jax.random.split(self.key, 3)
-                acts = excitation.random_steps(k_sig, self.cfg.excitation_steps, 1)
+        key, params, data, env_steps = state.key, state.params, state.data, int(state.env_steps)
+        if cfg.model == "identified" and (int(data.size) == 0 or cfg.refit):
+            if int(data.size) == 0:
+                key, k_sig, k_run = jax.random.split(key, 3)
+                acts = excitation.random_steps(k_sig, cfg.excitation_steps, 1)
                 xs, us = sysid.collect(self.task, k_run, acts)
-                self.data.append((np.asarray(xs), np.asarray(us)))
-                self.env_steps += self.cfg.excitation_steps
+                data = _append(data, np.asarray(xs), np.asarray(us))
+                env_steps += cfg.excitation_steps
             t_fit = time.perf_counter()
-            residual = float(self.identify().residual_rms)
+            res = self.last_fit = self.identified(state._replace(data=data))
+            params, residual = res.params, float(res.residual_rms)
             fit_s = time.perf_counter() - t_fit
-        self.key, k_ep = jax.random.split(self.key)
+        key, k_ep = jax.random.split(key)
         t_ep = time.perf_counter()
-        ret, xs, us = self._episode_fn(self.params, k_ep)
+        ret, xs, us = self._episode_fn(params, k_ep)
         ret = float(ret)
         ep_s = time.perf_counter() - t_ep
-        self.data.append((np.asarray(xs), np.asarray(us)))
-        self.episode += 1
-        self.env_steps += self.task.spec.episode_len
-        row = {"episode": self.episode, "env_steps": self.env_steps, "return": ret,
-               "model_holdout_loss": residual,
-               "plan_ms": 1e3 * ep_s / self.task.spec.episode_len, "fit_s": fit_s,
-               "fit_epochs": 0, "episode_s": time.perf_counter() - t0}  # fmt: skip
-        if self.cfg.model == "identified":
-            row.update({f"error_{k}": v for k, v in self.param_errors().items()})
+        env_steps += spec.episode_len
+        new = ILQRMPCState(key, params, _append(data, np.asarray(xs), np.asarray(us)),
+                           jnp.asarray(int(state.episode) + 1, jnp.int32),
+                           jnp.asarray(env_steps, jnp.int32))  # fmt: skip
+        row = {"episode": int(new.episode), "env_steps": env_steps, "return": ret,
+               "model_holdout_loss": residual, "plan_ms": 1e3 * ep_s / spec.episode_len,
+               "fit_s": fit_s, "fit_epochs": 0, "episode_s": time.perf_counter() - t0}  # fmt: skip
+        if cfg.model == "identified":
+            row.update({f"error_{k}": v for k, v in self.param_errors(params).items()})
+        return new, row
+
+    def run_episode(self) -> dict:
+        """One iteration (:meth:`iterate`) on ``self.state``."""
+        self.state, row = self.iterate(self.state)
         return row

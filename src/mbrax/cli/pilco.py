@@ -16,15 +16,14 @@ import numpy as np
 from mbrax.algos.pilco import PILCOConfig
 from mbrax.cli.common import UsageError, _progress
 
-PILCO_TASKS = ("cartpole-swingup",)
-
 
 @dataclass(frozen=True)
 class PILCOArgs:
     """Train with PILCO: fit a GP, optimise the controller through moment matching, act, repeat."""
 
     task: str = "cartpole-swingup"
-    """cartpole-swingup (PILCO models the physical state of a built-in task)"""
+    """a built-in task with a PILCO problem: cartpole-swingup, cartpole-track (PILCO models
+    the physical state)"""
     seed: int = 0
     trials: int = PILCOConfig.trials
     """real trials, the random ones included"""
@@ -77,16 +76,18 @@ def train_pilco(args: PILCOArgs) -> Path:
         prepare_run_dir,
         to_jsonable,
     )
-    from mbrax.tasks.cartpole import cartpole_swingup
+    from mbrax.tasks.registry import BUILTIN_TASKS
 
-    if args.task not in PILCO_TASKS:
-        raise UsageError(f"pilco supports {', '.join(PILCO_TASKS)}; got '{args.task}'")
+    supported = [n for n, make in BUILTIN_TASKS.items() if make().pilco_problem is not None]
+    if args.task not in supported:
+        raise UsageError(f"pilco supports the tasks with a PILCO problem ({', '.join(supported)});"
+                         f" got '{args.task}'")  # fmt: skip
     if args.horizon <= 0 or args.dt <= 0:
         raise UsageError(f"horizon and dt must be positive, got {args.horizon} and {args.dt}")
     if args.eval_episodes < 0:
         raise UsageError(f"eval episodes must be non-negative, got {args.eval_episodes}")
     cfg = _pilco_config(args)
-    task = cartpole_swingup(dt=args.dt, episode_len=args.horizon)
+    task = BUILTIN_TASKS[args.task](dt=args.dt, episode_len=args.horizon)
     agent = PILCO(task, cfg, seed=args.seed)
     out = args.out or Path("runs") / f"pilco-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
     config = {"algo": "pilco", "task": args.task, "task_spec": to_jsonable(task.spec._asdict()),

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import NamedTuple
 
 import jax
@@ -37,7 +37,11 @@ class Task(NamedTuple):
     ``mbrax.models.physics`` (None: no physical model); ``free_params``, the physical
     parameters identifiable from its data with the actuator gear known; ``barrier(obs) -> h[K]``,
     what a safety filter should enforce when the constraints alone are not enough (None: the
-    constraints).
+    constraints); ``pilco_problem(width) -> dict``, the fields of PILCO's problem on the physical
+    state (``mbrax.moment_rollout.PILCOProblem``) for a cost width (None: PILCO does not apply);
+    ``ilqr_cost(x[S], u[A], weights) -> []``, a quadratic cost towards the goal on the physical
+    state for iLQR, with ``weights`` a mapping of ``position``, ``angle``, ``velocity`` and
+    ``action`` (those that apply; None: no iLQR cost).
     """
 
     spec: TaskSpec
@@ -52,6 +56,8 @@ class Task(NamedTuple):
     system: str | None = None
     free_params: tuple[str, ...] = ()
     barrier: Callable[[Array], Array] | None = None
+    pilco_problem: Callable[[float], dict] | None = None
+    ilqr_cost: Callable[[Array, Array, Mapping[str, float]], Array] | None = None
 
 
 def rk4(
@@ -103,6 +109,8 @@ def make_task(
     system: str | None = None,
     free_params: tuple[str, ...] = (),
     barrier: Callable[[Array], Array] | None = None,
+    pilco_problem: Callable[[float], dict] | None = None,
+    ilqr_cost: Callable[[Array, Array, Mapping[str, float]], Array] | None = None,
 ) -> Task:
     """Assemble a :class:`Task` from its physics.
 
@@ -156,4 +164,6 @@ def make_task(
         system=system,
         free_params=tuple(free_params),
         barrier=barrier,
+        pilco_problem=pilco_problem,
+        ilqr_cost=ilqr_cost,
     )

@@ -70,6 +70,27 @@ def cartpole_reward(obs, action, next_obs):
     return jnp.exp(-d2 / POLE_LENGTH**2) - 0.01 * jnp.sum(action**2)
 
 
+def cartpole_pilco_problem(width: float = 0.25, pole_length: float = POLE_LENGTH) -> dict:
+    """PILCO's problem on x = [p, v, theta, omega] (the fields of
+    ``mbrax.moment_rollout.PILCOProblem``): z = [p, v, th, w, sin th, cos th]; the controller
+    and the GP see [p, v, w, sin, cos] (and u); the cost is the distance of the pole tip
+    (p + l sin th, -l cos th) to (0, l), PILCO's, with the given width (m)."""
+    ln = pole_length
+    return dict(
+        state_dim=4, angles=(2,), policy_idx=(0, 1, 3, 4, 5), gp_idx=(0, 1, 3, 4, 5, 6),
+        u_max=(1.0,), cost_idx=(0, 4, 5), cost_target=(0.0, 0.0, -1.0),
+        cost_A=((1.0, ln, 0.0), (0.0, 0.0, -ln)), width=width,
+    )  # fmt: skip
+
+
+def cartpole_ilqr_cost(x, u, weights):
+    """iLQR's quadratic cost on [p, v, theta, omega], the angle measured from upright (pi)."""
+    p, v, th, w = x[0], x[1], x[2], x[3]
+    upright = weights["angle"] * (th - jnp.pi) ** 2
+    speed = weights["velocity"] * (v**2 + w**2)
+    return weights["position"] * p**2 + upright + speed + weights["action"] * u[0] ** 2
+
+
 def _velocity_noise(x):
     """Heteroskedastic process noise: on the velocities only, growing with the angular speed."""
     return jnp.array([0.0, 1.0, 0.0, 1.0]) * jnp.abs(x[3])
@@ -107,4 +128,6 @@ def cartpole_swingup(
         process_noise=process_noise,
         obs_noise=obs_noise,
         noise_scale=_velocity_noise if heteroskedastic else None,
+        pilco_problem=cartpole_pilco_problem,
+        ilqr_cost=cartpole_ilqr_cost,
     )

@@ -67,10 +67,12 @@ def cartpole_track(
         state2, obs2, r, done = base_step(state, action)
         return state2, obs2, r, done | terminated(observe(state2.x))
 
+    # PILCO's trials run the whole horizon, so it does not apply to an episode that can end
     return task._replace(
         spec=task.spec._replace(name="cartpole-track-terminal"),
         step=step,
         terminated=terminated,
+        pilco_problem=None,
     )
 
 

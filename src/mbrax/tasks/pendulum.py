@@ -47,6 +47,13 @@ def pendulum_reward(obs, action, next_obs):
     return jnp.exp(-d2 / LENGTH**2) - 0.01 * jnp.sum(action**2)
 
 
+def pendulum_ilqr_cost(x, u, weights):
+    """iLQR's quadratic cost on [theta, omega], the angle measured from upright (pi)."""
+    th, w = x[0], x[1]
+    return (weights["angle"] * (th - jnp.pi) ** 2 + weights["velocity"] * w**2
+            + weights["action"] * u[0] ** 2)  # fmt: skip
+
+
 def _velocity_noise(x):
     """Heteroskedastic process noise: on the velocities only, growing with the angular speed."""
     return jnp.array([0.0, 1.0]) * jnp.abs(x[1])
@@ -84,4 +91,5 @@ def pendulum_swingup(
         process_noise=process_noise,
         obs_noise=obs_noise,
         noise_scale=_velocity_noise if heteroskedastic else None,
+        ilqr_cost=pendulum_ilqr_cost,
     )

@@ -59,26 +59,34 @@ DEFAULT_FITTING = FitConfig(max_epochs=100, patience=10)
 class PETSConfig:
     """Everything a PETS run needs besides the task."""
 
-    episodes: int = 15  # real episodes, the random seed episodes included
+    episodes: int = 15
+    """real episodes, the random seed episodes included"""
     seed_episodes: int = 1
-    # what the planner plans through: the MLP ensemble, a GP (capped at ``gp_points``), the
-    # task's physics with identified parameters (``physics_params``: a `mbrax sysid --out`
-    # file; None: the true ones), or the task's true dynamics from the true state (oracle)
+    """episodes of uniformly random actions before the first fit"""
     model: Literal["ensemble", "gp", "physics", "oracle"] = "ensemble"
+    """what the planner plans through: the MLP ensemble, a GP on at most ``gp_points`` points,
+    the task's physics with the parameters of ``physics_params``, or the task's true dynamics
+    from the true state (oracle, pure-JAX tasks)"""
     propagation: Literal["ts1", "tsinf", "mean", "all"] = "tsinf"
+    """trajectory sampling: a member drawn per particle and step (ts1) or per particle (tsinf),
+    the members' mean (mean), or every member's own mean rollout (all)"""
     particles: int = 5
-    # tsinf: members assigned to particles at random in every planning call (PETS), or
-    # particle p to member p % K (stratified)
+    """trajectories sampled per candidate (ts1/tsinf: a multiple of the members used)"""
     assignment: Literal["random", "stratified"] = "random"
-    # a deterministic ensemble's particles also draw noise of its holdout-MSE variance (off:
-    # they follow the members' means, PETS's DE-TS)
+    """tsinf: members assigned to particles at random in every planning call (PETS), or
+    particle p to member p mod members (stratified)"""
     deterministic_noise: bool = False
+    """a deterministic ensemble's particles also draw noise of its holdout-MSE variance (off:
+    they follow the members' means, PETS's DE-TS)"""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     ensemble: ModelConfig = field(default_factory=lambda: DEFAULT_ENSEMBLE)
     fitting: FitConfig = field(default_factory=lambda: DEFAULT_FITTING)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     gp_points: int = 256
+    """model gp: the most training points the GP keeps (chosen greedily beyond)"""
     physics_params: str | None = None
+    """model physics: the parameter file `mbrax sysid --out FILE` saved (None: the true
+    ones)"""
 
     def __post_init__(self):
         if self.model == "learned":  # the name before GPs and physics models could be planned

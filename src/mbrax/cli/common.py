@@ -1,13 +1,19 @@
-"""What every command shares: the one-line user error, tyro parsing, the progress bar."""
+"""What every command shares: the one-line user error, tyro parsing (with the config
+dataclasses as nested flags), the progress bar."""
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
+import itertools
 import re
 import sys
+import typing
+from typing import Annotated, Literal
 
 import tyro
+from tyro.constructors import ConstructorRegistry, StructConstructorSpec
 
 
 class UsageError(Exception):
@@ -37,18 +43,106 @@ def _progress(quiet: bool, unit: str = "episodes", loss_name: str = "model loss"
     )
 
 
+def check_choices(cfg) -> None:
+    """Raise ValueError for a ``Literal`` field of the config dataclass ``cfg`` that holds none
+    of its choices (the CLI parses them as strings; the configs name their own)."""
+    hints = typing.get_type_hints(type(cfg))
+    for f in dataclasses.fields(cfg):
+        value, hint = getattr(cfg, f.name), hints[f.name]
+        if typing.get_origin(hint) is Literal and value not in typing.get_args(hint):
+            name, choices = f.name.replace("_", " "), ", ".join(map(str, typing.get_args(hint)))
+            raise ValueError(f"unknown {name} '{value}'; choose one of: {choices}")
+
+
+def unchecked(cls, **kw):
+    """An instance of the frozen dataclass ``cls`` without its ``__post_init__`` checks (they
+    run when it is completed with ``dataclasses.replace``)."""
+    obj = object.__new__(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in kw:
+            value = kw[f.name]
+        elif f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        else:
+            value = f.default
+        object.__setattr__(obj, f.name, value)
+    return obj
+
+
+def _one_line(helptext):
+    """A field's help as one paragraph (tyro keeps a docstring's line breaks)."""
+    if not callable(helptext):
+        return helptext and " ".join(helptext.split())
+    return lambda: _one_line(helptext())
+
+
+def config_registry(aliases: dict[type, dict[str, tuple[str, ...] | None]],
+                    deferred: tuple[type, ...] = ()) -> ConstructorRegistry:  # fmt: skip
+    """How tyro parses the config dataclasses that are the keys of ``aliases``, nested by field:
+    ``aliases[cls][field]`` gives the field extra flag names (``("--horizon",)`` beside
+    ``--planner.horizon``), or hides it (None: its default stands). A ``Literal`` field is
+    parsed as a string shown with its choices, so that the config's own check names a bad one;
+    a config that refuses its values is a `UsageError`. The classes in ``deferred`` are built
+    without their checks (complete them with ``dataclasses.replace``)."""
+    registry = ConstructorRegistry()
+    busy: set[type] = set()
+
+    @registry.struct_rule
+    def rule(info):
+        cls = info.type
+        if cls not in aliases or cls in busy:
+            return None
+        busy.add(cls)  # the default rule, underneath this one
+        try:
+            spec = ConstructorRegistry.get_struct_spec(info)
+        finally:
+            busy.discard(cls)
+        if not isinstance(spec, StructConstructorSpec):
+            return spec
+        fields = []
+        for f in spec.fields:
+            kw, tp = {}, f.type
+            if typing.get_origin(tp) is Literal:
+                kw["metavar"] = "{" + ",".join(map(str, typing.get_args(tp))) + "}"
+                tp = str
+            names = aliases[cls].get(f.name, ())
+            if names is None:
+                tp = Annotated[tp, tyro.conf.Suppress]
+            else:
+                tp = Annotated[tp, tyro.conf.arg(aliases=names or None, **kw)]
+            fields.append(dataclasses.replace(f, type=tp, helptext=_one_line(f.helptext)))
+
+        def instantiate(**kw):
+            if cls in deferred:
+                return unchecked(cls, **kw)
+            try:
+                cfg = spec.instantiate(**kw)
+                check_choices(cfg)
+            except ValueError as err:
+                raise UsageError(str(err)) from None
+            return cfg
+
+        instantiate.__doc__ = cls.__doc__  # the description tyro shows
+        return StructConstructorSpec(instantiate=instantiate, fields=tuple(fields))
+
+    return registry
+
+
 def _parse(cls, argv: list[str], prog: str):
-    """tyro, with its parse errors turned into one line."""
+    """tyro, with its parse errors turned into one line (``cls.registry``, where it has one,
+    says how its nested configs are parsed)."""
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            return tyro.cli(cls, args=argv, prog=prog)
+            return tyro.cli(cls, args=argv, prog=prog, registry=getattr(cls, "registry", None))
     except SystemExit as exc:
         if exc.code in (0, None):
             sys.stderr.write(err.getvalue())
             raise
         text = re.sub(r"\x1b\[[0-9;]*m", "", err.getvalue())
         lines = [ln.strip(" │╭╮╰╯─┃━") for ln in text.splitlines()]
+        if text.lstrip().startswith("╭"):  # a box: its title, the message, a rule, the help
+            lines = list(itertools.takewhile(bool, lines[1:]))
         lines = [ln for ln in lines if ln and not ln.lower().startswith(("usage", "for full"))]
         msg = " ".join(" ".join(lines).split()) or "invalid arguments"
         raise UsageError(msg[:300]) from None

@@ -6,97 +6,108 @@ import dataclasses
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, ClassVar
 
 import numpy as np
+import tyro
+from tyro.constructors import ConstructorRegistry
 
-from mbrax.algos.pets import (
-    DEFAULT_ENSEMBLE,
-    DEFAULT_FITTING,
-    PETSConfig,
-    PlannerConfig,
-    SafetyConfig,
-)
-from mbrax.cli.common import UsageError, _progress
+from mbrax.algos.pets import PETSConfig
+from mbrax.cli.common import UsageError, _progress, check_choices, config_registry
 
 ALGOS = ("pets", "ilqr", "pilco")
 
+# The flags of the first, flat command line, kept as aliases of the nested fields they set:
+# flag -> (the PETSConfig field of the sub-config, None for PETSConfig itself; its field).
+_PLANNER_FLAGS = "horizon population iterations elites momentum beta temperature noise_std"
+FLAT = {
+    **{k: ("planner", k) for k in (*_PLANNER_FLAGS.split(), "violation_penalty", "execute")},
+    "planner": ("planner", "name"),
+    "model_kind": ("ensemble", "kind"),
+    "members": ("ensemble", "members"),
+    "hidden": ("ensemble", "hidden"),
+    **{k: ("fitting", k) for k in ("max_epochs", "patience", "batch_size", "learning_rate")},
+    "safety": ("safety", "filter"),
+    "safety_gamma": ("safety", "gamma"),
+    "safety_margin": ("safety", "kappa"),
+    "params": (None, "physics_params"),
+}
 
-@dataclass(frozen=True)
+
+def _config_class(sub: str | None) -> type:
+    return PETSConfig if sub is None else type(getattr(PETSConfig(), sub))
+
+
+def _aliases() -> dict[type, dict[str, tuple[str, ...] | None]]:
+    out: dict[type, dict] = {_config_class(s): {} for s in ("planner", "ensemble", "fitting",
+                                                            "safety")}  # fmt: skip
+    out[PETSConfig] = {"episodes": None}  # the run's --episodes, which --resume extends
+    for flag, (sub, name) in FLAT.items():
+        out[_config_class(sub)][name] = ("--" + flag.replace("_", "-"),)
+    return out
+
+
+@dataclass(frozen=True, init=False)
 class TrainArgs:
-    """Train with PETS: fit an ensemble, plan through it, act, repeat."""
+    """Train with PETS: fit an ensemble, plan through it, act, repeat. Every field of its config
+    is a flag (--planner.decay, --fitting.weight-decay, ...); a short flag beside one (--horizon,
+    --members, ...) is the same flag."""
 
     task: str = "cartpole-swingup"
     """built-in task (see `mbrax tasks`) or a Gymnasium id with a registered reward"""
     seed: int = 0
+    """the run's random seed: the same seed gives the same run"""
     episodes: int | None = None
     """real episodes, the random seed episodes included (default 15); with --resume, continue
     the run up to this many (more than it was started with extends it)"""
-    seed_episodes: int = PETSConfig.seed_episodes
     out: Path | None = None
     """run directory (default: runs/<algo>-<task>-<time>)"""
-    model: Literal["ensemble", "gp", "physics", "oracle"] = "ensemble"
-    """what to plan through: the MLP ensemble (--model-kind), a GP on at most --gp-points
-    points, the task's physics with the parameters of --params (built-in tasks with a physical
-    model), or the task's true dynamics from the true state (oracle, pure-JAX tasks)"""
-    params: Path | None = None
-    """with --model physics: the parameters `mbrax sysid --out FILE` saved (default: the true
-    ones)"""
-    gp_points: int = PETSConfig.gp_points
-    """with --model gp: the most training points the GP keeps (chosen greedily beyond)"""
-    planner: str = PlannerConfig.name
-    """cem, icem, mppi or random"""
-    horizon: int = PlannerConfig.horizon
-    population: int = PlannerConfig.population
-    iterations: int = PlannerConfig.iterations
-    elites: int = PlannerConfig.elites
-    momentum: float = PlannerConfig.momentum
-    beta: float = PlannerConfig.beta
-    temperature: float = PlannerConfig.temperature
-    noise_std: float = PlannerConfig.noise_std
-    violation_penalty: float = PlannerConfig.violation_penalty
-    """cost of one predicted constraint violation when ranking plans (0: blind to constraints)"""
-    execute: Literal["best", "mean"] = PlannerConfig.execute
-    """cem/icem: execute the best candidate evaluated, or the final refitted mean (as PETS)"""
-    safety: str = SafetyConfig.filter
-    """none, or cbf: filter every action through a discrete-time CBF (tasks with constraints)"""
-    safety_gamma: float = SafetyConfig.gamma
-    """the filter's decay: h(x_t+1) >= (1 - gamma) h(x_t) + margin"""
-    safety_margin: float = SafetyConfig.kappa
-    """the margin in standard deviations of the next h over the ensemble members"""
-    propagation: str = PETSConfig.propagation
-    """ts1, tsinf, mean or all"""
-    particles: int = PETSConfig.particles
-    assignment: Literal["random", "stratified"] = PETSConfig.assignment
-    """tsinf: members assigned to particles at random in every planning call (PETS), or
-    particle p to member p mod members (stratified)"""
-    deterministic_noise: bool = PETSConfig.deterministic_noise
-    """with --model-kind deterministic, particles also draw noise of the holdout-MSE variance
-    (off: they follow the members' means, PETS's DE-TS)"""
-    model_kind: Literal["gaussian", "deterministic"] = DEFAULT_ENSEMBLE.kind
-    members: int = DEFAULT_ENSEMBLE.members
-    hidden: tuple[int, ...] = DEFAULT_ENSEMBLE.hidden
-    max_epochs: int = DEFAULT_FITTING.max_epochs
-    patience: int = DEFAULT_FITTING.patience
-    batch_size: int = DEFAULT_FITTING.batch_size
-    learning_rate: float = DEFAULT_FITTING.learning_rate
+    resume: Path | None = None
+    """continue the run saved in this directory (its own config is used; other flags but
+    --episodes are ignored)"""
+    init_model: Path | None = None
+    """start from the model saved in this directory (a run or `mbrax fit-model`); its
+    architecture replaces the --ensemble.* flags"""
     process_noise: float = 0.0
+    """std of the noise added to the state at every step (built-in tasks)"""
     obs_noise: float = 0.0
+    """std of the noise on the observations (built-in tasks)"""
     heteroskedastic: bool = False
     """process noise on the velocities that grows with the angular speed (built-in tasks)"""
     quiet: bool = False
     """no progress bar"""
     tensorboard: bool = False
     """also write TensorBoard event files to DIR/tensorboard (needs mbrax[tensorboard])"""
-    init_model: Path | None = None
-    """start from the model saved in this directory (a run or `mbrax fit-model`); its
-    architecture replaces --model-kind/--members/--hidden"""
-    resume: Path | None = None
-    """continue the run saved in this directory (its own config is used; other flags are
-    ignored)"""
+    pets: Annotated[PETSConfig, tyro.conf.arg(name="")] = field(default_factory=PETSConfig)
+
+    registry: ClassVar[ConstructorRegistry]  # how tyro parses it (set below)
+
+    def __init__(self, **kw):
+        """The fields by name; a field of PETSConfig (``particles=2``) or a flat flag's name
+        (``horizon=5``, ``members=2``) sets the nested field it stands for."""
+        own = {f.name for f in dataclasses.fields(self)}
+        nested = {k: kw.pop(k) for k in list(kw) if k not in own}
+        for f in dataclasses.fields(self):
+            default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+            object.__setattr__(self, f.name, kw.pop(f.name, default))
+        if nested:
+            subs: dict = {}
+            for k, value in nested.items():
+                sub, name = FLAT.get(k, (None, k))
+                subs.setdefault(sub, {})[name] = value
+            top = subs.pop(None, {})
+            new = {s: dataclasses.replace(getattr(self.pets, s), **kw) for s, kw in subs.items()}
+            object.__setattr__(self, "pets", dataclasses.replace(self.pets, **top, **new))
+
+
+TrainArgs.registry = config_registry({TrainArgs: {}, **_aliases()}, deferred=(PETSConfig,))
+
+# what a run directory stores of its arguments, besides the PETSConfig
+RUN_OPTIONS = tuple(f.name for f in dataclasses.fields(TrainArgs)
+                    if f.name not in ("pets", "out", "resume"))  # fmt: skip
 
 
 def _make_task(args: TrainArgs):
@@ -107,7 +118,7 @@ def _make_task(args: TrainArgs):
                           heteroskedastic=args.heteroskedastic)  # fmt: skip
     if args.process_noise or args.obs_noise:
         raise UsageError("--process-noise/--obs-noise apply to built-in tasks only")
-    if args.model == "oracle":
+    if args.pets.model == "oracle":
         raise UsageError(f"--model oracle needs a pure-JAX task; '{args.task}' is a Gymnasium id")
     try:
         return tasks.make_gym_task(args.task)
@@ -137,75 +148,56 @@ def _load_init_model(pets, path: Path) -> None:
     pets.set_model(params, elites)
 
 
-def _pets_config(args: TrainArgs):
-    from mbrax.algos.pets import PETSConfig, PlannerConfig
-    from mbrax.models import FitConfig, ModelConfig
-
+def _pets_config(args: TrainArgs) -> PETSConfig:
+    """The run's checked PETSConfig: the parsed one with the run's episode count and, with
+    --init-model, the saved model's architecture."""
+    changes: dict = {}
+    if args.episodes is not None:
+        changes["episodes"] = args.episodes
+    if args.init_model is not None:
+        changes["ensemble"] = _init_model_config(args.init_model)
     try:
-        return PETSConfig(
-            episodes=PETSConfig.episodes if args.episodes is None else args.episodes,
-            seed_episodes=args.seed_episodes,
-            model=args.model,
-            gp_points=args.gp_points,
-            physics_params=None if args.params is None else str(args.params),
-            propagation=args.propagation,
-            particles=args.particles,
-            assignment=args.assignment,
-            deterministic_noise=args.deterministic_noise,
-            planner=PlannerConfig(
-                name=args.planner,
-                horizon=args.horizon,
-                population=args.population,
-                iterations=args.iterations,
-                elites=args.elites,
-                momentum=args.momentum,
-                beta=args.beta,
-                temperature=args.temperature,
-                noise_std=args.noise_std,
-                violation_penalty=args.violation_penalty,
-                execute=args.execute,
-            ),
-            ensemble=(
-                _init_model_config(args.init_model)
-                if args.init_model is not None
-                else ModelConfig(
-                    kind=args.model_kind, members=args.members, hidden=tuple(args.hidden)
-                )  # fmt: skip
-            ),
-            fitting=FitConfig(
-                max_epochs=args.max_epochs,
-                patience=args.patience,
-                batch_size=args.batch_size,
-                learning_rate=args.learning_rate,
-            ),
-            safety=SafetyConfig(
-                filter=args.safety, gamma=args.safety_gamma, kappa=args.safety_margin
-            ),
-        )
+        cfg = dataclasses.replace(args.pets, **changes)  # runs the checks
+        check_choices(cfg)
     except ValueError as err:
         raise UsageError(str(err)) from None
+    return cfg
+
+
+def _from_json(cls, data: dict):
+    """A config dataclass from its JSON: nested configs by field, lists back to tuples."""
+    base = cls()
+    kw = {}
+    for k, v in data.items():
+        sub = getattr(base, k, None)
+        if dataclasses.is_dataclass(sub):
+            kw[k] = _from_json(type(sub), v)
+        else:
+            kw[k] = tuple(v) if isinstance(v, list) else v
+    return cls(**kw)
 
 
 def _stored_args(run_dir: Path, what: str = "resume") -> TrainArgs:
+    """The arguments of the run saved in ``run_dir``. A run saved before the configs were
+    nested (its ``args`` the flat flags) is read for ``eval`` and ``export``, as its ``pets``
+    holds the whole config, but not resumed: its checkpoints carry an identity of that form."""
     path = run_dir / "config.json"
     if not path.exists():
         raise UsageError(f"cannot {what}: {path} not found")
     try:
-        stored = json.loads(path.read_text())["args"]
-        fields = {f.name for f in dataclasses.fields(TrainArgs)}
-        kw = {k: v for k, v in stored.items() if k in fields}
-        kw["hidden"] = tuple(kw.get("hidden", DEFAULT_ENSEMBLE.hidden))
-        kw["out"] = run_dir
-        kw["resume"] = None
-        return TrainArgs(**kw)
-    except (KeyError, TypeError, json.JSONDecodeError) as err:
+        stored = json.loads(path.read_text())
+        args = stored["args"]
+        flat = sorted(set(args) - {f.name for f in dataclasses.fields(TrainArgs)})
+        if flat and what == "resume":
+            raise UsageError(f"cannot resume {run_dir}: it was saved by an older mbrax, with "
+                             f"flat options ('{flat[0]}', ...) in its config.json; start a new "
+                             "run")  # fmt: skip
+        run = {k: args[k] for k in RUN_OPTIONS if k in args}
+        if run.get("init_model") is not None:
+            run["init_model"] = Path(run["init_model"])
+        return TrainArgs(**run, pets=_from_json(PETSConfig, stored["pets"]), out=run_dir)
+    except (KeyError, TypeError, ValueError) as err:  # JSONDecodeError is a ValueError
         raise UsageError(f"cannot {what}: {path} is not an mbrax run config ({err})") from None
-
-
-# Options added after runs were first saved: left out of the resolved config at their defaults,
-# so that the config (and its hash) of a run without them is what it always was.
-_NEW_ARGS = {"violation_penalty": PlannerConfig.violation_penalty, "safety": SafetyConfig.filter,
-             "safety_gamma": SafetyConfig.gamma, "safety_margin": SafetyConfig.kappa}  # fmt: skip
 
 
 def _identity(resolved: dict) -> dict:
@@ -215,17 +207,6 @@ def _identity(resolved: dict) -> dict:
     out["args"].pop("episodes", None)
     out["pets"].pop("episodes", None)
     return out
-
-
-def _drop_new_defaults(resolved: dict) -> None:
-    args, pets = resolved["args"], resolved["pets"]
-    for k, default in _NEW_ARGS.items():
-        if args.get(k) == default:
-            del args[k]
-    if pets["planner"].get("violation_penalty") == PlannerConfig.violation_penalty:
-        del pets["planner"]["violation_penalty"]
-    if pets.get("safety") == dataclasses.asdict(SafetyConfig()):
-        del pets["safety"]
 
 
 def _tensorboard_writer(out: Path):
@@ -282,11 +263,10 @@ def train(algo: str, args: TrainArgs) -> Path:
         raise UsageError(str(err)) from None
     if args.init_model is not None and resume_dir is None:
         _load_init_model(pets, args.init_model)
-    stored_args = dataclasses.replace(args, out=None, resume=None)
+    run_args = {k: getattr(args, k) for k in RUN_OPTIONS} | {"episodes": cfg.episodes}
     resolved = {"algo": algo, "task": args.task, "task_spec": to_jsonable(task.spec._asdict()),
-                "seed": args.seed, "args": to_jsonable(stored_args),
+                "seed": args.seed, "args": to_jsonable(run_args),
                 "pets": to_jsonable(cfg)}  # fmt: skip
-    _drop_new_defaults(resolved)
     run_hash = config_hash(_identity(resolved))
     rows: list[dict] = []
     if resume_dir is not None:

@@ -37,16 +37,27 @@ class FitConfig:
     """How to fit an ensemble."""
 
     learning_rate: float = 1e-3
+    """Adam's step size"""
     batch_size: int = 256
+    """training windows per minibatch"""
     max_epochs: int = 100
+    """the most passes over the training data"""
     patience: int = 5
-    min_improvement: float = 0.01  # relative holdout improvement that resets patience
-    holdout: float = 0.2  # share of the data held out for early stopping
-    weight_decay: float = 5e-5  # L2 on the weights, added to the loss
-    logvar_bound_weight: float = 0.01  # pulls the learned log-variance bounds together
-    elites: int | None = None  # members kept for planning; None keeps all
-    horizon: int = 1  # multi-step loss horizon (1 = one-step loss)
+    """stop after this many epochs without a member improving its holdout error"""
+    min_improvement: float = 0.01
+    """relative holdout improvement that resets the patience"""
+    holdout: float = 0.2
+    """share of the data held out for early stopping and scoring, in [0, 1)"""
+    weight_decay: float = 5e-5
+    """L2 penalty on the weights, added to the loss"""
+    logvar_bound_weight: float = 0.01
+    """pulls the learned log-variance bounds of a Gaussian ensemble together"""
+    elites: int | None = None
+    """members the planner propagates, the best by holdout error (None: all)"""
+    horizon: int = 1
+    """steps of the multi-step loss along real trajectories (1: the one-step loss)"""
     bootstrap: bool = True
+    """every member trains on its own bootstrap resample of the training windows"""
 
     def __post_init__(self):
         for name in ("learning_rate", "batch_size", "max_epochs", "horizon"):

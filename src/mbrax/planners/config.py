@@ -16,18 +16,34 @@ class PlannerConfig:
     """The MPC planner and its main hyperparameters (unused ones are ignored by a planner)."""
 
     name: Literal["cem", "icem", "mppi", "random"] = "icem"
+    """the sampling planner: CEM, iCEM (colored noise, decaying population), MPPI or random
+    shooting"""
     horizon: int = 25
+    """steps of every planned action sequence"""
     population: int = 160
+    """candidate sequences per iteration (iCEM: in its first iteration)"""
     iterations: int = 3
+    """refits of the sampling distribution (mppi: weighted updates) per planning call"""
     elites: int = 16
+    """cem/icem: the best candidates the distribution is refitted to"""
     momentum: float = 0.1
-    beta: float = 2.0  # iCEM colored-noise exponent
-    decay: float = 1.25  # iCEM population decay per iteration
-    keep_elites: float = 0.3  # iCEM share of elites kept
-    temperature: float = 1.0  # MPPI
-    noise_std: float = 0.5  # MPPI sampling std (in action units)
-    violation_penalty: float = DEFAULT_VIOLATION_PENALTY  # 0: blind to the constraints
-    execute: Literal["best", "mean"] = "best"  # cem/icem: best candidate or final mean (PETS)
+    """cem/icem: share of the previous mean and std kept at every refit"""
+    beta: float = 2.0
+    """icem: exponent of the colored noise (0: white, 2: brown)"""
+    decay: float = 1.25
+    """icem: the population shrinks by this factor (>= 1) per iteration, to no fewer than
+    2 * elites"""
+    keep_elites: float = 0.3
+    """icem: share of the elites, in [0, 1], carried into the next iteration and, shifted, the
+    next planning call"""
+    temperature: float = 1.0
+    """mppi: temperature of the exponential weights"""
+    noise_std: float = 0.5
+    """mppi: sampling std, in action units"""
+    violation_penalty: float = DEFAULT_VIOLATION_PENALTY
+    """cost of one predicted constraint violation when ranking plans (0: blind to constraints)"""
+    execute: Literal["best", "mean"] = "best"
+    """cem/icem: execute the best candidate evaluated, or the final refitted mean (as PETS)"""
 
     def __post_init__(self):
         if self.execute not in ("best", "mean"):

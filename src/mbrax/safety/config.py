@@ -15,9 +15,13 @@ class SafetyConfig:
     ``h(x_{t+1}) - kappa std >= (1 - gamma) h(x_t)``."""
 
     filter: Literal["none", "cbf"] = "none"
+    """none, or cbf: filter every action through a discrete-time CBF (tasks with constraints)"""
     gamma: float = 0.3
-    kappa: float = 1.0  # margin in standard deviations of the next h over the members
-    offset: float = 1e-3  # back-off from the boundary, in units of h
+    """the filter's decay, in (0, 1]: h(x_t+1) >= (1 - gamma) h(x_t) + margin"""
+    kappa: float = 1.0
+    """the margin in standard deviations of the next h over the ensemble members"""
+    offset: float = 1e-3
+    """back-off from the boundary, in units of h"""
 
     def __post_init__(self):
         if self.filter not in ("none", "cbf"):

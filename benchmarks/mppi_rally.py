@@ -179,7 +179,8 @@ def fit_velocity_model(key, episodes: int = 24):
 def fold_network(params) -> Net:
     """Fold the input and output normalisers of a one-member model into its weights."""
     (w1, b1), (w2, b2), (w3, b3) = (
-        (w[0].astype(jnp.float32), b[0].astype(jnp.float32)) for w, b in params.layers
+        (layer.weight[0].T.astype(jnp.float32), layer.bias[0].astype(jnp.float32))
+        for layer in params.net.layers
     )
     mu_in, sd_in = params.in_norm.mean[0], params.in_norm.std[0]
     mu_out, sd_out = params.out_norm.mean[0], params.out_norm.std[0]

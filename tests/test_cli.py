@@ -11,6 +11,7 @@ import pytest
 
 from mbrax.cli import main
 from mbrax.models import member
+from mbrax.planners.config import PlannerConfig
 from mbrax.runs.rundir import load_model
 
 TINY = ["--episodes", "2", "--population", "16", "--elites", "4", "--horizon", "5",
@@ -147,14 +148,14 @@ def test_train_with_safety_filter_logs_the_safety_metrics(tmp_path, capsys):
     assert cfg["pets"]["safety"] == {"filter": "cbf", "gamma": 0.2, "kappa": 2.0, "offset": 1e-3}
 
 
-def test_safety_defaults_leave_the_config_and_metrics_as_they_were(tmp_path, capsys):
+def test_safety_defaults_add_no_metrics(tmp_path, capsys):
     out = tmp_path / "plain"
     code, _, _ = run_cli(["train", "pets", "--task", "wall", "--out", str(out), *TINY,
                           "--episodes", "1"], capsys)  # fmt: skip
     assert code == 0
     cfg = json.loads((out / "config.json").read_text())
-    assert "safety" not in cfg["pets"] and "safety" not in cfg["args"]
-    assert "violation_penalty" not in cfg["pets"]["planner"]
+    assert cfg["pets"]["safety"]["filter"] == "none" and "safety" not in cfg["args"]
+    assert cfg["pets"]["planner"]["violation_penalty"] == PlannerConfig.violation_penalty
     header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
     assert "violations" not in header
 

@@ -6,6 +6,7 @@ tests share model structures, shapes and functions, so each configuration compil
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -58,15 +59,20 @@ def gaussian():
     model = make_model(ModelConfig(kind="gaussian", members=2, hidden=(8,)), D, A)
     params = zeros_like_init(model)
     rng = np.random.default_rng(0)
-    layers = tuple(
-        (
-            jnp.asarray(rng.normal(0.0, 0.5 / np.sqrt(w.shape[1]), w.shape), jnp.float32),
-            jnp.asarray(rng.normal(0.0, 0.3, b.shape), jnp.float32),
-        )
-        for w, b in params.layers
+    net = eqx.tree_at(
+        lambda n: [x for layer in n.layers for x in (layer.weight, layer.bias)],
+        params.net,
+        [
+            jnp.asarray(rng.normal(0.0, scale, x.shape), jnp.float32)
+            for layer in params.net.layers
+            for x, scale in (
+                (layer.weight, 0.5 / np.sqrt(layer.weight.shape[2])),
+                (layer.bias, 0.3),
+            )
+        ],
     )
-    return model, params._replace(
-        layers=layers,
+    return model, params.replace(
+        net=net,
         max_logvar=jnp.full_like(params.max_logvar, 0.5),
         min_logvar=jnp.full_like(params.min_logvar, -10.0),
         in_norm=params.in_norm._replace(std=jnp.ones_like(params.in_norm.std)),
@@ -90,15 +96,14 @@ def constant_delta(deltas, *, learn_reward=False, reward=0.0):
     )
     model = make_model(cfg, D, A)
     params = zeros_like_init(model)
-    params = params._replace(
+    params = params.replace(
         in_norm=params.in_norm._replace(std=jnp.ones_like(params.in_norm.std)),
         out_norm=params.out_norm._replace(std=jnp.ones_like(params.out_norm.std)),
     )
-    w, b = params.layers[-1]
-    b = b.at[:, :D].set(jnp.asarray(deltas, jnp.float32))
+    b = params.net.layers[-1].bias.at[:, :D].set(jnp.asarray(deltas, jnp.float32))
     if learn_reward:
         b = b.at[:, D].set(reward)
-    return model, params._replace(layers=(*params.layers[:-1], (w, b)))
+    return model, eqx.tree_at(lambda p: p.net.layers[-1].bias, params, b)
 
 
 @pytest.mark.parametrize(
@@ -242,7 +247,7 @@ def test_aleatoric_noise_is_common_to_candidates_whatever_the_population():
 def test_deterministic_ensemble_samples_no_noise_unless_asked():
     """PETS's DE-TS: a deterministic ensemble's particles follow the members' means."""
     model, params = constant_delta(DELTAS)
-    params = params._replace(noise_logvar=jnp.zeros_like(params.noise_logvar))  # var 1
+    params = params.replace(noise_logvar=jnp.zeros_like(params.noise_logvar))  # var 1
     kw = dict(reward_fn=reward_fn, method="tsinf", particles=2, return_obs=True)
     actions = jnp.zeros((N, H, A))
     de = prop(model, params, KEY, jnp.zeros(D), actions, assignment="stratified", **kw)

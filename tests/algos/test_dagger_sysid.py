@@ -1,5 +1,6 @@
-"""DAgger for system identification beats one-shot identification on the pendulum swing-up."""
+"""DAgger for system identification against one-shot identification on the pendulum swing-up."""
 
+import numpy as np
 import pytest
 
 from mbrax.algos.dagger_sysid import DaggerConfig, compare
@@ -13,20 +14,23 @@ def test_config_validation():
     assert DaggerConfig(explore_steps=300, iterations=4, episode_len=150).budget == 900
 
 
-def test_dagger_beats_one_shot():
-    cfg = DaggerConfig(seed=0)
+def test_dagger_and_one_shot_fit_on_the_same_budget():
+    """The loop's mechanics on a small problem. Which method wins is measured by
+    benchmarks/dagger_sysid.py (3 seeds, BENCHMARKS.md), not here."""
+    cfg = DaggerConfig(episode_len=25, explore_steps=50, iterations=2, eval_episodes=1,
+                       hidden=(8,), horizon=5, population=16, elites=4, cem_iterations=1,
+                       max_epochs=3, seed=0)  # fmt: skip
     res = compare(cfg)
     one, dag = res["one_shot"], res["dagger"]
     # the same budget of real transitions for both final models
-    assert one["transitions"] == dag["transitions"] == cfg.budget
-    assert len(dag["rounds"]) == cfg.iterations
-    # one-shot identification from random actions near hanging down leaves a large model error
-    # along the controller's path; aggregation removes most of it ...
-    assert dag["path_error"] < 0.1 * one["path_error"], (one["path_error"], dag["path_error"])
-    assert res["cross"]["one_shot_model_on_dagger_path"] > 10 * dag["path_error"], res["cross"]
-    # ... and the loop's controller scores higher (measured on this seed: 74.4 against 30.9;
-    # the margin asked for is smaller, as the returns of a swing-up vary between machines)
-    assert dag["eval_return"] > one["eval_return"] + 5.0, (
-        one["eval_returns"],
-        dag["eval_returns"],
-    )
+    assert one["transitions"] == dag["transitions"] == cfg.budget == 100
+    # each round adds one controller episode to the data the model is refitted on
+    rounds = dag["rounds"]
+    assert [r["round"] for r in rounds] == [1, 2]
+    assert [r["transitions"] for r in rounds] == [75, 100]
+    for r in rounds:
+        assert np.isfinite(r["return"]) and r["path_error_before_refit"] >= 0.0
+    # errors are measured on real paths: finite, and each model scored on the other's path
+    for v in (one["path_error"], dag["path_error"], *res["cross"].values()):
+        assert np.isfinite(v) and v >= 0.0
+    assert len(one["eval_returns"]) == len(dag["eval_returns"]) == 1

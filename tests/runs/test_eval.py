@@ -55,6 +55,16 @@ def test_eval_same_seed_same_returns(video_eval, tiny_run_copy):
     assert json.loads((tiny_run_copy / "eval.json").read_text())["returns"] == first
 
 
+def test_eval_plans_through_the_saved_model(tiny_run_copy, capsys):
+    """eval reads the run's model.npz: one with a leaf missing is refused in one line."""
+    with np.load(tiny_run_copy / "model.npz") as z:
+        arrays = {k: z[k] for k in z.files if k != ".net.layers[0].bias"}
+    np.savez(tiny_run_copy / "model.npz", **arrays)
+    assert main(["eval", str(tiny_run_copy), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and ".net.layers[0].bias" in err[0], err
+
+
 def test_eval_of_a_missing_run_is_one_line(tmp_path, capsys):
     assert main(["eval", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

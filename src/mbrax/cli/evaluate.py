@@ -23,10 +23,18 @@ class DiagnoseArgs:
     """longest k for the k-step error (default: the run's planning horizon)"""
 
 
+def _load_model(run_dir: Path):
+    from mbrax.runs.rundir import load_model
+
+    try:
+        return load_model(run_dir)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
 def diagnose_run(args: DiagnoseArgs) -> dict:
     from mbrax.data.buffer import load_buffer
     from mbrax.runs.diagnose import diagnose, plot_diagnosis, split_episodes, write_summary
-    from mbrax.runs.rundir import load_model
 
     run_dir = args.run_dir
     for name in ("config.json", "model.json", "model.npz", "buffer.npz"):
@@ -38,7 +46,7 @@ def diagnose_run(args: DiagnoseArgs) -> dict:
     horizon = args.horizon or config["pets"]["planner"]["horizon"]
     if horizon <= 0:
         raise UsageError(f"horizon must be positive, got {horizon}")
-    model, params, elites = load_model(run_dir)
+    model, params, elites = _load_model(run_dir)
     buf = load_buffer(run_dir / "buffer.npz")
     size = int(buf.size)
     last = int(np.max(np.asarray(buf.data.episode[:size])))
@@ -79,7 +87,6 @@ class EvalArgs:
 def eval_run(args: EvalArgs) -> dict:
     from mbrax import tasks
     from mbrax.algos.pets import PETS
-    from mbrax.runs.rundir import load_model
 
     if args.episodes <= 0:
         raise UsageError(f"episodes must be positive, got {args.episodes}")
@@ -98,10 +105,10 @@ def eval_run(args: EvalArgs) -> dict:
     else:
         task = _make_task(stored)
     pets = PETS(task, cfg, seed=args.seed)
-    if cfg.model == "learned":
+    if cfg.model == "ensemble":
         if not (args.run_dir / "model.npz").exists():
             raise UsageError(f"{args.run_dir} has no saved model (model.npz missing)")
-        model, params, elites = load_model(args.run_dir)
+        model, params, elites = _load_model(args.run_dir)
         if model.config != pets.model.config:
             raise UsageError(f"the saved model in {args.run_dir} does not match its config")
         pets.set_model(params, elites)

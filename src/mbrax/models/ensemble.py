@@ -16,18 +16,19 @@ Normalisation statistics live in the params, so a saved model predicts on its ow
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from mbrax.data.normalizer import Normalizer
 from mbrax.models.base import Prediction, member, member_predictions, sample  # noqa: F401
+from mbrax.models.nn import ACTIVATIONS, MLP, mlp_ensemble
 from mbrax.types import Array, PRNGKey
-
-ACTIVATIONS = {"silu": jax.nn.silu, "relu": jax.nn.relu, "tanh": jnp.tanh, "elu": jax.nn.elu}
 
 
 @dataclass(frozen=True)
@@ -35,11 +36,18 @@ class ModelConfig:
     """Architecture of a dynamics-model ensemble."""
 
     kind: Literal["gaussian", "deterministic"] = "gaussian"
+    """gaussian: each member learns its variance (NLL); deterministic: MSE, with the holdout
+    MSE as a fixed variance"""
     members: int = 5
+    """networks in the ensemble, each trained on its own bootstrap of the data"""
     hidden: tuple[int, ...] = (200, 200, 200)
-    activation: str = "silu"
-    learn_reward: bool = False  # a reward head, for tasks whose reward is not given
-    learn_termination: bool = False  # a termination head (logit), trained with cross-entropy
+    """widths of the hidden layers"""
+    activation: Literal["silu", "relu", "tanh", "elu"] = "silu"
+    """activation of the hidden layers"""
+    learn_reward: bool = False
+    """a reward head, for tasks whose reward is not given"""
+    learn_termination: bool = False
+    """a termination head (a logit, trained with cross-entropy)"""
 
     def __post_init__(self):
         if self.kind not in ("gaussian", "deterministic"):
@@ -54,15 +62,21 @@ class ModelConfig:
             )
 
 
-class EnsembleParams(NamedTuple):
-    """Every leaf has a leading member axis [E, ...]. ``G = obs_dim + learn_reward``."""
+class EnsembleParams(eqx.Module):
+    """An Equinox module whose every leaf has a leading member axis [E, ...];
+    ``G = obs_dim + learn_reward``. Checkpoints name its leaves by key path
+    (``.net.layers[0].weight``, ``.max_logvar``, ...)."""
 
-    layers: tuple[tuple[Array, Array], ...]  # (W[E, in, out], b[E, out]) per layer
+    net: MLP  # layers[i].weight [E, out, in], layers[i].bias [E, out]
     max_logvar: Array  # [E, G] (Gaussian head)
     min_logvar: Array  # [E, G]
     noise_logvar: Array  # [E, G] fixed log-variance of a deterministic model (holdout MSE)
     in_norm: Normalizer  # [E, obs_dim + act_dim]
     out_norm: Normalizer  # [E, G]
+
+    def replace(self, **fields) -> EnsembleParams:
+        """A copy with ``fields`` replaced."""
+        return dataclasses.replace(self, **fields)
 
 
 class ModelOutput(NamedTuple):
@@ -114,19 +128,12 @@ def make_model(config: ModelConfig, obs_dim: int, act_dim: int) -> DynamicsModel
     g = obs_dim + int(config.learn_reward)
     gaussian = config.kind == "gaussian"
     n_out = g * (2 if gaussian else 1) + int(config.learn_termination)
-    act = ACTIVATIONS[config.activation]
     sizes = (obs_dim + act_dim, *config.hidden, n_out)
 
     def init(key: PRNGKey) -> EnsembleParams:
         e = config.members
-        keys = jax.random.split(key, len(sizes) - 1)
-        layers = []
-        for k, (fan_in, fan_out) in zip(keys, zip(sizes[:-1], sizes[1:], strict=True), strict=True):
-            # truncated-normal init with std 1 / (2 sqrt(fan_in)), as in PETS
-            w = jax.random.truncated_normal(k, -2.0, 2.0, (e, fan_in, fan_out), jnp.float32)
-            layers.append((w / (2.0 * jnp.sqrt(fan_in)), jnp.zeros((e, fan_out), jnp.float32)))
         return EnsembleParams(
-            layers=tuple(layers),
+            net=mlp_ensemble(key, sizes, e, config.activation),
             max_logvar=jnp.full((e, g), 0.5, jnp.float32),
             min_logvar=jnp.full((e, g), -10.0, jnp.float32),
             noise_logvar=jnp.zeros((e, g), jnp.float32),
@@ -140,11 +147,7 @@ def make_model(config: ModelConfig, obs_dim: int, act_dim: int) -> DynamicsModel
     def forward(p: EnsembleParams, obs: Array, action: Array) -> ModelOutput:
         in_norm = jax.lax.stop_gradient(p.in_norm)
         out_norm = jax.lax.stop_gradient(p.out_norm)
-        h = (jnp.concatenate([obs, action]) - in_norm.mean) / in_norm.std
-        for w, b in p.layers[:-1]:
-            h = act(h @ w + b)
-        w, b = p.layers[-1]
-        raw = h @ w + b
+        raw = p.net((jnp.concatenate([obs, action]) - in_norm.mean) / in_norm.std)
         mu = raw[:g]
         if gaussian:
             lv = p.max_logvar - jax.nn.softplus(p.max_logvar - raw[g : 2 * g])

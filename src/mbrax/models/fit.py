@@ -29,6 +29,7 @@ import optax
 from mbrax.data.buffer import ReplayBuffer, sequence_starts, valid_mask
 from mbrax.data.normalizer import fit_normalizer
 from mbrax.models.ensemble import DynamicsModel, EnsembleParams, ModelConfig, make_model
+from mbrax.models.nn import weight_l2
 from mbrax.types import Array, PRNGKey
 
 
@@ -121,7 +122,7 @@ def _window_loss(model: DynamicsModel, cfg: FitConfig, p: EnsembleParams, obs, a
 def _member_loss(model, cfg, p, batch, weight):
     losses, _ = jax.vmap(lambda *xs: _window_loss(model, cfg, p, *xs))(*batch)
     loss = jnp.sum(losses * weight) / jnp.maximum(weight.sum(), 1.0)
-    loss = loss + cfg.weight_decay * sum(jnp.sum(w**2) for w, _ in p.layers)
+    loss = loss + cfg.weight_decay * weight_l2(p.net)
     if model.config.kind == "gaussian":
         loss = loss + cfg.logvar_bound_weight * (jnp.sum(p.max_logvar) - jnp.sum(p.min_logvar))
     return loss
@@ -152,7 +153,7 @@ def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
             delta = jnp.concatenate([delta, d.reward[:, None]], axis=1)
         out_norm = fit_normalizer(delta, valid)
         tile = lambda x: jnp.broadcast_to(x, (n_members, *x.shape))
-        params = params._replace(
+        params = params.replace(
             in_norm=jax.tree.map(tile, in_norm), out_norm=jax.tree.map(tile, out_norm)
         )
         k_hold, k_boot = jax.random.split(key)
@@ -306,7 +307,7 @@ def fit(
             break
     if model.config.kind == "deterministic":
         lv = np.log(np.maximum(best_dim, 1e-8))
-        best = best._replace(noise_logvar=jnp.asarray(lv, jnp.float32))
+        best = best.replace(noise_logvar=jnp.asarray(lv, jnp.float32))
     n_elite = model.config.members if cfg.elites is None else min(cfg.elites, model.config.members)
     elites = np.argsort(best_mse)[:n_elite]
     return best, FitResult(best_mse, elites, epochs, train_loss, diverged)

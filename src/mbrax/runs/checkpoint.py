@@ -12,7 +12,7 @@ bytes flipped: the zip CRC or the digest disagrees) or when it belongs to anothe
 config hash differs). :func:`load_latest` then falls back to the previous checkpoint.
 
 An algorithm's state is a pytree (``PETSState``, ...): :func:`tree_arrays` names each leaf by
-its key path (``jax.tree_util.keystr``, e.g. ``.params.layers[0][0]``), and the header keeps
+its key path (``jax.tree_util.keystr``, e.g. ``.params.net.layers[0].weight``), and the header keeps
 every path's shape and dtype (``layout``). :func:`restore_tree` puts the arrays back into the
 structure of a state built from this run's config and refuses, naming the path, a leaf that is
 missing, extra, or of another shape or dtype (matching by order alone would load a changed
@@ -113,14 +113,23 @@ def _more(names: list[str]) -> str:
     return f"{names[0]}" + (f" (and {len(names) - 1} more)" if len(names) > 1 else "")
 
 
+def _spec(leaf) -> jax.ShapeDtypeStruct:
+    if not hasattr(leaf, "dtype"):
+        leaf = np.asarray(leaf)
+    return jax.ShapeDtypeStruct(tuple(leaf.shape), np.dtype(leaf.dtype))
+
+
 def restore_tree(like, arrays: dict[str, np.ndarray], layout: dict | None = None):
-    """``like`` (a state of this run's structure) with its leaves read from ``arrays`` by key
-    path; raises :class:`CheckpointError` naming the first path that is missing, extra, or
-    of another shape or dtype. ``layout`` (the header's) must agree with the arrays too."""
+    """``like`` (a state of this run's structure: arrays, or ``jax.ShapeDtypeStruct``) with
+    its leaves read from ``arrays`` by key path; raises :class:`CheckpointError` naming the
+    first path that is missing, extra, or of another shape or dtype. ``layout`` (the
+    header's) must agree with the arrays too."""
     flat, treedef = jax.tree_util.tree_flatten_with_path(like)
-    want = {jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in flat}
-    if layout is not None and layout != tree_layout(arrays):
-        raise CheckpointError("checkpoint is corrupt (its layout does not match its arrays)")
+    want = {jax.tree_util.keystr(path): _spec(leaf) for path, leaf in flat}
+    if layout is not None and layout != (have := tree_layout(arrays)):
+        diff = sorted(k for k in set(layout) | set(have) if layout.get(k) != have.get(k))
+        raise CheckpointError(f"checkpoint is corrupt (its layout does not match its arrays at "
+                              f"{_more(diff)})")  # fmt: skip
     missing = [k for k in want if k not in arrays]
     if missing:
         raise CheckpointError(f"the checkpoint has no state at {_more(missing)}, which this "

@@ -28,6 +28,7 @@ import numpy as np
 
 from mbrax.data.files import save_npz, write_atomic
 from mbrax.models.ensemble import DynamicsModel, EnsembleParams, ModelConfig, make_model
+from mbrax.runs.checkpoint import CheckpointError, restore_tree, tree_arrays, tree_layout
 
 METRIC_FIELDS = (
     "episode",
@@ -157,13 +158,12 @@ def plot_learning_curve(out: Path, title: str, reference: float | None = None) -
 
 
 def save_model(out: Path, model: DynamicsModel, params: EnsembleParams, elites: np.ndarray) -> Path:
-    """Write ``model.npz`` (params leaves in order, elites) and ``model.json`` (the config)."""
-    leaves = jax.tree.leaves(params)
-    arrays = {f"leaf_{i:03d}": np.asarray(x) for i, x in enumerate(leaves)}
-    arrays["elites"] = np.asarray(elites)
-    save_npz(out / "model.npz", arrays)
+    """Write ``model.npz`` (each params leaf under its key path, and the elites) and
+    ``model.json`` (the config, sizes and the leaves' layout)."""
+    arrays = tree_arrays(params)
     meta = {"config": to_jsonable(model.config), "obs_dim": model.obs_dim,
-            "act_dim": model.act_dim, "n_leaves": len(leaves)}  # fmt: skip
+            "act_dim": model.act_dim, "layout": tree_layout(arrays)}  # fmt: skip
+    save_npz(out / "model.npz", {**arrays, "elites": np.asarray(elites)})
     _atomic_write(out / "model.json", (json.dumps(meta, indent=2) + "\n").encode())
     return out / "model.npz"
 
@@ -185,9 +185,14 @@ def load_model(run_dir: str | Path) -> tuple[DynamicsModel, EnsembleParams, np.n
     config, meta = load_model_meta(run_dir)
     model = make_model(config, meta["obs_dim"], meta["act_dim"])
     template = jax.eval_shape(model.init, jax.random.PRNGKey(0))
-    treedef = jax.tree.structure(template)
     with np.load(run_dir / "model.npz") as z:
-        leaves = [jnp.asarray(z[f"leaf_{i:03d}"]) for i in range(meta["n_leaves"])]
-        elites = np.asarray(z["elites"])
-    params = jax.tree.unflatten(treedef, leaves)
-    return model, params, elites
+        arrays = {k: z[k] for k in z.files}
+    elites = np.asarray(arrays.pop("elites"))
+    if "layout" not in meta:
+        raise ValueError(f"the model in {run_dir} was saved by an older mbrax (leaves by order, "
+                         "not by key path); fit it again with this version")  # fmt: skip
+    try:
+        params = restore_tree(template, arrays, meta["layout"])
+    except CheckpointError as err:
+        raise ValueError(f"the model in {run_dir} does not match its config: {err}") from None
+    return model, jax.tree.map(jnp.asarray, params), elites

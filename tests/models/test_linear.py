@@ -11,13 +11,12 @@ from mbrax.models.linear import (
     LinearModel,
     fit_linear,
     fit_time_varying,
-    linearize,
-    linearize_along,
     predict_linear,
     predict_time_varying,
     rollout_linear,
     rollout_time_varying,
 )
+from mbrax.planners.lqr import linearize
 
 
 @pytest.fixture(autouse=True)
@@ -90,14 +89,16 @@ def test_time_varying_fit_recovers_the_linearisation_along_a_reference():
     ref_xs = roll(ref_x0[None], ref_us[None])[0]
 
     fit = fit_time_varying(xs, us, ref_xs=ref_xs, ref_us=ref_us)
-    lin = jax.jit(linearize_along, static_argnums=0)(task.dynamics, ref_xs, ref_us)
+    lin = jax.jit(linearize, static_argnums=0)(task.dynamics, ref_xs[:-1], ref_us)
     # The deviations are O(eps), so the fit equals the Jacobians up to O(eps) curvature terms.
     a_err = np.max(np.abs(np.asarray(fit.A - lin.A)))
     b_err = np.max(np.abs(np.asarray(fit.B - lin.B)))
     assert a_err < 1e-4 * max(1.0, float(np.max(np.abs(np.asarray(lin.A)))))
     assert b_err < 1e-4 * max(1.0, float(np.max(np.abs(np.asarray(lin.B)))))
     np.testing.assert_allclose(fit.c, 0.0, atol=1e-6)  # the reference is a true trajectory
-    np.testing.assert_allclose(lin.c, 0.0, atol=1e-12)
+    # the linearisation's residual along the reference (a rollout of the dynamics) is zero
+    pred = jnp.einsum("tij,tj->ti", lin.A, ref_xs[:-1]) + jnp.einsum("tij,tj->ti", lin.B, ref_us)
+    np.testing.assert_allclose(pred + lin.c - ref_xs[1:], 0.0, atol=1e-12)
     # The time-varying model predicts a perturbed rollout to second order in the perturbation.
     pred = jax.jit(rollout_time_varying)(fit, xs[0, 0], us[0])
     assert np.max(np.abs(np.asarray(pred - xs[0]))) < 1e-6

@@ -17,7 +17,7 @@ import scipy.optimize
 from mbrax import tasks
 from mbrax.planners import ILQRInfo, ilqr, ilqr_mpc, tvlqr
 from mbrax.planners._common import shift
-from mbrax.planners.ilqr import _box_qp
+from mbrax.planners.box_qp import box_qp
 
 # A linear-quadratic problem: x' = A x + B u, cost x'Qx + u'Ru, final x'Qf x.
 S, A_DIM, H = 3, 2, 20
@@ -157,7 +157,7 @@ def test_box_qp_matches_scipy():
     gs = 3.0 * rng.normal(size=(m, n))
     lo, hi = -np.ones(n), np.array([1.0, 0.5, 2.0])
     x0 = np.clip(-np.linalg.solve(Hs, gs[..., None])[..., 0], lo, hi)
-    qp = jax.jit(jax.vmap(lambda h, g, x: _box_qp(h, g, jnp.asarray(lo), jnp.asarray(hi), x, 10)))
+    qp = jax.jit(jax.vmap(lambda h, g, x: box_qp(h, g, jnp.asarray(lo), jnp.asarray(hi), x, 10)))
     xs, free, _ = qp(*(jnp.asarray(v, jnp.float32) for v in (Hs, gs, x0)))
     for h, g, x, f in zip(Hs, gs, np.asarray(xs), np.asarray(free), strict=True):
         ref = scipy.optimize.minimize(

@@ -112,6 +112,36 @@ def test_linearize_matches_finite_differences():
     assert np.max(np.abs(f(x + dx, u + du) - pred)) < 1e-4
 
 
+def test_linearize_along_a_trajectory_is_the_pointwise_linearisation():
+    """Leading axes are vmapped over: each step's (A, B, c) is the one at that point, and the
+    residual of the deviation model vanishes on a rollout of the dynamics."""
+    task = tasks.make("pendulum-swingup")
+    us = 0.5 * jnp.sin(jnp.arange(12) * 0.4)[:, None]
+
+    def step(x, u):
+        xn = task.dynamics(x, u)
+        return xn, xn
+
+    with jax.enable_x64(True):
+        x0 = jnp.array([0.4, -0.1])
+        us = us.astype(jnp.float64)
+        xs = jnp.concatenate([x0[None], jax.lax.scan(step, x0, us)[1]])
+        lin = jax.jit(linearize, static_argnums=0)(task.dynamics, xs[:-1], us)
+        assert lin.A.shape == (12, 2, 2) and lin.B.shape == (12, 2, 1) and lin.c.shape == (12, 2)
+        for t in (0, 5, 11):
+            one = linearize(task.dynamics, xs[t], us[t])
+            for got, want in zip(lin, one, strict=True):
+                np.testing.assert_allclose(got[t], want, rtol=1e-12, atol=1e-12)
+        pred = jnp.einsum("tij,tj->ti", lin.A, xs[:-1]) + jnp.einsum("tij,tj->ti", lin.B, us)
+        np.testing.assert_allclose(pred + lin.c, xs[1:], atol=1e-12)
+        # a batch of trajectories: two leading axes
+        two = linearize(task.dynamics, jnp.stack([xs[:-1]] * 3), jnp.stack([us] * 3))
+        assert two.A.shape == (3, 12, 2, 2)
+        np.testing.assert_allclose(two.B[2], lin.B, atol=1e-12)
+    with pytest.raises(ValueError, match="leading axes"):
+        linearize(task.dynamics, xs, us)  # xs has one more step than us
+
+
 def test_tvlqr_long_horizon_matches_dlqr():
     A, B, Q, R, N = random_system(6, 4, 2, True)
     H = 200
@@ -174,7 +204,7 @@ def test_tvlqr_tracks_nonlinear_pendulum_swing():
     @jax.jit
     def run(offset):
         x_ref = roll(jnp.array([0.5, 0.0]), u_ref)
-        As, Bs, _ = jax.vmap(lambda x, u: linearize(task.dynamics, x, u))(x_ref[:-1], u_ref)
+        As, Bs, _ = linearize(task.dynamics, x_ref[:-1], u_ref)
         Ks, _ = tvlqr(As, Bs, jnp.diag(jnp.array([10.0, 1.0])), 0.1 * jnp.eye(1), 10 * jnp.eye(2))
 
         def step(x, inp):

@@ -4,8 +4,10 @@
 * :func:`fit_time_varying`: a model per time step along a reference trajectory, from several
   rollouts near it (per-step least squares of the deviations, as in the helicopter work of
   Abbeel, Coates, Quigley & Ng): dx_{t+1} = A_t dx_t + B_t du_t + c_t with dx = x - x_ref.
-* :func:`linearize`: the Jacobian linearisation of a known step function (for comparison, or
-  as a prior to regularise towards).
+
+The Jacobian linearisation of a known step function (for comparison, or as a prior to
+regularise towards) is :func:`mbrax.planners.lqr.linearize`, whose result has the fields
+``A, B, c`` of :class:`LinearModel` (at a point) or ``[T]``-leading ones (along a trajectory).
 
 Ridge regularisation ``reg * |[A B] - [A0 B0]|^2`` pulls towards a prior model (zero by
 default); the offset c is never regularised.
@@ -13,7 +15,6 @@ default); the offset c is never regularised.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from functools import partial
 from typing import NamedTuple
 
@@ -117,7 +118,8 @@ def fit_time_varying(
     Needs N >= S + A + 1 rollouts whose deviations span the state and action space at every
     step (e.g. small random perturbations of the reference actions and initial state), or
     ``reg`` > 0 with a ``prior`` (a LinearModel with [T]-leading or shared A, B), e.g. the
-    global fit or the linearisation of a nominal model.
+    global fit or the linearisation of a nominal model along the reference
+    (``mbrax.planners.lqr.linearize(f, ref_xs[:-1], ref_us)``).
     """
     xs, us = jnp.asarray(xs), jnp.asarray(us)
     ref_xs = jnp.mean(xs, axis=0) if ref_xs is None else jnp.asarray(ref_xs)
@@ -160,31 +162,11 @@ def rollout_time_varying(model: TimeVaryingLinearModel, x0: Array, us: Array) ->
     return jnp.concatenate([x0[None], xs], axis=0)
 
 
-def linearize(step_fn: Callable[[Array, Array], Array], x: Array, u: Array) -> LinearModel:
-    """First-order model of x' = step_fn(x, u) about (x, u): A = df/dx, B = df/du, and
-    c = f(x, u) - A x - B u, so that predict_linear is exact at (x, u)."""
-    a, b = jax.jacfwd(step_fn, argnums=(0, 1))(x, u)
-    c = step_fn(x, u) - a @ x - b @ u
-    return LinearModel(A=a, B=b, c=c)
-
-
-def linearize_along(
-    step_fn: Callable[[Array, Array], Array], xs: Array, us: Array
-) -> TimeVaryingLinearModel:
-    """Jacobian linearisations of step_fn along a trajectory xs[T+1, S], us[T, A], in the
-    deviation form of :class:`TimeVaryingLinearModel` (c_t = f(x_t, u_t) - x_{t+1})."""
-    a, b = jax.vmap(jax.jacfwd(step_fn, argnums=(0, 1)))(xs[:-1], us)
-    c = jax.vmap(step_fn)(xs[:-1], us) - xs[1:]
-    return TimeVaryingLinearModel(A=a, B=b, c=c, ref_xs=xs, ref_us=us)
-
-
 __all__ = [
     "LinearModel",
     "TimeVaryingLinearModel",
     "fit_linear",
     "fit_time_varying",
-    "linearize",
-    "linearize_along",
     "predict_linear",
     "predict_time_varying",
     "rollout_linear",

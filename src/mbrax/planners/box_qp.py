@@ -3,6 +3,11 @@
 ``min 1/2 x'Hx + g'x`` subject to ``lower <= x <= upper`` with ``H`` positive definite, as in
 control-limited DDP (Tassa, Mansard & Todorov 2014): a Newton step on the free set, an Armijo
 search along the projection arc, a fixed number of iterations (``lax.scan``).
+
+This is the package's one box-only QP solver. The safety filter's QP
+(:func:`mbrax.safety.qp.solve_qp`) is another problem class: general inequality constraints
+with slack besides the box, solved by an interior point method (qpax) in float64 and an exact
+active-set crossover, with no projected-Newton iteration of its own.
 """
 
 from __future__ import annotations
@@ -15,8 +20,12 @@ from jax import lax
 _QP_STEPS = 0.5 ** np.arange(8)  # step sizes tried along the projection arc
 
 
-def _box_qp(h, g, lower, upper, x0, iterations: int):
+def box_qp(h, g, lower, upper, x0, iterations: int):
     """``min ½ x'Hx + g'x`` s.t. ``lower <= x <= upper`` (H positive definite), projected Newton.
+
+    Shapes: ``h[n, n]``, ``g, lower, upper, x0[n]`` (``x0`` the start, clipped into the box;
+    bounds may be infinite); ``iterations`` is static (0: return the clipped start). Runs in the
+    inputs' dtype; jit- and vmap-able.
 
     Returns ``(x, free, chol)``: the solution, the mask of controls not clamped at a bound, and
     the Cholesky factor of ``H`` restricted to the free set (identity on the clamped rows).
@@ -46,3 +55,6 @@ def _box_qp(h, g, lower, upper, x0, iterations: int):
         x, _ = lax.scan(newton, x, None, length=iterations)
     _, free, chol = free_set(x)
     return x, free, chol
+
+
+__all__ = ["box_qp"]

@@ -8,8 +8,8 @@ movement systems") minimises
 
 by repeating, around the current trajectory ``(x̄, ū)``:
 
-1. derivatives, vmapped over time: ``f_x, f_u`` (``jax.jacfwd``), ``l_x, l_u`` and the exact cost
-   Hessians ``l_xx, l_ux, l_uu`` (``jax.hessian``); second derivatives of the dynamics are
+1. derivatives, vmapped over time: ``f_x, f_u`` (``lqr.linearize``), ``l_x, l_u`` and the exact
+   cost Hessians ``l_xx, l_ux, l_uu`` (``jax.hessian``); second derivatives of the dynamics are
    dropped (Gauss-Newton; that is what makes it iLQR rather than DDP);
 2. a backward pass (``lax.scan`` in reverse) for the local model of the cost-to-go,
 
@@ -37,7 +37,7 @@ repeats from the same trajectory; after an accepted step ``μ`` is divided by it
 ``reg_min``; multiplicative, not quadratic). Past ``μ > reg_max`` it returns the best so far.
 
 Control limits (Tassa, Mansard & Todorov 2014, "Control-limited differential dynamic
-programming"): the feedforward solves the box QP
+programming"): the feedforward solves the box QP (:func:`mbrax.planners.box_qp.box_qp`)
 ``min_δu ½ δu'Q̃_uu δu + Q_u'δu`` s.t. ``low - ū_t <= δu <= high - ū_t`` by projected Newton
 (Bertsekas 1982) with an Armijo search along the projection arc, started from the clipped
 unconstrained step; the rows of ``K`` for the clamped controls are zero and the free rows are
@@ -84,7 +84,8 @@ import numpy as np
 from jax import lax
 
 from mbrax.planners._common import check_float, check_int, check_plan_state, parse_bounds
-from mbrax.planners.box_qp import _box_qp
+from mbrax.planners.box_qp import box_qp
+from mbrax.planners.lqr import linearize
 from mbrax.types import Array
 
 _ARMIJO = 1e-4  # fraction of the predicted decrease a line-search step must achieve
@@ -189,12 +190,7 @@ def ilqr(
     reg_factor = check_float("reg_factor", reg_factor, low=1.0, low_open=True)
     tol = check_float("tol", tol, low=0.0)
     alphas_np = np.asarray(line_search, np.float64)
-    if (
-        alphas_np.ndim != 1
-        or alphas_np.size == 0
-        or np.any(alphas_np <= 0)
-        or np.any(alphas_np > 1)
-    ):
+    if alphas_np.ndim != 1 or alphas_np.size == 0 or np.any((alphas_np <= 0) | (alphas_np > 1)):
         raise ValueError(f"line_search must be a non-empty sequence in (0, 1], got {line_search}")
     if reg_type not in ("state", "control"):
         raise ValueError(f"reg_type must be 'state' or 'control', got {reg_type!r}")
@@ -248,7 +244,7 @@ def ilqr(
         return jnp.concatenate([x0[None], xs], axis=0)
 
     def derivatives(xs, us, al=None) -> _Derivs:
-        fx, fu = jax.vmap(jax.jacfwd(dynamics, argnums=(0, 1)))(xs[:-1], us)
+        fx, fu, _ = linearize(dynamics, xs[:-1], us)
         if al is None:
             c, lams, fin = cost, (), final_cost
         else:
@@ -288,7 +284,7 @@ def ilqr(
             ok_t = jnp.all(jnp.isfinite(chol))
             k_free = -jax.scipy.linalg.cho_solve((chol, True), qu)
             if bounded:
-                k, free, chol_f = _box_qp(quu_r, qu, lo - u, hi - u, k_free, qp_iterations)
+                k, free, chol_f = box_qp(quu_r, qu, lo - u, hi - u, k_free, qp_iterations)
                 gain = -jax.scipy.linalg.cho_solve(
                     (chol_f, True), jnp.where(free[:, None], qux_r, 0)
                 )

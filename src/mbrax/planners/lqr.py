@@ -14,10 +14,12 @@ Functions:
   analysis of structure-preserving doubling algorithms for Riccati-type matrix equations"):
   iteration ``k`` is worth ``2^k`` steps of the Riccati recursion, so it converges quadratically
   and a budget of 64 iterations covers any problem with a stabilising solution in practice.
-* :func:`linearize` takes Jacobians of any JAX dynamics with ``jax.jacfwd``.
+* :func:`linearize` is the package's one linearisation of dynamics ``f(x, u)``: ``A``, ``B``
+  and the affine offset ``c`` (:class:`Linearization`) at a point or along a trajectory, by
+  ``jax.jacfwd``; iLQR's derivatives and TVLQR tracking use it.
 * :func:`tvlqr` runs the finite-horizon, time-varying Riccati recursion backwards with
   ``lax.scan``, e.g. to track a reference ``(x_ref, u_ref)`` with
-  ``u_t = u_ref_t - K_t (x_t - x_ref_t)`` on ``As, Bs, _ = vmap(linearize)(...)`` about it.
+  ``u_t = u_ref_t - K_t (x_t - x_ref_t)`` on ``As, Bs, _ = linearize(f, x_ref[:-1], u_ref)``.
 
 Precision: the infinite-horizon DARE can be ill-conditioned (closed-loop poles near the unit
 circle), so :func:`dlqr` on concrete inputs always runs in float64, in numpy (no compilation,
@@ -30,6 +32,7 @@ finite recursion, well conditioned for moderate horizons, and runs in the inputs
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -150,25 +153,50 @@ def dlqr(
     return _dare_numpy(*args, 1e-14 if tol is None else float(tol), max_iterations)
 
 
-def linearize(
-    dynamics: Callable[[Array, Array], Array], x: Array, u: Array
-) -> tuple[Array, Array, Array]:
-    """Affine model of ``dynamics`` about ``(x, u)``: ``f(x', u') ≈ A x' + B u' + c``.
+class Linearization(NamedTuple):
+    """First-order (affine) model of ``dynamics`` about points ``(x, u)``: at each point
 
-    ``A = df/dx`` [S, S] and ``B = df/du`` [S, A] come from ``jax.jacfwd``; ``c`` [S] is the
-    affine offset ``f(x, u) - A x - B u`` (not ``f(x, u)`` itself), so equivalently
-    ``f(x + dx, u + du) ≈ f(x, u) + A dx + B du``. At an equilibrium ``f(x*, u*) = x*`` the
-    deviation model is ``dx' = A dx + B du``. Jit- and vmap-able (vmap over a trajectory to get
-    ``As[H, S, S], Bs[H, S, A], cs[H, S]`` for :func:`tvlqr`).
+        dynamics(x', u') ≈ A x' + B u' + c,   i.e.   dynamics(x + dx, u + du) ≈ f + A dx + B du
+
+    with ``f = dynamics(x, u)``, so ``c = f - A x - B u`` is the affine offset (not ``f``).
+    Along a trajectory ``xs[T + 1], us[T]``, linearised at ``(xs[:-1], us)``, the residual of the
+    deviation model ``dx_{t+1} = A_t dx_t + B_t du_t + r_t`` is
+    ``r_t = A_t x_t + B_t u_t + c_t - x_{t+1}`` (zero up to round-off on a rollout of
+    ``dynamics``). The leading axes ``[...]`` are those of the points: none for one point,
+    ``[T]`` along a trajectory. The fields are named as in ``mbrax.models.linear.LinearModel``,
+    so a linearisation serves as one (``predict_linear``, the ``prior`` of the fits).
     """
 
-    def f2(x, u):
+    A: Array  # [..., S, S]: d dynamics / dx
+    B: Array  # [..., S, A]: d dynamics / du
+    c: Array  # [..., S]: dynamics(x, u) - A x - B u
+
+
+def linearize(dynamics: Callable[[Array, Array], Array], x: Array, u: Array) -> Linearization:
+    """Jacobian linearisation of any JAX ``dynamics(x[S], u[A]) -> [S]`` (see
+    :class:`Linearization` for the layout), at one point or at many.
+
+    ``x[..., S]`` and ``u[..., A]`` share their leading axes, which are vmapped over: one point
+    (``x[S], u[A]``) gives ``A[S, S], B[S, A], c[S]``; a trajectory (``xs[:-1], us``, [T]
+    leading) gives ``As[T, S, S], Bs[T, S, A], cs[T, S]`` for :func:`tvlqr` or iLQR. ``A`` and
+    ``B`` come from one ``jax.jacfwd`` (forward mode, ``S + A`` tangents), which also yields
+    ``dynamics(x, u)``; unused fields cost nothing under ``jit``. Jit- and vmap-able.
+    """
+    x, u = jnp.asarray(x), jnp.asarray(u)
+    if x.ndim < 1 or u.ndim < 1 or x.shape[:-1] != u.shape[:-1]:
+        raise ValueError(f"x[..., S], u[..., A] need the same leading axes: {x.shape}, {u.shape}")
+
+    def with_value(x, u):
         y = dynamics(x, u)
         return y, y
 
-    (a, b), fx = jax.jacfwd(f2, argnums=(0, 1), has_aux=True)(x, u)
-    c = fx - a @ x - b @ u
-    return a, b, c
+    def one(x, u):
+        (a, b), fx = jax.jacfwd(with_value, argnums=(0, 1), has_aux=True)(x, u)
+        return Linearization(a, b, fx - a @ x - b @ u)
+
+    for _ in range(x.ndim - 1):
+        one = jax.vmap(one)
+    return one(x, u)
 
 
 def tvlqr(
@@ -191,7 +219,8 @@ def tvlqr(
     ``Q + K'RK - NK - K'N' + (A - BK)'P(A - BK)``, which keeps it positive semi-definite).
 
     For tracking a reference ``(x_ref[H+1], u_ref[H])`` of nonlinear dynamics, take ``As, Bs``
-    from :func:`linearize` along it and apply ``u_t = u_ref_t - K_t (x_t - x_ref_t)``.
+    from ``linearize(dynamics, x_ref[:-1], u_ref)`` and apply
+    ``u_t = u_ref_t - K_t (x_t - x_ref_t)``.
 
     Args:
       As: [H, S, S]; Bs: [H, S, A]; Qs: [H, S, S] or [S, S] (shared); Rs: [H, A, A] or [A, A];
@@ -226,4 +255,4 @@ def tvlqr(
     return ks, jnp.concatenate([ps, Qf[None]], axis=0)
 
 
-__all__ = ["dlqr", "linearize", "tvlqr"]
+__all__ = ["Linearization", "dlqr", "linearize", "tvlqr"]

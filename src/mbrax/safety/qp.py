@@ -8,6 +8,11 @@ Solves, for ``u`` in R^A (A small, 1-6) and ``K`` small (1-8) affine constraints
 with one slack ``s_k`` per constraint. The slack makes the problem always feasible (given
 ``low <= high``); a positive slack means the constraint had to be relaxed.
 
+It is a different problem class from iLQR's box-only QP (a general Hessian, bounds only, solved
+by projected Newton in :func:`mbrax.planners.box_qp.box_qp`, the package's one box-only solver):
+here the Hessian is the identity and the general constraints carry the difficulty, so there is
+no projected-Newton iteration; the box enters the interior point solve and the crossover below.
+
 Method, all in float64 (inside ``jax.enable_x64(True)``, whatever the caller's mode; the results
 are cast back to the caller's dtype):
 

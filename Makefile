@@ -21,10 +21,14 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check src tests benchmarks
 
 # The tests, then those marked `numerics` again on code generated for AVX only (no AVX2, FMA or
-# AVX-512): what they assert must hold on any x86-64 CPU, not only on this one.
+# AVX-512): what they assert must hold on any x86-64 CPU, not only on this one. The first pass
+# compiles with XLA's backend optimisation off (TEST_XLA_FLAGS): most of the suite's time is
+# compilation, which this cuts by a fifth to a quarter; the numerics pass keeps the full
+# optimisation, so the solvers are also tested on the code users run.
 NUMERICS_ISA ?= AVX
+TEST_XLA_FLAGS ?= --xla_backend_optimization_level=0
 test: $(STAMP) lint
-	$(VENV)/bin/pytest -n 2 --dist loadfile --durations=15 tests
+	XLA_FLAGS="$$XLA_FLAGS $(TEST_XLA_FLAGS)" $(VENV)/bin/pytest -n 2 --dist loadfile --durations=15 tests
 	XLA_FLAGS="$$XLA_FLAGS --xla_cpu_max_isa=$(NUMERICS_ISA)" $(VENV)/bin/pytest -n 2 --dist loadfile -m numerics tests
 
 # mbrax's own benchmarks (hours on 2 cores); each writes its section of BENCHMARKS.md and

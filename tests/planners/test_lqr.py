@@ -126,16 +126,17 @@ def test_linearize_along_a_trajectory_is_the_pointwise_linearisation():
         x0 = jnp.array([0.4, -0.1])
         us = us.astype(jnp.float64)
         xs = jnp.concatenate([x0[None], jax.lax.scan(step, x0, us)[1]])
-        lin = jax.jit(linearize, static_argnums=0)(task.dynamics, xs[:-1], us)
+        lin_jit = jax.jit(linearize, static_argnums=0)  # (eager calls compile op by op)
+        lin = lin_jit(task.dynamics, xs[:-1], us)
         assert lin.A.shape == (12, 2, 2) and lin.B.shape == (12, 2, 1) and lin.c.shape == (12, 2)
         for t in (0, 5, 11):
-            one = linearize(task.dynamics, xs[t], us[t])
+            one = lin_jit(task.dynamics, xs[t], us[t])
             for got, want in zip(lin, one, strict=True):
                 np.testing.assert_allclose(got[t], want, rtol=1e-12, atol=1e-12)
         pred = jnp.einsum("tij,tj->ti", lin.A, xs[:-1]) + jnp.einsum("tij,tj->ti", lin.B, us)
         np.testing.assert_allclose(pred + lin.c, xs[1:], atol=1e-12)
         # a batch of trajectories: two leading axes
-        two = linearize(task.dynamics, jnp.stack([xs[:-1]] * 3), jnp.stack([us] * 3))
+        two = lin_jit(task.dynamics, jnp.stack([xs[:-1]] * 3), jnp.stack([us] * 3))
         assert two.A.shape == (3, 12, 2, 2)
         np.testing.assert_allclose(two.B[2], lin.B, atol=1e-12)
     with pytest.raises(ValueError, match="leading axes"):

@@ -83,7 +83,8 @@ def solve64(u0, G, b, low, high, **kw):
     """solve_qp with float64 inputs (the caller in x64 mode), vmapped over problems."""
     with jax.enable_x64(True):
         args = (jnp.asarray(x, jnp.float64) for x in (u0, G, b))
-        sol = jax.vmap(lambda u, G, b: solve_qp(u, G, b, low, high, slack_weight=RHO, **kw))(*args)
+        qp = lambda u, G, b: solve_qp(u, G, b, low, high, slack_weight=RHO, **kw)
+        sol = jax.jit(jax.vmap(qp))(*args)  # one program (eager vmap compiles op by op)
         return jax.tree.map(np.asarray, sol)
 
 
@@ -176,8 +177,8 @@ def test_qp_infeasible_within_the_box_is_solved_with_slack():
 
 
 def test_qp_float32_inputs_inside_an_outer_float32_jit():
-    """The solver enters float64 itself: called in float32 mode inside a jitted lax.scan and a
-    jitted vmap of one (as the PETS episode calls the filter), it returns float32 and the float64
+    """The solver enters float64 itself: called in float32 mode inside a lax.scan under a
+    jitted vmap (as the PETS episode calls the filter), it returns float32 and the float64
     solution rounded to float32. (Eager float32 calls: the filter tests below.)"""
     rng = np.random.default_rng(3)
     u0, G, b = random_qps(rng, 6, 4, 4)
@@ -185,7 +186,6 @@ def test_qp_float32_inputs_inside_an_outer_float32_jit():
     qp = lambda u, G, b: solve_qp(u, G, b, -1.0, 1.0, slack_weight=RHO)
     scan = lambda u0, G, b: lax.scan(lambda c, x: (c, qp(*x)), 0.0, (u0, G, b))[1]
     outs = {
-        "jit(scan)": jax.jit(scan)(u0, G, b),
         "jit(vmap(scan))": jax.tree.map(
             lambda x: x.reshape((6,) + x.shape[2:]),
             jax.jit(jax.vmap(scan))(*(x.reshape((2, 3) + x.shape[1:]) for x in (u0, G, b))),

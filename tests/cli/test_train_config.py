@@ -2,11 +2,13 @@
 the first command line still work, bad choices are one line, and the run stores the nested
 config."""
 
+import dataclasses
 import json
 
 import pytest
 
 from conftest import TINY_RUN
+from mbrax.algos.pets import DEFAULT_ENSEMBLE, DEFAULT_FITTING, PETSConfig, PlannerConfig
 from mbrax.cli import main
 from mbrax.cli.common import UsageError, _parse
 from mbrax.cli.train import TrainArgs, _pets_config, _stored_args
@@ -69,10 +71,14 @@ def test_tiny_run_flags_and_keyword_construction_agree():
     assert (cfg.planner.population, cfg.planner.elites, cfg.planner.horizon) == (16, 4, 8)
     assert (cfg.ensemble.hidden, cfg.ensemble.members, cfg.particles) == ((16,), 2, 2)
     assert cfg.fitting.max_epochs == 5 and cfg.episodes == 2 and parsed.quiet
-    # the flat names as keywords (what other commands build a run's arguments with)
-    built = TrainArgs(task="pendulum-swingup", episodes=2, population=16, elites=4, horizon=8,
-                      iterations=1, hidden=(16,), members=2, particles=2, max_epochs=5,
-                      quiet=True)  # fmt: skip
+    # the same arguments built in Python, as other commands build a run's arguments
+    pets = PETSConfig(
+        particles=2,
+        planner=PlannerConfig(population=16, elites=4, horizon=8, iterations=1),
+        ensemble=dataclasses.replace(DEFAULT_ENSEMBLE, hidden=(16,), members=2),
+        fitting=dataclasses.replace(DEFAULT_FITTING, max_epochs=5),
+    )
+    built = TrainArgs(task="pendulum-swingup", episodes=2, quiet=True, pets=pets)
     assert built == parsed and _pets_config(built) == cfg
 
 

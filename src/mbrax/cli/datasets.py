@@ -9,7 +9,7 @@ from typing import Literal
 
 import tyro
 
-from mbrax.algos.pets import DEFAULT_ENSEMBLE, DEFAULT_FITTING
+from mbrax.algos.pets import DEFAULT_ENSEMBLE, DEFAULT_FITTING, PETSConfig
 from mbrax.cli.common import UsageError
 from mbrax.cli.train import TrainArgs, _pets_config, _stored_args
 
@@ -96,10 +96,8 @@ def fit_model_cmd(args: FitModelArgs) -> Path:
             raise UsageError(f"dataset '{args.dataset}' names no environment; pass --task")
     if task not in tasks.BUILTIN_TASKS and task not in tasks.GYM_REWARDS:
         raise UsageError(f"unknown task '{task}'")
-    train_args = TrainArgs(task=task, seed=args.seed, model_kind=args.model_kind,
-                           members=args.members, hidden=tuple(args.hidden),
-                           particles=args.members, max_epochs=args.max_epochs,
-                           patience=args.patience)  # fmt: skip
+    pets_cfg = PETSConfig(particles=args.members, ensemble=model_cfg, fitting=fit_cfg)
+    train_args = TrainArgs(task=task, seed=args.seed, pets=pets_cfg)
     config = {"algo": "fit-model", "task": task, "dataset": args.dataset, "dataset_info": info,
               "args": to_jsonable(train_args), "fitting": to_jsonable(fit_cfg),
               "pets": to_jsonable(_pets_config(train_args))}  # fmt: skip

@@ -50,7 +50,7 @@ def _aliases() -> dict[type, dict[str, tuple[str, ...] | None]]:
     return out
 
 
-@dataclass(frozen=True, init=False)
+@dataclass(frozen=True)
 class TrainArgs:
     """Train with PETS: fit an ensemble, plan through it, act, repeat. Every field of its config
     is a flag (--planner.decay, --fitting.weight-decay, ...); a short flag beside one (--horizon,
@@ -84,23 +84,6 @@ class TrainArgs:
     pets: Annotated[PETSConfig, tyro.conf.arg(name="")] = field(default_factory=PETSConfig)
 
     registry: ClassVar[ConstructorRegistry]  # how tyro parses it (set below)
-
-    def __init__(self, **kw):
-        """The fields by name; a field of PETSConfig (``particles=2``) or a flat flag's name
-        (``horizon=5``, ``members=2``) sets the nested field it stands for."""
-        own = {f.name for f in dataclasses.fields(self)}
-        nested = {k: kw.pop(k) for k in list(kw) if k not in own}
-        for f in dataclasses.fields(self):
-            default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
-            object.__setattr__(self, f.name, kw.pop(f.name, default))
-        if nested:
-            subs: dict = {}
-            for k, value in nested.items():
-                sub, name = FLAT.get(k, (None, k))
-                subs.setdefault(sub, {})[name] = value
-            top = subs.pop(None, {})
-            new = {s: dataclasses.replace(getattr(self.pets, s), **kw) for s, kw in subs.items()}
-            object.__setattr__(self, "pets", dataclasses.replace(self.pets, **top, **new))
 
 
 TrainArgs.registry = config_registry({TrainArgs: {}, **_aliases()}, deferred=(PETSConfig,))

@@ -1,6 +1,7 @@
 """First-call compile time and peak memory of each default planner.
 
     .venv/bin/python benchmarks/compile_memory.py [--write]
+    .venv/bin/python benchmarks/compile_memory.py --before REV [--repeats 5] [--write]
 
 Each configuration runs in a fresh subprocess (so no cache from another configuration helps):
 build the planner of the ``make run`` default config (``PETSConfig()`` on cartpole-swingup, its
@@ -12,6 +13,11 @@ against the high-water mark before building anything. PETS-size CEM (5x4x200 ens
 action 6, population 500, horizon 30, 5 iterations, 20 particles) is added for memory.
 
 Target: first call (trace + compile + run) at most 3 s for each default planner.
+
+With ``--before REV`` the same children run on the source tree of git revision REV (a worktree
+under benchmarks/out/) and on this tree, taking turns (old then new, then new then old, ...), and
+the table gives each figure's median for both and their ratio: a change's effect on trace,
+compile and planning-call time, measured side by side. A later call is the median of 20 calls.
 """
 
 from __future__ import annotations
@@ -80,10 +86,16 @@ def child(name: str) -> dict:
     t3 = time.perf_counter()
     jax.block_until_ready(compiled(*args))
     t4 = time.perf_counter()
+    later = []
+    for _ in range(20):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        later.append(time.perf_counter() - t)
     mem = compiled.memory_analysis()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"name": name, "trace_s": t1 - t0, "compile_s": t2 - t1, "first_run_s": t3 - t2,
             "first_call_s": t3 - t0, "later_call_s": t4 - t3,
+            "median_call_s": float(np.median(later)),
             "argument_mb": mem.argument_size_in_bytes / 2**20,
             "output_mb": mem.output_size_in_bytes / 2**20,
             "temp_mb": mem.temp_size_in_bytes / 2**20,
@@ -96,9 +108,13 @@ def main() -> None:
     ap.add_argument("--write", action="store_true")
     ap.add_argument("--repeats", type=int, default=3, help="fresh processes per configuration")
     ap.add_argument("--child", choices=CONFIGS, help=argparse.SUPPRESS)
+    ap.add_argument("--before", help="also run on the source of this git revision, in turns")
     args = ap.parse_args()
     if args.child:
         print(json.dumps(child(args.child)), flush=True)
+        return
+    if args.before:
+        before_after(args)
         return
     from _report import machine, update_section, write_results
 
@@ -172,6 +188,75 @@ def main() -> None:
               "compilations: zero in a second planning episode for each default planner, and in "
               "a second PETS episode with a refit model)."]  # fmt: skip
     update_section("compile_memory", "\n".join(lines))
+
+
+def run_child(name: str, src: str | None) -> dict:
+    env = dict(os.environ)
+    if src is not None:
+        env["PYTHONPATH"] = src
+    out = subprocess.run([sys.executable, __file__, "--child", name], capture_output=True,
+                         text=True, check=True, env=env)  # fmt: skip
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+FIGURES = (("trace_s", "trace s", 1.0), ("compile_s", "compile s", 1.0),
+           ("first_call_s", "first call s", 1.0), ("median_call_s", "call ms", 1e3))  # fmt: skip
+
+
+def before_after(args) -> None:
+    """Every configuration on REV's tree and on this one, in turns; medians and ratios."""
+    import subprocess as sp
+
+    from _report import git_rev, machine, update_section, write_results
+    from pets_variants import source_of
+
+    rev = sp.check_output(["git", "rev-parse", "--short", args.before], text=True).strip()
+    old_src = str(source_of(rev))
+    load0, t0 = os.getloadavg(), time.time()
+    runs = {(n, side): [] for n in CONFIGS for side in ("old", "new")}
+    for i in range(args.repeats):
+        for name in CONFIGS:
+            order = ("old", "new") if i % 2 == 0 else ("new", "old")
+            for side in order:
+                runs[name, side].append(run_child(name, old_src if side == "old" else None))
+        print(f"round {i + 1}/{args.repeats} done", flush=True)
+    load1 = os.getloadavg()
+    med = {k: {f: float(np.median([x[f] for x in v])) for f, _, _ in FIGURES}
+           for k, v in runs.items()}  # fmt: skip
+    head = " | ".join(f"{label} old | new | ratio" for _, label, _ in FIGURES)
+    lines = [
+        "## Compile time and planning latency, before and after a change",
+        "",
+        f"Machine: {machine()}. Date: {time.strftime('%Y-%m-%d')}. Command: "
+        f"`.venv/bin/python benchmarks/compile_memory.py --before {rev} --repeats "
+        f"{args.repeats}{' --write' if args.write else ''}` at {git_rev()} "
+        f"({(time.time() - t0) / 60:.0f} min). Load average (1, 5, 15 min) before: "
+        f"{', '.join(f'{x:.2f}' for x in load0)}; after: "
+        f"{', '.join(f'{x:.2f}' for x in load1)}.",
+        "",
+        f"Medians of {args.repeats} fresh processes per configuration and tree, the trees "
+        "taking turns: the `make run` default config's planner (`PETSConfig()` on "
+        "cartpole-swingup through `model_objective`, planner swapped) and PETS-size CEM. Call "
+        "ms = the median of 20 calls after the first (one planning call, the control latency). "
+        "Ratio = new / old.",
+        "",
+        f"| planner | {head} |",
+        "|---|" + "---|" * (3 * len(FIGURES)),
+    ]
+    figures = []
+    for name in CONFIGS:
+        cells = []
+        for f, _, scale in FIGURES:
+            o, n = med[name, "old"][f], med[name, "new"][f]
+            cells.append(f"{o * scale:.2f} | {n * scale:.2f} | {n / o:.2f}")
+            figures.append({"name": f"{name}/{f}_ratio", "value": n / o, "unit": "ratio"})
+        lines.append(f"| {name} | {' | '.join(cells)} |")
+    text = "\n".join(lines)
+    print(text)
+    if args.write:
+        raw = {f"{n}/{side}": v for (n, side), v in runs.items()}
+        write_results("compile_before_after", figures, {"runs": raw, "before": rev})
+        update_section("compile_before_after", text)
 
 
 if __name__ == "__main__":

@@ -109,6 +109,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="fresh processes per configuration")
     ap.add_argument("--child", choices=CONFIGS, help=argparse.SUPPRESS)
     ap.add_argument("--before", help="also run on the source of this git revision, in turns")
+    ap.add_argument("--configs", nargs="+", choices=CONFIGS, default=list(CONFIGS),
+                    help="with --before: the configurations to run")  # fmt: skip
     args = ap.parse_args()
     if args.child:
         print(json.dumps(child(args.child)), flush=True)
@@ -213,9 +215,10 @@ def before_after(args) -> None:
     rev = sp.check_output(["git", "rev-parse", "--short", args.before], text=True).strip()
     old_src = str(source_of(rev))
     load0, t0 = os.getloadavg(), time.time()
-    runs = {(n, side): [] for n in CONFIGS for side in ("old", "new")}
+    configs = args.configs
+    runs = {(n, side): [] for n in configs for side in ("old", "new")}
     for i in range(args.repeats):
-        for name in CONFIGS:
+        for name in configs:
             order = ("old", "new") if i % 2 == 0 else ("new", "old")
             for side in order:
                 runs[name, side].append(run_child(name, old_src if side == "old" else None))
@@ -229,7 +232,8 @@ def before_after(args) -> None:
         "",
         f"Machine: {machine()}. Date: {time.strftime('%Y-%m-%d')}. Command: "
         f"`.venv/bin/python benchmarks/compile_memory.py --before {rev} --repeats "
-        f"{args.repeats}{' --write' if args.write else ''}` at {git_rev()} "
+        f"{args.repeats} --configs {' '.join(configs)}{' --write' if args.write else ''}` at "
+        f"{git_rev()} "
         f"({(time.time() - t0) / 60:.0f} min). Load average (1, 5, 15 min) before: "
         f"{', '.join(f'{x:.2f}' for x in load0)}; after: "
         f"{', '.join(f'{x:.2f}' for x in load1)}.",
@@ -244,7 +248,7 @@ def before_after(args) -> None:
         "|---|" + "---|" * (3 * len(FIGURES)),
     ]
     figures = []
-    for name in CONFIGS:
+    for name in configs:
         cells = []
         for f, _, scale in FIGURES:
             o, n = med[name, "old"][f], med[name, "new"][f]

@@ -159,7 +159,10 @@ def summarise(runs: dict, seeds, episodes: int, oracle: float) -> tuple[list[str
         mid = float(np.median(ret[:, 5:8].mean(1))) if episodes >= 8 else float("nan")
         pct = 100 * med / oracle
         plan_ms, compile_s = latency(by_seed, seeds)
-        lines.append(f"| {variant} ({DESCRIPTION[variant]}) | {cells} | {med:.1f} | "
+        what = DESCRIPTION[variant]
+        if variant == "default" and "before" in runs:
+            what = "default config, source after the change"
+        lines.append(f"| {variant} ({what}) | {cells} | {med:.1f} | "
                      f"{pct:.0f}% | {mid:.1f} | {reached} | {wall:.0f} | {plan_ms:.1f} | "
                      f"{compile_s:.1f} |")  # fmt: skip
         figures.append({"name": f"{variant}/last3_over_oracle", "value": med / oracle,

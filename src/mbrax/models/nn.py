@@ -64,9 +64,23 @@ def mlp_ensemble(key: PRNGKey, sizes: Sequence[int], members: int, activation: s
     return one(weights, biases)
 
 
+def mlp(key: PRNGKey, sizes: Sequence[int], activation: str = "relu") -> MLP:
+    """One float32 MLP of layer sizes ``sizes`` (input first, output last), Equinox's standard
+    initialisation: weights and biases uniform in ``+-1 / sqrt(fan_in)``. A stack of them with
+    a member axis: ``eqx.filter_vmap(lambda k: mlp(k, sizes))(jax.random.split(key, E))``."""
+    if len(sizes) < 2:
+        raise ValueError(f"an MLP needs an input and an output size, got {tuple(sizes)}")
+    keys = jax.random.split(key, len(sizes) - 1)
+    layers = tuple(
+        eqx.nn.Linear(fan_in, fan_out, key=k, dtype=jnp.float32)
+        for k, fan_in, fan_out in zip(keys, sizes[:-1], sizes[1:], strict=True)
+    )
+    return MLP(layers, ACTIVATIONS[activation])
+
+
 def weight_l2(net: MLP) -> Array:
     """The sum of the squared weights (biases excluded), for weight decay."""
     return sum(jnp.sum(layer.weight**2) for layer in net.layers)
 
 
-__all__ = ["ACTIVATIONS", "MLP", "mlp_ensemble", "truncated_normal_weights", "weight_l2"]
+__all__ = ["ACTIVATIONS", "MLP", "mlp", "mlp_ensemble", "truncated_normal_weights", "weight_l2"]

@@ -7,6 +7,7 @@ from mbrax.tasks.car import car_obstacles
 from mbrax.tasks.cartpole import cartpole_swingup
 from mbrax.tasks.cartpole_track import cartpole_track, cartpole_track_terminal
 from mbrax.tasks.pendulum import pendulum_swingup
+from mbrax.tasks.point_mass import point_mass
 from mbrax.tasks.rally import rally_task
 from mbrax.tasks.wall import wall_task
 
@@ -18,6 +19,7 @@ BUILTIN_TASKS = {
     "cartpole-track": cartpole_track,
     "cartpole-track-terminal": cartpole_track_terminal,
     "pendulum-swingup": pendulum_swingup,
+    "point-mass": point_mass,
     "rally": rally_task,
     "wall": wall_task,
 }

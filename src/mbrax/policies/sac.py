@@ -1,0 +1,341 @@
+"""Soft actor-critic (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications") as
+pure functions over Equinox modules, compiled end to end on a pure-JAX task.
+
+* :class:`SACConfig`: the hyperparameters, with the paper's defaults where it gives them.
+* :class:`SACState`: everything that changes, as one pytree value: the actor, the twin critics
+  and their targets, ``log_alpha``, the three optax (Adam) states, the replay buffer, a key and
+  the step counters.
+* :class:`SAC` holds the task and the config (static) and the pure functions over the state:
+  ``update(state, batch) -> (state, metrics)`` is one gradient step of the critics, the actor
+  and the temperature, then Polyak averaging of the target critics; ``updates(state)`` is the
+  jitted ``lax.scan`` of the updates that follow each step of the environments (minibatches
+  drawn from the buffer inside); ``train_chunk(state, envs) -> (state, envs, metrics)`` is one
+  jitted program of ``chunk_steps`` steps of the ``n_envs`` environments
+  (:func:`mbrax.acting.run_steps`, auto-reset), each followed by adding its transitions to the
+  buffer and the updates. Calling it again does not recompile.
+* :func:`evaluate`: returns of the deterministic (mean) actor, episodes under ``vmap``.
+
+The critic target is ``r + discount (1 - terminated) (min_j Q'_j(s', a') - alpha log pi(a'|s'))``
+with ``a' ~ pi(.|s')``: a termination stops bootstrapping, a truncation (time limit) does not.
+The temperature follows ``min_{log alpha} -log alpha E[log pi(a|s) + target_entropy]``.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from mbrax import acting
+from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init, sample_transitions
+from mbrax.models.nn import MLP
+from mbrax.policies import networks as nets
+from mbrax.tasks.base import Task
+from mbrax.types import Array, PRNGKey, Transition
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """SAC's hyperparameters (defaults: the paper's Table 1 where it has the entry)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    """hidden layer sizes of the actor and of each critic (paper: two layers of 256)"""
+    activation: Literal["relu", "silu", "tanh", "elu"] = "relu"
+    """activation between hidden layers (paper: ReLU)"""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor (paper: 3e-4)"""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critics (paper: 3e-4)"""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log alpha (paper: 3e-4)"""
+    batch_size: int = 256
+    """transitions per minibatch (paper: 256)"""
+    discount: float = 0.99
+    """discount factor in (0, 1] (paper: 0.99)"""
+    tau: float = 0.005
+    """target smoothing: target <- tau * critic + (1 - tau) * target each update (paper: 0.005)"""
+    init_temperature: float = 1.0
+    """initial alpha, the entropy bonus's weight (learned from there on)"""
+    target_entropy: float | None = None
+    """entropy alpha is tuned toward, in nats (None: -act_dim, the paper's choice)"""
+    log_std_min: float = -20.0
+    """lower clip of the actor's log standard deviation"""
+    log_std_max: float = 2.0
+    """upper clip of the actor's log standard deviation"""
+    buffer_capacity: int = 1_000_000
+    """replay buffer capacity in transitions (paper: 1e6)"""
+    warmup_steps: int = 10_000
+    """transitions (all environments together) of uniformly random actions before the actor
+    acts; the updates start once they are in the buffer"""
+    updates_per_step: float = 1.0
+    """gradient updates per transition collected (paper: 1); updates_per_step * n_envs, a
+    whole number, is how many follow every step of the environments"""
+    n_envs: int = 1
+    """parallel environments, each resetting on its own"""
+    chunk_steps: int = 1000
+    """steps of every environment per train_chunk call (one compiled program)"""
+
+    def __post_init__(self):
+        if not self.hidden or any(h <= 0 for h in self.hidden):
+            raise ValueError(f"hidden sizes must be positive and non-empty, got {self.hidden}")
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_temperature"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.batch_size <= 0:
+            raise ValueError(f"batch size must be positive, got {self.batch_size}")
+        if not 0.0 < self.discount <= 1.0:
+            raise ValueError(f"discount must be in (0, 1], got {self.discount}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        if not self.log_std_min < self.log_std_max:
+            raise ValueError(
+                f"log_std_min must be below log_std_max, got {self.log_std_min}, {self.log_std_max}"
+            )
+        if self.n_envs <= 0:
+            raise ValueError(f"n_envs must be positive, got {self.n_envs}")
+        if self.buffer_capacity < self.n_envs:
+            raise ValueError(
+                f"buffer capacity ({self.buffer_capacity}) must hold one step of all "
+                f"{self.n_envs} environments"
+            )
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup steps must be non-negative, got {self.warmup_steps}")
+        g = self.updates_per_step * self.n_envs
+        if g < 1 or abs(g - round(g)) > 1e-9:
+            raise ValueError(
+                f"updates_per_step * n_envs must be a positive whole number, got {g:g}"
+            )
+        if self.chunk_steps <= 0:
+            raise ValueError(f"chunk steps must be positive, got {self.chunk_steps}")
+
+    @property
+    def updates_per_env_step(self) -> int:
+        """Gradient updates after every step of the ``n_envs`` environments."""
+        return int(round(self.updates_per_step * self.n_envs))
+
+
+class SACState(NamedTuple):
+    """Everything SAC changes, as one pytree (checkpointed by key path)."""
+
+    actor: MLP
+    critic: MLP  # twin critics, a leading axis of 2 on every leaf
+    target_critic: MLP
+    log_alpha: Array  # float32 []
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    alpha_opt: optax.OptState
+    buffer: ReplayBuffer
+    key: PRNGKey
+    env_steps: Array  # int32 []: transitions collected
+    updates: Array  # int32 []: gradient updates done
+
+
+def critic_target(reward, terminated, next_q, next_log_prob, alpha, discount) -> Array:
+    """The soft Bellman target ``r + discount (1 - terminated) (next_q - alpha next_log_prob)``;
+    ``next_q`` is the smaller target critic at ``(s', a')``, ``a' ~ pi(.|s')``."""
+    soft_value = next_q - alpha * next_log_prob
+    return reward + discount * jnp.where(terminated, 0.0, soft_value)
+
+
+class SAC:
+    """SAC on one pure-JAX task with one config: pure functions of :class:`SACState`."""
+
+    def __init__(self, task: Task, config: SACConfig | None = None):
+        self.task = task
+        self.config = cfg = SACConfig() if config is None else config
+        spec = task.spec
+        self.low, self.high = spec.act_low, spec.act_high
+        self.target_entropy = (
+            -float(spec.act_dim) if cfg.target_entropy is None else float(cfg.target_entropy)
+        )
+        self.actor_tx = optax.adam(cfg.actor_lr)
+        self.critic_tx = optax.adam(cfg.critic_lr)
+        self.alpha_tx = optax.adam(cfg.alpha_lr)
+        self.updates = jax.jit(self._updates)
+        self.train_chunk = jax.jit(self._train_chunk)
+
+    # -- state --------------------------------------------------------------------------------
+
+    def init(self, key: PRNGKey) -> SACState:
+        """A fresh state: new networks (targets equal to the critics), an empty buffer."""
+        cfg, spec = self.config, self.task.spec
+        k_actor, k_critic, key = jax.random.split(key, 3)
+        d, a = spec.obs_dim, spec.act_dim
+        actor = nets.actor_init(k_actor, d, a, cfg.hidden, cfg.activation)
+        critic = nets.twin_critic_init(k_critic, d, a, cfg.hidden, cfg.activation)
+        log_alpha = jnp.log(jnp.asarray(cfg.init_temperature, jnp.float32))
+        zero = jnp.zeros((), jnp.int32)
+        return SACState(
+            actor=actor,
+            critic=critic,
+            target_critic=jax.tree.map(jnp.copy, critic),
+            log_alpha=log_alpha,
+            actor_opt=self.actor_tx.init(actor),
+            critic_opt=self.critic_tx.init(critic),
+            alpha_opt=self.alpha_tx.init(log_alpha),
+            buffer=buffer_init(cfg.buffer_capacity, d, a),
+            key=key,
+            env_steps=zero,
+            updates=zero,
+        )
+
+    def envs_init(self, key: PRNGKey) -> acting.EnvsState:
+        """``n_envs`` freshly reset environments for :meth:`train_chunk`."""
+        return acting.envs_init(self.task, acting.actor(self._act_fn(None, False)), key,
+                                self.config.n_envs)  # fmt: skip
+
+    # -- acting -------------------------------------------------------------------------------
+
+    def sample(self, net: MLP, key: PRNGKey, obs: Array) -> tuple[Array, Array]:
+        """A stochastic action ``a[A]`` at ``obs[D]`` and its log-density."""
+        mean, log_std = nets.gaussian(net, obs, self.config.log_std_min, self.config.log_std_max)
+        return nets.squashed_sample(key, mean, log_std, self.low, self.high)
+
+    def _sample_batch(self, net, key, obs):
+        keys = jax.random.split(key, obs.shape[0])
+        return jax.vmap(self.sample, in_axes=(None, 0, 0))(net, keys, obs)
+
+    def _act_fn(self, net, warm):
+        """An actor step: uniform actions while ``warm``, the stochastic actor otherwise."""
+        low = jnp.asarray(self.low, jnp.float32)
+        high = jnp.asarray(self.high, jnp.float32)
+
+        def act(astate, key, obs, task_state):
+            k_rand, k_pi = jax.random.split(key)
+            a = jax.random.uniform(k_rand, low.shape, minval=low, maxval=high)
+            if net is not None:
+                a = jnp.where(warm, a, self.sample(net, k_pi, obs)[0])
+            return a, astate, ()
+
+        return act
+
+    # -- learning -----------------------------------------------------------------------------
+
+    def update(self, state: SACState, batch: Transition) -> tuple[SACState, dict]:
+        """One gradient step on ``batch`` (leading axis N): critics, then the actor against
+        the updated critics, then the temperature; the targets follow by Polyak averaging."""
+        cfg = self.config
+        lo, hi = self.low, self.high
+        k_next, k_pi, key = jax.random.split(state.key, 3)
+        alpha = jnp.exp(state.log_alpha)
+
+        next_a, next_logp = self._sample_batch(state.actor, k_next, batch.next_obs)
+        next_q = jnp.min(nets.twin_q(state.target_critic, batch.next_obs, next_a, lo, hi), 0)
+        target = critic_target(batch.reward, batch.terminated, next_q, next_logp, alpha,
+                               cfg.discount)  # fmt: skip
+        target = jax.lax.stop_gradient(target)
+
+        def critic_loss(critic):
+            q = nets.twin_q(critic, batch.obs, batch.action, lo, hi)
+            return 0.5 * jnp.mean(jnp.sum((q - target) ** 2, axis=0)), q
+
+        (c_loss, q), grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
+        upd, critic_opt = self.critic_tx.update(grads, state.critic_opt, state.critic)
+        critic = optax.apply_updates(state.critic, upd)
+
+        def actor_loss(net):
+            a, logp = self._sample_batch(net, k_pi, batch.obs)
+            q_pi = jnp.min(nets.twin_q(critic, batch.obs, a, lo, hi), axis=0)
+            return jnp.mean(alpha * logp - q_pi), logp
+
+        (a_loss, logp), grads = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)
+        upd, actor_opt = self.actor_tx.update(grads, state.actor_opt, state.actor)
+        actor = optax.apply_updates(state.actor, upd)
+
+        gap = jax.lax.stop_gradient(jnp.mean(logp) + self.target_entropy)
+        g_alpha = -gap  # d/d log_alpha of -log_alpha * (E[log pi] + target_entropy)
+        upd, alpha_opt = self.alpha_tx.update(g_alpha, state.alpha_opt, state.log_alpha)
+        log_alpha = optax.apply_updates(state.log_alpha, upd)
+
+        target_critic = optax.incremental_update(critic, state.target_critic, cfg.tau)
+        new = state._replace(
+            actor=actor,
+            critic=critic,
+            target_critic=target_critic,
+            log_alpha=log_alpha,
+            actor_opt=actor_opt,
+            critic_opt=critic_opt,
+            alpha_opt=alpha_opt,
+            key=key,
+            updates=state.updates + 1,
+        )
+        metrics = {
+            "critic_loss": c_loss,
+            "actor_loss": a_loss,
+            "alpha": alpha,
+            "entropy": -jnp.mean(logp),
+            "q": jnp.mean(q),
+        }
+        return new, metrics
+
+    def _updates(self, state: SACState) -> tuple[SACState, dict]:
+        """``updates_per_env_step`` updates, each on a minibatch drawn from the buffer;
+        metrics are their means."""
+
+        def one(state, _):
+            k_batch, key = jax.random.split(state.key)
+            batch = sample_transitions(state.buffer, k_batch, self.config.batch_size)
+            return self.update(state._replace(key=key), batch)
+
+        state, metrics = jax.lax.scan(one, state, None, length=self.config.updates_per_env_step)
+        return state, jax.tree.map(jnp.mean, metrics)
+
+    def _train_chunk(self, state: SACState, envs: acting.EnvsState):
+        cfg = self.config
+        start = max(cfg.warmup_steps, 1)
+        no_metrics = jax.tree.map(
+            lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(self._updates, state)[1]
+        )
+
+        def step(carry, _):
+            state, envs = carry
+            warm = state.env_steps < cfg.warmup_steps
+            actor = acting.actor(self._act_fn(state.actor, warm))
+            envs, trs, _ = acting.run_steps(self.task, actor, envs, 1)
+            trs = jax.tree.map(lambda x: x[0], trs)  # [B, ...]
+            state = state._replace(
+                buffer=buffer_add(state.buffer, trs), env_steps=state.env_steps + cfg.n_envs
+            )
+            learn = state.env_steps >= start
+            state, metrics = jax.lax.cond(learn, self._updates, lambda s: (s, no_metrics), state)
+            return (state, envs), (metrics, learn, jnp.mean(trs.reward))
+
+        (state, envs), (metrics, learned, reward) = jax.lax.scan(
+            step, (state, envs), None, length=cfg.chunk_steps
+        )
+        n = jnp.maximum(jnp.sum(learned), 1)
+        out = {k: jnp.sum(jnp.where(learned, v, 0.0)) / n for k, v in metrics.items()}
+        out.update(reward=jnp.mean(reward), env_steps=state.env_steps, updates=state.updates)
+        return state, envs, out
+
+
+def deterministic_actor(net: MLP, task: Task) -> acting.Actor:
+    """The mean actor ``c + s tanh(mean(obs))`` as an :class:`mbrax.acting.Actor`."""
+    a_dim = task.spec.act_dim
+
+    def act(astate, key, obs, task_state):
+        mean = net(obs)[:a_dim]
+        return nets.squashed_mode(mean, task.spec.act_low, task.spec.act_high), astate, ()
+
+    return acting.actor(act)
+
+
+@functools.partial(jax.jit, static_argnames=("task", "episodes"))
+def _evaluate(net: MLP, task: Task, key: PRNGKey, episodes: int) -> Array:
+    keys = jax.random.split(key, episodes)
+    eps = jax.vmap(lambda k: acting.episode(task, deterministic_actor(net, task), k))(keys)
+    return eps.ret
+
+
+def evaluate(state: SACState, task: Task, key: PRNGKey, episodes: int) -> Array:
+    """Returns ``[episodes]`` of the deterministic actor: episode ``i`` is
+    ``acting.episode(task, actor, jax.random.split(key, episodes)[i])``, so another actor run
+    with the same keys starts from the same states."""
+    return _evaluate(state.actor, task, key, int(episodes))
+
+
+__all__ = ["SAC", "SACConfig", "SACState", "critic_target", "deterministic_actor", "evaluate"]

@@ -15,9 +15,13 @@ from mbrax.tasks import point_mass as pm
 from mbrax.types import Transition
 
 # The learning run: 3000 env steps (4 environments x 750 steps, in two calls of train_chunk),
-# 500 of them uniformly random, 4 updates per transition on minibatches of 128, 64x64 networks.
+# 500 of them uniformly random, 4 updates per transition on minibatches of 128, 64x64 networks,
+# discount 0.95 for the 50-step episodes. LQR cost / SAC cost at 3000 steps, seeds 0-5:
+# 0.93, 0.96, 0.88, 0.94, 0.91, 0.96 (at discount 0.99, seeds 0-3: 0.90, 0.93, 0.84, 0.93):
+# the assertion keeps the margin below the worst seed.
 LEARN = SACConfig(
     hidden=(64, 64),
+    discount=0.95,
     actor_lr=1e-3,
     critic_lr=1e-3,
     alpha_lr=1e-3,
@@ -70,7 +74,7 @@ def test_sac_approaches_the_clipped_lqr_return_in_3k_steps(trained):
     )
     assert lqr_ret < 0 and sac_ret < 0
     ratio = lqr_ret / sac_ret  # returns are negated costs: the LQR cost over SAC's
-    assert ratio >= 0.8, (sac_ret, lqr_ret)
+    assert ratio >= 0.85, (sac_ret, lqr_ret)
 
 
 def test_train_chunk_does_not_recompile(trained):

@@ -7,7 +7,7 @@ pure functions over Equinox modules, compiled end to end on a pure-JAX task.
   the step counters.
 * :class:`SAC` holds the task and the config (static) and the pure functions over the state:
   ``update(state, batch) -> (state, metrics)`` is one gradient step of the critics, the actor
-  and the temperature, then Polyak averaging of the target critics; ``updates(state)`` is the
+  and the temperature, then Polyak averaging of the target critics; ``update_many(state)`` is the
   jitted ``lax.scan`` of the updates that follow each step of the environments (minibatches
   drawn from the buffer inside); ``train_chunk(state, envs) -> (state, envs, metrics)`` is one
   jitted program of ``chunk_steps`` steps of the ``n_envs`` environments
@@ -155,7 +155,7 @@ class SAC:
         self.actor_tx = optax.adam(cfg.actor_lr)
         self.critic_tx = optax.adam(cfg.critic_lr)
         self.alpha_tx = optax.adam(cfg.alpha_lr)
-        self.updates = jax.jit(self._updates)
+        self.update_many = jax.jit(self._update_many)
         self.train_chunk = jax.jit(self._train_chunk)
 
     # -- state --------------------------------------------------------------------------------
@@ -272,7 +272,7 @@ class SAC:
         }
         return new, metrics
 
-    def _updates(self, state: SACState) -> tuple[SACState, dict]:
+    def _update_many(self, state: SACState) -> tuple[SACState, dict]:
         """``updates_per_env_step`` updates, each on a minibatch drawn from the buffer;
         metrics are their means."""
 
@@ -288,7 +288,7 @@ class SAC:
         cfg = self.config
         start = max(cfg.warmup_steps, 1)
         no_metrics = jax.tree.map(
-            lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(self._updates, state)[1]
+            lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(self._update_many, state)[1]
         )
 
         def step(carry, _):
@@ -301,7 +301,9 @@ class SAC:
                 buffer=buffer_add(state.buffer, trs), env_steps=state.env_steps + cfg.n_envs
             )
             learn = state.env_steps >= start
-            state, metrics = jax.lax.cond(learn, self._updates, lambda s: (s, no_metrics), state)
+            state, metrics = jax.lax.cond(
+                learn, self._update_many, lambda s: (s, no_metrics), state
+            )
             return (state, envs), (metrics, learn, jnp.mean(trs.reward))
 
         (state, envs), (metrics, learned, reward) = jax.lax.scan(

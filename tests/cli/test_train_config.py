@@ -98,6 +98,7 @@ def test_tiny_run_flags_and_keyword_construction_agree():
         (["--planner.decay", "x"], "--planner.decay"),
         (["--fitting.elites", "x"], "--fitting.elites"),
         (["--members"], "--members"),
+        (["--obs", "pixels"], "unknown obs 'pixels'; choose one of: state"),
     ],
 )
 def test_a_bad_value_is_one_line_and_status_2(tmp_path, capsys, argv, fragment):
@@ -156,3 +157,15 @@ def test_a_config_json_that_is_not_a_run_is_one_line(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({"args": {}, "pets": {"wings": 2}}))
     with pytest.raises(UsageError, match="not an mbrax run config"):
         _stored_args(tmp_path, "evaluate")
+
+
+def test_every_training_command_takes_the_observation_mode():
+    from mbrax import tasks
+    from mbrax.cli.ilqr import ILQRArgs
+    from mbrax.cli.pilco import PILCOArgs
+
+    for cls, verb in ((TrainArgs, "pets"), (ILQRArgs, "ilqr"), (PILCOArgs, "pilco")):
+        assert _parse(cls, ["--obs", "state"], prog=f"mbrax train {verb}").obs == "state"
+    assert tasks.OBS_MODES == ("state",)
+    with pytest.raises(ValueError, match="unknown observation mode 'pixels'"):
+        tasks.make("pendulum-swingup", obs="pixels")

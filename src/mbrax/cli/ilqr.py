@@ -19,6 +19,9 @@ class ILQRArgs:
     task: str = "cartpole-swingup"
     """cartpole-swingup or pendulum-swingup"""
     seed: int = 0
+    obs: Literal["state"] = "state"
+    """what the agent observes: the task's state vector (positions and pixels join with the
+    tasks and models that need them)"""
     episodes: int = 3
     """MPC episodes (the random-step excitation run comes first with --model identified)"""
     out: Path | None = None
@@ -48,7 +51,7 @@ def train_ilqr(args: ILQRArgs) -> Path:
         cfg = ILQRConfig(episodes=args.episodes, model=args.model, horizon=args.horizon,
                          iterations=args.iterations, excitation_steps=args.excitation_steps,
                          refit=args.refit)  # fmt: skip
-        agent = ILQRMPC(tasks.make(args.task), cfg, seed=args.seed)
+        agent = ILQRMPC(tasks.make(args.task, obs=args.obs), cfg, seed=args.seed)
     except ValueError as err:
         raise UsageError(str(err)) from None
     out = args.out or Path("runs") / f"ilqr-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"

@@ -25,6 +25,9 @@ class PILCOArgs:
     """a built-in task with a PILCO problem: cartpole-swingup, cartpole-track (PILCO models
     the physical state)"""
     seed: int = 0
+    obs: Literal["state"] = "state"
+    """what the agent observes: the task's state vector (positions and pixels join with the
+    tasks and models that need them)"""
     trials: int = PILCOConfig.trials
     """real trials, the random ones included"""
     random_trials: int = PILCOConfig.random_trials
@@ -67,6 +70,7 @@ def _pilco_config(args: PILCOArgs) -> PILCOConfig:
 
 def train_pilco(args: PILCOArgs) -> Path:
     """Run one PILCO experiment; returns the run directory."""
+    from mbrax import tasks
     from mbrax.algos.pilco import PILCO
     from mbrax.data.files import save_npz, write_atomic
     from mbrax.runs.rundir import (
@@ -87,7 +91,7 @@ def train_pilco(args: PILCOArgs) -> Path:
     if args.eval_episodes < 0:
         raise UsageError(f"eval episodes must be non-negative, got {args.eval_episodes}")
     cfg = _pilco_config(args)
-    task = BUILTIN_TASKS[args.task](dt=args.dt, episode_len=args.horizon)
+    task = tasks.make(args.task, obs=args.obs, dt=args.dt, episode_len=args.horizon)
     agent = PILCO(task, cfg, seed=args.seed)
     out = args.out or Path("runs") / f"pilco-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
     config = {"algo": "pilco", "task": args.task, "task_spec": to_jsonable(task.spec._asdict()),

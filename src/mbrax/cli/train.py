@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Annotated, ClassVar
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
 import tyro
@@ -60,6 +60,9 @@ class TrainArgs:
     """built-in task (see `mbrax tasks`) or a Gymnasium id with a registered reward"""
     seed: int = 0
     """the run's random seed: the same seed gives the same run"""
+    obs: Literal["state"] = "state"
+    """what the agent observes: the task's state vector (positions and pixels join with the
+    tasks and models that need them)"""
     episodes: int | None = None
     """real episodes, the random seed episodes included (default 15); with --resume, continue
     the run up to this many (more than it was started with extends it)"""
@@ -97,7 +100,8 @@ def _make_task(args: TrainArgs):
     from mbrax import tasks
 
     if args.task in tasks.BUILTIN_TASKS:
-        return tasks.make(args.task, process_noise=args.process_noise, obs_noise=args.obs_noise,
+        return tasks.make(args.task, obs=args.obs, process_noise=args.process_noise,
+                          obs_noise=args.obs_noise,
                           heteroskedastic=args.heteroskedastic)  # fmt: skip
     if args.process_noise or args.obs_noise:
         raise UsageError("--process-noise/--obs-noise apply to built-in tasks only")

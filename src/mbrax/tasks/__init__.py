@@ -8,11 +8,12 @@ from mbrax.tasks.cartpole import cartpole_swingup
 from mbrax.tasks.cartpole_track import cartpole_track, cartpole_track_terminal
 from mbrax.tasks.pendulum import pendulum_swingup
 from mbrax.tasks.rally import rally_task
-from mbrax.tasks.registry import BUILTIN_TASKS, make
+from mbrax.tasks.registry import BUILTIN_TASKS, OBS_MODES, make
 from mbrax.tasks.wall import wall_task
 
 __all__ = [
     "BUILTIN_TASKS",
+    "OBS_MODES",
     "Task",
     "TaskState",
     "car_obstacles",

@@ -25,18 +25,20 @@ BUILTIN_TASKS = {
 }
 
 
-def make(
-    name: str,
-    *,
-    process_noise: float = 0.0,
-    obs_noise: float = 0.0,
-    heteroskedastic: bool = False,
-) -> Task:
-    """Build a built-in pure-JAX task by name (see :data:`BUILTIN_TASKS`)."""
+# What an agent may observe of a built-in task: the state vector today; positions and pixels
+# join with the tasks and models that need them.
+OBS_MODES = ("state",)
+
+
+def make(name: str, *, obs: str = "state", **options) -> Task:
+    """Build a built-in pure-JAX task by name (see :data:`BUILTIN_TASKS`) observed as ``obs``
+    (see :data:`OBS_MODES`). ``options`` go to the task's factory: process_noise, obs_noise,
+    heteroskedastic for every task, dt and episode_len for some."""
     if name not in BUILTIN_TASKS:
         raise ValueError(
             f"unknown task '{name}'; built-in tasks: {', '.join(sorted(BUILTIN_TASKS))}"
         )
-    return BUILTIN_TASKS[name](
-        process_noise=process_noise, obs_noise=obs_noise, heteroskedastic=heteroskedastic
-    )
+    if obs not in OBS_MODES:
+        raise ValueError(f"unknown observation mode '{obs}'; {name} observes: "
+                         f"{', '.join(OBS_MODES)}")  # fmt: skip
+    return BUILTIN_TASKS[name](**options)

@@ -208,21 +208,11 @@ def _tensorboard_writer(out: Path):
 
 def train(algo: str, args: TrainArgs) -> Path:
     """Run one experiment (or continue one with ``--resume``); returns the run directory."""
-    import jax
-    import jax.numpy as jnp
-
     from mbrax.algos.pets import PETS, NonFiniteObservation
     from mbrax.data.buffer import buffer_grow, buffer_init, save_buffer
-    from mbrax.runs.checkpoint import (
-        CheckpointError,
-        config_hash,
-        load_latest,
-        restore_tree,
-        save_tree_checkpoint,
-    )
+    from mbrax.runs.checkpoint import CheckpointError, config_hash
     from mbrax.runs.rundir import (
         RunDirError,
-        append_metrics,
         plot_learning_curve,
         prepare_run_dir,
         rewrite_config,
@@ -230,6 +220,7 @@ def train(algo: str, args: TrainArgs) -> Path:
         save_model,
         to_jsonable,
     )
+    from mbrax.runs.runner import RunRecorder, restore_state, run_iterations
 
     if algo not in ALGOS:
         raise UsageError(f"unknown algorithm '{algo}'; choose one of: {', '.join(ALGOS)}")
@@ -261,16 +252,15 @@ def train(algo: str, args: TrainArgs) -> Path:
             stored = json.loads((out / "config.json").read_text())
             if config_hash(_identity(stored)) != run_hash:
                 raise UsageError(f"cannot resume {out}: its config.json does not match its run")
-            arrays, header, _ = load_latest(out, run_hash, warn=lambda m: print(m,
-                                            file=sys.stderr))  # fmt: skip
-            if header["episode"] > cfg.episodes:
-                raise UsageError(f"cannot resume {out} to {cfg.episodes} episodes: it has "
-                                 f"{header['episode']} already")  # fmt: skip
             # the buffer holds the episodes the run was started with; it grows when extended
             spec = task.spec
             like = pets.state._replace(buffer=buffer_init(started_with * spec.episode_len,
                                                           spec.obs_dim, spec.act_dim))  # fmt: skip
-            restored = jax.tree.map(jnp.asarray, restore_tree(like, arrays, header.get("layout")))
+            restored, header = restore_state(out, run_hash, like,
+                                             warn=lambda m: print(m, file=sys.stderr))  # fmt: skip
+            if header["episode"] > cfg.episodes:
+                raise UsageError(f"cannot resume {out} to {cfg.episodes} episodes: it has "
+                                 f"{header['episode']} already")  # fmt: skip
             grown = buffer_grow(restored.buffer, pets.buffer.capacity)
             pets.state = restored._replace(buffer=grown)
         except (CheckpointError, ValueError) as err:
@@ -286,27 +276,14 @@ def train(algo: str, args: TrainArgs) -> Path:
             raise UsageError(str(err)) from None
 
     writer = _tensorboard_writer(out) if args.tensorboard else None
+    recorder = RunRecorder(out, run_hash, args.task, rows, writer)
     t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
     progress = _progress(args.quiet)
     with progress:
         bar = progress.add_task(f"{algo} on {args.task}", total=cfg.episodes,
                                 completed=len(rows), ret="-", loss="-")  # fmt: skip
-        while pets.episode < cfg.episodes:
-            try:
-                row = pets.run_episode()
-            except NonFiniteObservation as err:
-                save_buffer(pets.buffer, out / "buffer.npz")
-                raise UsageError(f"{err}; data so far saved in {out / 'buffer.npz'}") from None
-            row["wall_s"] = time.perf_counter() - t_start
-            rows.append(row)
-            append_metrics(out, row)
-            if writer is not None:
-                for k, v in row.items():
-                    if isinstance(v, (int, float)) and k != "episode":
-                        writer.add_scalar(k, float(v), global_step=row["episode"])
-                writer.flush()
-            save_tree_checkpoint(out, pets.state, {"config_hash": run_hash,
-                            "task": args.task, "episode": pets.episode, "rows": rows})  # fmt: skip
+
+        def on_row(row: dict) -> None:
             if row.get("fit_diverged"):
                 progress.console.print(
                     f"mbrax: warning: the model fit of episode {row['episode']} turned "
@@ -315,8 +292,17 @@ def train(algo: str, args: TrainArgs) -> Path:
             loss = row["model_holdout_loss"]
             progress.update(bar, advance=1, ret=f"{row['return']:.1f}",
                             loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
-    if writer is not None:
-        writer.close()
+
+        try:
+            pets.state = run_iterations(pets.iterate, pets.state, done=pets.episode,
+                                        total=cfg.episodes, recorder=recorder, on_row=on_row,
+                                        wall=lambda: time.perf_counter() - t_start)  # fmt: skip
+        except NonFiniteObservation as err:
+            save_buffer(pets.buffer, out / "buffer.npz")
+            raise UsageError(f"{err}; data so far saved in {out / 'buffer.npz'}") from None
+        finally:
+            recorder.close()
+    rows = recorder.rows
     save_buffer(pets.buffer, out / "buffer.npz")
     if cfg.model == "ensemble":
         save_model(out, pets.model, pets.params, np.asarray(pets.elites))

@@ -7,7 +7,6 @@ from mbrax.tasks.car import car_obstacles
 from mbrax.tasks.cartpole import cartpole_swingup
 from mbrax.tasks.cartpole_track import cartpole_track, cartpole_track_terminal
 from mbrax.tasks.pendulum import pendulum_swingup
-from mbrax.tasks.point_mass import point_mass
 from mbrax.tasks.rally import rally_task
 from mbrax.tasks.registry import BUILTIN_TASKS, OBS_MODES, make
 from mbrax.tasks.wall import wall_task
@@ -26,7 +25,6 @@ __all__ = [
     "pendulum_swingup",
     "rally_task",
     "rk4",
-    "point_mass",
     "wall_task",
 ]
 

@@ -2,6 +2,7 @@
 
     mbrax train pets --task cartpole-swingup --seed 0 --episodes 15 --out DIR   (cli/train.py)
     mbrax train ilqr --task cartpole-swingup --out DIR
+    mbrax train sac --task point-mass --steps 20000 --out DIR             (cli/sac.py)
     mbrax eval DIR --video;  mbrax diagnose DIR                           (cli/evaluate.py)
     mbrax export DIR --dataset-id ID;  mbrax fit-model --dataset ID ...   (cli/datasets.py)
     mbrax sysid --task cartpole-swingup                                   (cli/sysid.py)
@@ -19,8 +20,11 @@ from mbrax.cli.datasets import ExportArgs, FitModelArgs, export_run, fit_model_c
 from mbrax.cli.evaluate import DiagnoseArgs, EvalArgs, diagnose_run, eval_run
 from mbrax.cli.ilqr import ILQRArgs, train_ilqr
 from mbrax.cli.pilco import PILCOArgs, train_pilco
+from mbrax.cli.sac import SACArgs, train_sac
 from mbrax.cli.sysid import SysidArgs, sysid_cmd
-from mbrax.cli.train import ALGOS, TrainArgs, train
+from mbrax.cli.train import TrainArgs, train
+
+ALGOS = ("pets", "ilqr", "pilco", "sac")  # the verbs of `mbrax train`
 
 
 def list_tasks() -> None:
@@ -83,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
             if algo == "pilco":
                 train_pilco(_parse(PILCOArgs, rest[1:], prog="mbrax train pilco"))
                 return 0
+            if algo == "sac":
+                train_sac(_parse(SACArgs, rest[1:], prog="mbrax train sac"))
+                return 0
             args = _parse(TrainArgs, rest[1:], prog=f"mbrax train {algo}")
             train(algo, args)
             return 0
@@ -107,6 +114,7 @@ __all__ = [
     "ExportArgs",
     "FitModelArgs",
     "ILQRArgs",
+    "SACArgs",
     "SysidArgs",
     "TrainArgs",
     "UsageError",
@@ -120,4 +128,5 @@ __all__ = [
     "sysid_cmd",
     "train",
     "train_ilqr",
+    "train_sac",
 ]

@@ -1,0 +1,298 @@
+"""`mbrax train sac`: soft actor-critic on a built-in pure-JAX task, in a resumable run directory.
+
+One iteration of the runner is the ``SAC.train_chunk`` calls up to the next evaluation point
+(every ``--eval-every`` env steps, and the run's last step), then the deterministic policy's
+evaluation over :data:`EVAL_EPISODES` episodes (the same start states every time). The
+checkpoint after each holds :class:`RunState`, the SAC state and the environments' state as
+one value, so a resumed run continues with the numbers an uninterrupted one gives; the run's
+identity leaves out its step count, so ``--resume DIR --steps N`` extends a finished run.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated, ClassVar, Literal, NamedTuple
+
+import tyro
+from tyro.constructors import ConstructorRegistry
+
+from mbrax.acting import EnvsState
+from mbrax.cli.common import UsageError, _progress, config_registry
+from mbrax.policies.sac import SACConfig, SACState
+from mbrax.runs.runner import RunRecorder
+
+DEFAULT_STEPS = 100_000
+EVAL_EPISODES = 10  # episodes of the deterministic policy at every evaluation
+LOSSES = ("critic_loss", "actor_loss", "alpha", "entropy", "q")  # chunk metrics kept per row
+# metrics.csv: one row per evaluation ("episode" is the evaluation's number)
+FIELDS = ("episode", "env_steps", "return", "return_std", *LOSSES, "train_reward", "updates",
+          "wall_s")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SACArgs:
+    """Train with SAC (soft actor-critic) on a built-in pure-JAX task: the environments' steps
+    and the updates run as one compiled program, and the deterministic policy is evaluated
+    every --eval-every env steps. Every field of SACConfig is a flag (--hidden, --batch-size,
+    --warmup-steps, ...)."""
+
+    task: str = "cartpole-swingup"
+    """built-in task (see `mbrax tasks`); Gymnasium ids are not supported yet"""
+    seed: int = 0
+    """the run's random seed: the same seed gives the same run"""
+    obs: Literal["state"] = "state"
+    """what the agent observes: the task's state vector (positions and pixels join with the
+    tasks and models that need them)"""
+    steps: int | None = None
+    """env steps in all, every environment's together (default 100000); with --resume,
+    continue the run up to this many (more than it was started with extends it)"""
+    eval_every: int = 5000
+    """env steps between evaluations of the deterministic policy (10 episodes); like --steps,
+    a multiple of --chunk-steps x --n-envs"""
+    out: Path | None = None
+    """run directory (default: runs/sac-<task>-<time>)"""
+    resume: Path | None = None
+    """continue the run saved in this directory (its own config is used; other flags but
+    --steps and --quiet are ignored)"""
+    quiet: bool = False
+    """no progress bar"""
+    sac: Annotated[SACConfig, tyro.conf.arg(name="")] = field(default_factory=SACConfig)
+
+    registry: ClassVar[ConstructorRegistry]  # how tyro parses it (set below)
+
+
+SACArgs.registry = config_registry({SACArgs: {}, SACConfig: {}})
+
+# what a run directory stores of its arguments, besides the SACConfig
+RUN_OPTIONS = tuple(f.name for f in dataclasses.fields(SACArgs)
+                    if f.name not in ("sac", "out", "resume", "quiet"))  # fmt: skip
+
+
+class RunState(NamedTuple):
+    """What a SAC run carries between evaluations, checkpointed by key path."""
+
+    sac: SACState
+    envs: EnvsState
+
+
+def _make_task(args: SACArgs):
+    from mbrax import tasks
+
+    if args.task not in tasks.BUILTIN_TASKS:
+        names = ", ".join(sorted(tasks.BUILTIN_TASKS))
+        raise UsageError(f"train sac supports the built-in tasks: {names}; got '{args.task}'")
+    try:
+        return tasks.make(args.task, obs=args.obs)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _steps(args: SACArgs) -> int:
+    """The run's total env steps, checked against the evaluation period and the chunk size."""
+    steps = DEFAULT_STEPS if args.steps is None else args.steps
+    if steps <= 0 or args.eval_every <= 0:
+        raise UsageError(f"steps and eval every must be positive, got {steps} and "
+                         f"{args.eval_every}")  # fmt: skip
+    chunk = args.sac.chunk_steps * args.sac.n_envs
+    for flag, n in (("--eval-every", args.eval_every), ("--steps", steps)):
+        if n % chunk:
+            raise UsageError(f"{flag} ({n}) must be a multiple of the env steps of one compiled "
+                             f"chunk (--chunk-steps x --n-envs = {chunk})")  # fmt: skip
+    return steps
+
+
+def eval_points(env_steps: int, steps: int, every: int) -> list[int]:
+    """The evaluation points after ``env_steps``: the multiples of ``every`` below ``steps``,
+    then ``steps``."""
+    if env_steps >= steps:
+        return []
+    return [*range((env_steps // every + 1) * every, steps, every), steps]
+
+
+def _stored_args(run_dir: Path) -> SACArgs:
+    """The arguments of the SAC run saved in ``run_dir``."""
+    from mbrax.cli.train import _from_json
+
+    path = run_dir / "config.json"
+    if not path.exists():
+        raise UsageError(f"cannot resume: {path} not found")
+    try:
+        stored = json.loads(path.read_text())
+        if stored.get("algo") != "sac":
+            raise UsageError(f"cannot resume {run_dir} with train sac: it holds a "
+                             f"'{stored.get('algo')}' run")  # fmt: skip
+        run = {k: stored["args"][k] for k in RUN_OPTIONS}
+        return SACArgs(**run, sac=_from_json(SACConfig, stored["sac"]), out=run_dir)
+    except (AttributeError, KeyError, TypeError, ValueError) as err:
+        raise UsageError(f"cannot resume: {path} is not an mbrax sac run config ({err})") from None
+
+
+def _identity(resolved: dict) -> dict:
+    """What makes two runs the same run: the resolved config without its step count."""
+    out = json.loads(json.dumps(resolved))
+    out["args"].pop("steps", None)
+    return out
+
+
+def _write_metrics(out: Path, rows: list[dict]) -> None:
+    """``metrics.csv`` with exactly ``rows``, written atomically."""
+    from mbrax.data.files import write_atomic
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=FIELDS, extrasaction="ignore", lineterminator="\r\n")
+    w.writeheader()
+    for row in rows:
+        w.writerow({k: row.get(k, "") for k in FIELDS})
+    write_atomic(out / "metrics.csv", lambda f: f.write(buf.getvalue().encode()))
+
+
+class SACRecorder(RunRecorder):
+    """The runner's recorder with SAC's columns in ``metrics.csv``: the metrics first, then
+    the checkpoint (a resume rewrites the metrics from the checkpoint's rows)."""
+
+    def record(self, row: dict, state, episode: int) -> None:
+        from mbrax.runs.checkpoint import save_tree_checkpoint
+
+        self.rows.append(row)
+        _write_metrics(self.out, self.rows)
+        header = {"config_hash": self.run_hash, "task": self.task, "episode": episode,
+                  "rows": self.rows}  # fmt: skip
+        save_tree_checkpoint(self.out, state, header)
+
+
+def make_iterate(sac, task, *, steps: int, every: int, eval_key, recorder: SACRecorder):
+    """``iterate(run) -> (run, row)``: train chunks up to the next evaluation point, then
+    evaluate. The row's losses are means over the env steps that were followed by updates
+    (NaN when none were: the warm-up)."""
+    import jax
+    import numpy as np
+
+    from mbrax.policies.sac import evaluate
+
+    per_step = sac.config.updates_per_env_step
+
+    def iterate(run: RunState):
+        state, envs = run
+        target = eval_points(int(state.env_steps), steps, every)[0]
+        sums, learned, rewards = dict.fromkeys(LOSSES, 0.0), 0, []
+        updates = int(state.updates)
+        while int(state.env_steps) < target:
+            state, envs, m = sac.train_chunk(state, envs)
+            m = jax.device_get(m)
+            n = (int(m["updates"]) - updates) // per_step  # this chunk's steps that learned
+            updates = int(m["updates"])
+            for k in LOSSES:
+                sums[k] += n * float(m[k])
+            learned += n
+            rewards.append(float(m["reward"]))
+        rets = np.asarray(evaluate(state, task, eval_key, EVAL_EPISODES), np.float64)
+        row = {"episode": len(recorder.rows) + 1, "env_steps": int(state.env_steps),
+               "return": float(rets.mean()), "return_std": float(rets.std()),
+               **{k: sums[k] / learned if learned else math.nan for k in LOSSES},
+               "train_reward": float(np.mean(rewards)), "updates": updates}  # fmt: skip
+        return RunState(state, envs), row
+
+    return iterate
+
+
+def train_sac(args: SACArgs) -> Path:
+    """Run one SAC experiment (or continue one with ``--resume``); returns the run directory."""
+    import jax
+
+    from mbrax.policies.sac import SAC
+    from mbrax.runs.checkpoint import CheckpointError, config_hash
+    from mbrax.runs.rundir import (
+        RunDirError,
+        plot_learning_curve,
+        prepare_run_dir,
+        rewrite_config,
+        to_jsonable,
+    )
+    from mbrax.runs.runner import restore_state, run_iterations
+
+    resume_dir, quiet = args.resume, args.quiet
+    if resume_dir is not None:
+        extend_to = args.steps
+        args = _stored_args(resume_dir)
+        if extend_to is not None:
+            args = dataclasses.replace(args, steps=extend_to)
+    steps = _steps(args)
+    task = _make_task(args)
+    out = args.out or Path("runs") / f"sac-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
+    try:
+        sac = SAC(task, args.sac)
+    except (ValueError, TypeError) as err:
+        raise UsageError(str(err)) from None
+    k_init, k_envs, eval_key = jax.random.split(jax.random.PRNGKey(args.seed), 3)
+    run = RunState(sac.init(k_init), sac.envs_init(k_envs))
+    run_args = {k: getattr(args, k) for k in RUN_OPTIONS} | {"steps": steps}
+    resolved = {"algo": "sac", "task": args.task, "task_spec": to_jsonable(task.spec._asdict()),
+                "seed": args.seed, "eval_episodes": EVAL_EPISODES, "args": to_jsonable(run_args),
+                "sac": to_jsonable(args.sac)}  # fmt: skip
+    run_hash = config_hash(_identity(resolved))
+    rows: list[dict] = []
+    if resume_dir is not None:
+        try:
+            stored = json.loads((out / "config.json").read_text())
+            if config_hash(_identity(stored)) != run_hash:
+                raise UsageError(f"cannot resume {out}: its config.json does not match its run")
+            run, header = restore_state(out, run_hash, run,
+                                        warn=lambda m: print(m, file=sys.stderr))  # fmt: skip
+        except (CheckpointError, ValueError) as err:
+            raise UsageError(f"cannot resume: {err}") from None
+        have = int(run.sac.env_steps)
+        if have > steps:
+            raise UsageError(f"cannot resume {out} to {steps} env steps: it has {have} already")
+        if stored != json.loads(json.dumps(resolved)):
+            rewrite_config(out, resolved)  # extended: the config now says how far it goes
+        rows = header["rows"]
+        _write_metrics(out, rows)  # drops a row of an evaluation whose checkpoint never landed
+    else:
+        try:
+            prepare_run_dir(out, resolved)
+        except RunDirError as err:
+            raise UsageError(str(err)) from None
+
+    recorder = SACRecorder(out, run_hash, args.task, rows)
+    iterate = make_iterate(sac, task, steps=steps, every=args.eval_every, eval_key=eval_key,
+                           recorder=recorder)  # fmt: skip
+    done = len(rows)
+    total = done + len(eval_points(int(run.sac.env_steps), steps, args.eval_every))
+    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
+    progress = _progress(quiet, unit="env steps", loss_name="critic loss")
+    with progress:
+        bar = progress.add_task(f"sac on {args.task}", total=steps,
+                                completed=int(run.sac.env_steps), ret="-", loss="-")  # fmt: skip
+
+        def on_row(row: dict) -> None:
+            loss = row["critic_loss"]
+            progress.update(bar, completed=row["env_steps"], ret=f"{row['return']:.1f}",
+                            loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
+
+        try:
+            run_iterations(iterate, run, done=done, total=total, recorder=recorder,
+                           on_row=on_row, wall=lambda: time.perf_counter() - t_start)  # fmt: skip
+        finally:
+            recorder.close()
+    rows = recorder.rows
+    plot_learning_curve(out, f"sac on {args.task}, seed {args.seed} (evaluation every "
+                             f"{args.eval_every} env steps)")  # fmt: skip
+    best = max(r["return"] for r in rows)
+    print(f"done in {time.perf_counter() - t_start:.0f} s; {rows[-1]['env_steps']} env steps, "
+          f"last return {rows[-1]['return']:.1f}, best {best:.1f}")  # fmt: skip
+    for name in ("config.json", "metrics.csv", "learning_curve.png", "checkpoint.npz"):
+        if (out / name).exists():
+            print(f"  {out / name}")
+    return out
+
+
+__all__ = ["EVAL_EPISODES", "FIELDS", "RunState", "SACArgs", "eval_points", "train_sac"]

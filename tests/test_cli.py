@@ -78,7 +78,7 @@ def test_train_end_to_end(tmp_path, capsys):
         (["train", "pets", "--propagation", "ts2"], "unknown propagation"),
         (["train", "pets", "--horizon", "abc"], "--horizon"),
         (["train", "pets", "--no-such-flag", "1"], "--no-such-flag"),
-        (["train", "sac"], "unknown algorithm 'sac'"),
+        (["train", "nope"], "unknown algorithm 'nope'"),
         (["train"], "train needs an algorithm"),
         (["fly"], "unknown command 'fly'"),
         (["train", "pets", "--task", "Pendulum-v1", "--model", "oracle"], "oracle"),
@@ -148,7 +148,10 @@ def test_train_with_safety_filter_logs_the_safety_metrics(tmp_path, capsys):
     assert cfg["pets"]["safety"] == {"filter": "cbf", "gamma": 0.2, "kappa": 2.0, "offset": 1e-3}
 
 
-def test_safety_defaults_add_no_metrics(tmp_path, capsys):
+def test_a_task_with_constraints_reports_violations_without_a_filter(tmp_path, capsys):
+    """The blind controller's safety is visible: violations and min_h are reported for every
+    task with constraints; the filter's columns are 0 without a filter. Every number an episode
+    reports is a column (fit_diverged, episode_s)."""
     out = tmp_path / "plain"
     code, _, _ = run_cli(["train", "pets", "--task", "wall", "--out", str(out), *TINY,
                           "--episodes", "1"], capsys)  # fmt: skip
@@ -156,8 +159,12 @@ def test_safety_defaults_add_no_metrics(tmp_path, capsys):
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["pets"]["safety"]["filter"] == "none" and "safety" not in cfg["args"]
     assert cfg["pets"]["planner"]["violation_penalty"] == PlannerConfig.violation_penalty
-    header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
-    assert "violations" not in header
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    for col in ("violations", "failed", "min_h", "fit_diverged", "episode_s"):
+        assert col in rows[0], rows[0]
+    assert rows[0]["filter_active"] == rows[0]["infeasible"] == "0"
+    assert int(rows[0]["failed"]) == int(float(rows[0]["min_h"]) < 0)
 
 
 @pytest.mark.parametrize(

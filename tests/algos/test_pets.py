@@ -48,9 +48,10 @@ def test_same_seed_same_run():
 
 
 def test_oracle_swings_up_the_cartpole():
-    cfg = PETSConfig(episodes=1, seed_episodes=0, model="oracle")
+    cfg = PETSConfig(episodes=1, model="oracle")  # plans from episode 1 (no seed episode)
     pets = PETS(tasks.make("cartpole-swingup"), cfg, seed=0)
     row = pets.run_episode()
+    assert np.isfinite(row["plan_ms"]), row  # planned, not a random episode
     # the default planner with the true dynamics scores about 180 of 200
     assert row["return"] > 150, row
 
@@ -197,7 +198,9 @@ def test_oracle_with_filter_never_crosses_the_wall_and_blind_planner_does():
         return row, float(np.asarray(pets.buffer.data.next_obs[:100, 0]).max())
 
     blind, p_blind = run(0.0, "none")
-    assert "violations" not in blind and p_blind > 0.0  # no constraints seen: through the wall
+    # no constraints seen: through the wall, and the episode reports it
+    assert p_blind > 0.0 and blind["violations"] > 0 and blind["min_h"] < 0
+    assert blind["filter_active"] == blind["infeasible"] == 0
     safe, p_safe = run(0.0, "cbf")  # blind planner, filter after it
     assert safe["violations"] == 0 and safe["infeasible"] == 0 and safe["filter_active"] > 0
     assert p_safe <= -0.05 and p_safe > -0.3

@@ -163,9 +163,19 @@ def test_every_training_command_takes_the_observation_mode():
     from mbrax import tasks
     from mbrax.cli.ilqr import ILQRArgs
     from mbrax.cli.pilco import PILCOArgs
+    from mbrax.cli.sac import SACArgs
 
-    for cls, verb in ((TrainArgs, "pets"), (ILQRArgs, "ilqr"), (PILCOArgs, "pilco")):
+    verbs = ((TrainArgs, "pets"), (ILQRArgs, "ilqr"), (PILCOArgs, "pilco"), (SACArgs, "sac"))
+    for cls, verb in verbs:
         assert _parse(cls, ["--obs", "state"], prog=f"mbrax train {verb}").obs == "state"
     assert tasks.OBS_MODES == ("state",)
     with pytest.raises(ValueError, match="unknown observation mode 'pixels'"):
         tasks.make("pendulum-swingup", obs="pixels")
+
+
+@pytest.mark.parametrize("flag", [["--heteroskedastic"], ["--process-noise", "0.1"]])
+def test_noise_options_on_a_gymnasium_task_are_refused(tmp_path, capsys, flag):
+    out = tmp_path / "never"
+    line = one_line_error(capsys, ["--task", "Pendulum-v1", *flag, "--out", str(out)])
+    assert "apply to built-in tasks only" in line, line
+    assert not out.exists()

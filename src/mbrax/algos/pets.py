@@ -62,7 +62,7 @@ class PETSConfig:
     episodes: int = 15
     """real episodes, the random seed episodes included"""
     seed_episodes: int = 1
-    """episodes of uniformly random actions before the first fit"""
+    """episodes of uniformly random actions before the first fit (learned models only)"""
     model: Literal["ensemble", "gp", "physics", "oracle"] = "ensemble"
     """what the planner plans through: the MLP ensemble, a GP on at most ``gp_points`` points,
     the task's physics with the parameters of ``physics_params``, or the task's true dynamics
@@ -270,9 +270,12 @@ class PETS:
             run = self._jax_episode_fn(random_actions)
             ep = run(self.params, self.elites, k_ep, jnp.int32(self.episode))
             trs = self._keep_finite(acting.check_finite, ep.kept(), self.episode)
-            if self.safe:
+            if self.task.constraints is not None:  # a task with constraints reports them
                 n = trs.obs.shape[0]
-                active, infeasible = (np.asarray(a)[:n] for a in ep.extras)
+                if self.safe:
+                    active, infeasible = (np.asarray(a)[:n] for a in ep.extras)
+                else:
+                    active = infeasible = np.zeros(n, bool)
                 safety = safety_metrics(self._true_h_min(ep.x[1 : n + 1]), active, infeasible)
         else:
             trs = self._keep_finite(self._gym_episode, k_ep, random_actions)
@@ -370,10 +373,11 @@ class PETS:
         """One iteration of the loop: fit (after the seed episodes), collect, add. Returns the
         metrics row of the episode."""
         t0 = time.perf_counter()
-        random_actions = self.episode < self.cfg.seed_episodes
+        # seed episodes for the models that learn (the oracle and physics plan from the first)
+        learned = self.cfg.model in ("ensemble", "gp")
+        random_actions = learned and self.episode < self.cfg.seed_episodes
         fit_s, loss, epochs, diverged = 0.0, float("nan"), 0, False
         # with no data yet (no seed episodes, a model given to start from) plan with it as it is
-        learned = self.cfg.model in ("ensemble", "gp")
         if not random_actions and learned and int(self.buffer.size) > 0:
             t_fit = time.perf_counter()
             res = self.fit_model()

@@ -103,8 +103,9 @@ def _make_task(args: TrainArgs):
         return tasks.make(args.task, obs=args.obs, process_noise=args.process_noise,
                           obs_noise=args.obs_noise,
                           heteroskedastic=args.heteroskedastic)  # fmt: skip
-    if args.process_noise or args.obs_noise:
-        raise UsageError("--process-noise/--obs-noise apply to built-in tasks only")
+    if args.process_noise or args.obs_noise or args.heteroskedastic:
+        raise UsageError("--process-noise, --obs-noise and --heteroskedastic apply to built-in "
+                         "tasks only")  # fmt: skip
     if args.pets.model == "oracle":
         raise UsageError(f"--model oracle needs a pure-JAX task; '{args.task}' is a Gymnasium id")
     try:

@@ -48,11 +48,24 @@ PILCO_METRIC_FIELDS = ("experience_s", "cost", "predicted_cost", "eval_return", 
 
 
 def _metric_fields(row: dict) -> tuple[str, ...]:
-    return (
+    """The columns of a row: the common ones first, then the safety and PILCO groups when the
+    row has them, then every other number it reports, in its order."""
+    known = (
         METRIC_FIELDS
         + (SAFETY_METRIC_FIELDS if "violations" in row else ())
         + (PILCO_METRIC_FIELDS if "predicted_cost" in row else ())
     )
+    extra = tuple(k for k, v in row.items() if k not in known and _is_number(v))
+    return known + extra
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, bool | int | float | np.integer | np.floating | np.bool_)
+
+
+def _cell(v):
+    """A bool as 0/1 (read_metrics reads every cell as a number)."""
+    return int(v) if isinstance(v, bool | np.bool_) else v
 
 
 class RunDirError(ValueError):
@@ -104,27 +117,44 @@ def rewrite_config(out: Path, config: dict) -> None:
 
 
 def append_metrics(out: Path, row: dict) -> None:
+    """Append ``row`` to ``metrics.csv``, every number it reports a column; a row with a column
+    the file lacks rewrites the file (atomically) with the column added."""
     path = out / "metrics.csv"
-    new = not path.exists()
+    fields = _metric_fields(row)
+    if path.exists():
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            header = tuple(reader.fieldnames or ())
+            new_cols = tuple(k for k in fields if k not in header)
+            old_rows = list(reader) if new_cols else []
+        if new_cols:
+            _write_rows(out, header + new_cols, [*old_rows, row])
+            return
+        fields = header
     with open(path, "a", newline="") as f:
-        fields = _metric_fields(row)
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-        if new:
+        if f.tell() == 0:
             w.writeheader()
-        w.writerow({k: row.get(k, "") for k in fields})
+        w.writerow({k: _cell(row.get(k, "")) for k in fields})
         f.flush()
         os.fsync(f.fileno())
 
 
-def rewrite_metrics(out: Path, rows: list[dict]) -> None:
-    """Replace ``metrics.csv`` atomically with exactly ``rows``."""
+def _write_rows(out: Path, fields: tuple[str, ...], rows: list[dict]) -> None:
     buf = io.StringIO()
-    fields = _metric_fields(rows[0]) if rows else METRIC_FIELDS
     w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore", lineterminator="\r\n")
     w.writeheader()
     for row in rows:
-        w.writerow({k: row.get(k, "") for k in fields})
+        w.writerow({k: _cell(row.get(k, "")) for k in fields})
     _atomic_write(out / "metrics.csv", buf.getvalue().encode())
+
+
+def rewrite_metrics(out: Path, rows: list[dict]) -> None:
+    """Replace ``metrics.csv`` atomically with exactly ``rows``."""
+    fields = list(METRIC_FIELDS if not rows else ())
+    for row in rows:
+        fields += [k for k in _metric_fields(row) if k not in fields]
+    _write_rows(out, tuple(fields), rows)
 
 
 def read_metrics(out: Path) -> list[dict]:

@@ -15,11 +15,10 @@ Safety (``SafetyConfig(filter="cbf")``, pure-JAX tasks with constraints): at eve
 the planner's first action passes through a discrete-time CBF filter (``mbrax.safety``) on the
 task's barrier (``safety.task_barrier``), through the learned ensemble with the margin
 ``kappa * std`` over the members (or through the true dynamics with the oracle model), inside
-the same compiled episode. Each episode then reports, as safe-control-gym does, ``violations``
-(steps with a true ``h < 0``), ``failed`` (any violation), ``min_h``, ``filter_active`` (steps
-where the filter changed the action) and ``infeasible`` (steps where its QP needed slack or missed
-the condition). The planner ranks candidates by ``return - violation_penalty * violations``
-(``PlannerConfig.violation_penalty``; 0 makes it blind to the constraints).
+the same compiled episode. Every episode of a task with constraints reports, as safe-control-gym
+does, ``violations`` (steps with a true ``h < 0``), ``failed``, ``min_h``, ``filter_active``
+(steps the filter changed) and ``infeasible`` (its QP needed slack or missed the condition). The
+planner ranks by ``return - violation_penalty * violations`` (0: blind to the constraints).
 """
 
 from __future__ import annotations

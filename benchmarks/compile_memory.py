@@ -60,7 +60,8 @@ def child(name: str) -> dict:
     else:
         pcfg = PETSConfig()
         task = tasks.make("cartpole-swingup")
-        mcfg, particles, method = pcfg.ensemble, pcfg.particles, pcfg.propagation
+        particles = getattr(pcfg, "n_particles", pcfg.particles)  # (older trees: an int)
+        mcfg, method = pcfg.ensemble, pcfg.propagation
         obs_dim, act_dim = task.spec.obs_dim, task.spec.act_dim
         planner = build_planner(pcfg.planner.__class__(**{**pcfg.planner.__dict__,
                                                           "name": name}), task.spec)  # fmt: skip

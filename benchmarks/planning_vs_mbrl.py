@@ -81,7 +81,7 @@ def configs():
             iterations=p.iterations,
             elites=p.elites,
             alpha=p.momentum,
-            particles=d.particles,
+            particles=d.n_particles,
             planner=p.name,
             beta=p.beta,
             decay=p.decay,

@@ -120,10 +120,10 @@ def default_size():
         cands = sum(sizes) + n_keep * p.iterations + 1
     else:
         cands = p.population * p.iterations
-    evals = cands * pcfg.particles * p.horizon
+    evals = cands * pcfg.n_particles * p.horizon
     res = planning_case("make_run_default", pcfg.ensemble, spec, planner, evals, task.reward,
-                        task.terminated, pcfg.particles)  # fmt: skip
-    res["rows_per_step"] = p.population * pcfg.particles
+                        task.terminated, pcfg.n_particles)  # fmt: skip
+    res["rows_per_step"] = p.population * pcfg.n_particles
     return res, pcfg
 
 
@@ -227,7 +227,7 @@ def main() -> None:
         f"{f_same:.0%} of same-shape GEMM (target >= 85%: "
         f"{'met' if met else 'not met'}), {f_square:.0%} of square GEMM |",
         f"| `make run` default ({p.name}, pop {p.population}, H {p.horizon}, "
-        f"{p.iterations} iters, {pcfg.particles} particles, {pcfg.propagation}, "
+        f"{p.iterations} iters, {pcfg.n_particles} particles, {pcfg.propagation}, "
         f"{k}x{len(pcfg.ensemble.hidden)}x{h}, cartpole obs 5, act 1): latency per action "
         f"| {dflt['latency_s'] * 1e3:.1f} ms |",
         f"| default model evaluations/s | {dflt['evals_per_s'] / 1e6:.2f} M |",

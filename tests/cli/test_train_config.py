@@ -179,3 +179,14 @@ def test_noise_options_on_a_gymnasium_task_are_refused(tmp_path, capsys, flag):
     line = one_line_error(capsys, ["--task", "Pendulum-v1", *flag, "--out", str(out)])
     assert "apply to built-in tasks only" in line, line
     assert not out.exists()
+
+
+def test_members_alone_sets_one_particle_per_member():
+    cfg = _pets_config(_parse(TrainArgs, ["--members", "3"], prog="mbrax train pets"))
+    assert cfg.ensemble.members == 3 and cfg.particles is None and cfg.n_particles == 3
+    cfg = _pets_config(_parse(TrainArgs, ["--members", "3", "--fitting.elites", "2"],
+                              prog="mbrax train pets"))  # fmt: skip
+    assert cfg.n_particles == 2  # the members used: the elites
+    assert PETSConfig().n_particles == 5  # the default ensemble's five members
+    cfg = _pets_config(_parse(TrainArgs, ["--particles", "10"], prog="mbrax train pets"))
+    assert cfg.n_particles == 10

@@ -4,12 +4,9 @@ The loop: a few episodes of uniformly random actions, then repeat: fit the ensem
 data so far, run one MPC episode that replans at every step through the model, add the
 episode's transitions (data aggregation: the model improves where the controller goes).
 
-On a pure-JAX task a whole MPC episode (plan, step, record, for every step) is one compiled
-``lax.scan``; on a Gymnasium env the planner is one jitted call per step. The model params are
-arguments of the compiled functions, so nothing recompiles after the first episode.
-
-With ``model="oracle"`` the same planner plans through the task's true, noise-free dynamics:
-the reference every learned-model result is stated against.
+On a pure-JAX task a whole MPC episode is one compiled ``lax.scan``; on a Gymnasium env the
+planner is one jitted call per step. Model params are arguments, so nothing recompiles after the
+first episode. ``model="oracle"`` plans through the task's true dynamics: the reference.
 
 Safety (``SafetyConfig(filter="cbf")``, pure-JAX tasks with constraints): at every real MPC step
 the planner's first action passes through a discrete-time CBF filter (``mbrax.safety``) on the
@@ -47,9 +44,8 @@ from mbrax.safety.learned import ensemble_cbf_filter, model_filter
 from mbrax.tasks.base import Task
 from mbrax.types import Array, PyTree, TaskSpec, Transition
 
-# The default is sized for 2 CPU cores: PETS-paper sizes (200-unit layers, population 500,
-# 20 particles) cost seconds per step there. Five members of three 128-unit layers, one
-# particle per member and iCEM with 160 samples plan at about 0.1 s per step.
+# Sized for 2 CPU cores (PETS-paper sizes cost seconds per step there): five members of three
+# 128-unit layers, one particle per member, iCEM with 160 samples: about 0.1 s per step.
 DEFAULT_ENSEMBLE = ModelConfig(kind="gaussian", members=5, hidden=(128, 128, 128))
 DEFAULT_FITTING = FitConfig(max_epochs=100, patience=10)
 
@@ -69,8 +65,9 @@ class PETSConfig:
     propagation: Literal["ts1", "tsinf", "mean", "all"] = "tsinf"
     """trajectory sampling: a member drawn per particle and step (ts1) or per particle (tsinf),
     the members' mean (mean), or every member's own mean rollout (all)"""
-    particles: int = 5
-    """trajectories sampled per candidate (ts1/tsinf: a multiple of the members used)"""
+    particles: int | None = None
+    """trajectories sampled per candidate (ts1/tsinf: a multiple of the members used); None:
+    one per member used (``n_particles``)"""
     assignment: Literal["random", "stratified"] = "random"
     """tsinf: members assigned to particles at random in every planning call (PETS), or
     particle p to member p mod members (stratified)"""
@@ -94,7 +91,7 @@ class PETSConfig:
             raise ValueError(f"episodes must be positive, got {self.episodes}")
         if self.seed_episodes < 0:
             raise ValueError(f"seed episodes must be non-negative, got {self.seed_episodes}")
-        if self.particles <= 0:
+        if self.particles is not None and self.particles <= 0:
             raise ValueError(f"particles must be positive, got {self.particles}")
         if self.propagation not in METHODS:
             raise ValueError(
@@ -109,10 +106,13 @@ class PETSConfig:
         if self.physics_params is not None and self.model != "physics":
             raise ValueError("physics params are for the physics model (model='physics')")
         n_used = self.members_used
-        if self.propagation in ("ts1", "tsinf") and self.particles % n_used:
+        if self.propagation in ("ts1", "tsinf") and self.n_particles % n_used:
             raise ValueError(
                 f"particles ({self.particles}) must be a multiple of the members used ({n_used})"
             )
+
+    n_particles = property(lambda self: self.particles or self.members_used,
+                           doc="``particles``, or one per member used")  # fmt: skip
 
     @property
     def members_used(self) -> int:
@@ -190,7 +190,7 @@ class PETS:
                                     constraints_fn=constraints)  # fmt: skip
         return model_objective(self.model, params, obs, reward_fn=task.reward,
                                terminated_fn=task.terminated, constraints_fn=constraints,
-                               method=cfg.propagation, particles=cfg.particles,
+                               method=cfg.propagation, particles=cfg.n_particles,
                                members=members, assignment=cfg.assignment,
                                sample=True if cfg.deterministic_noise else None)  # fmt: skip
 

@@ -146,3 +146,42 @@ def _parse(cls, argv: list[str], prog: str):
         lines = [ln for ln in lines if ln and not ln.lower().startswith(("usage", "for full"))]
         msg = " ".join(" ".join(lines).split()) or "invalid arguments"
         raise UsageError(msg[:300]) from None
+
+
+def open_run(out, resolved: dict, identity, *, resume_like=None, adopt=None, write_rows=None):
+    """A new run directory for ``resolved``, or, with ``resume_like`` (a state of this run's
+    structure), the run in ``out`` resumed: its config.json must have this run's identity
+    (``config_hash(identity(config))``) and its newest usable checkpoint is read into that
+    structure; ``adopt(state, header) -> state`` may refuse it (``UsageError``) or adapt it
+    before anything is written. Then an extended run's config.json is rewritten and
+    ``write_rows(out, rows)`` rewrites the metrics with the checkpoint's rows (dropping a row
+    whose checkpoint never landed). Returns ``(run_hash, state, rows)``, state None and rows
+    empty for a new run."""
+    import json
+
+    from mbrax.runs.checkpoint import CheckpointError, config_hash
+    from mbrax.runs.rundir import RunDirError, prepare_run_dir, rewrite_config
+    from mbrax.runs.runner import restore_state
+
+    run_hash = config_hash(identity(resolved))
+    if resume_like is None:
+        try:
+            prepare_run_dir(out, resolved)
+        except RunDirError as err:
+            raise UsageError(str(err)) from None
+        return run_hash, None, []
+    try:
+        stored = json.loads((out / "config.json").read_text())
+        if config_hash(identity(stored)) != run_hash:
+            raise UsageError(f"cannot resume {out}: its config.json does not match its run")
+        state, header = restore_state(out, run_hash, resume_like,
+                                      warn=lambda m: print(m, file=sys.stderr))  # fmt: skip
+        if adopt is not None:
+            state = adopt(state, header)
+    except (CheckpointError, ValueError) as err:
+        raise UsageError(f"cannot resume: {err}") from None
+    if stored != json.loads(json.dumps(resolved)):
+        rewrite_config(out, resolved)  # extended: the config now says how far it goes
+    rows = header["rows"]
+    write_rows(out, rows)
+    return run_hash, state, rows

@@ -15,7 +15,6 @@ import dataclasses
 import io
 import json
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -26,7 +25,7 @@ import tyro
 from tyro.constructors import ConstructorRegistry
 
 from mbrax.acting import EnvsState
-from mbrax.cli.common import UsageError, _progress, config_registry
+from mbrax.cli.common import UsageError, _progress, config_registry, open_run
 from mbrax.policies.sac import SACConfig, SACState
 from mbrax.runs.runner import RunRecorder
 
@@ -209,15 +208,8 @@ def train_sac(args: SACArgs) -> Path:
     import jax
 
     from mbrax.policies.sac import SAC
-    from mbrax.runs.checkpoint import CheckpointError, config_hash
-    from mbrax.runs.rundir import (
-        RunDirError,
-        plot_learning_curve,
-        prepare_run_dir,
-        rewrite_config,
-        to_jsonable,
-    )
-    from mbrax.runs.runner import restore_state, run_iterations
+    from mbrax.runs.rundir import plot_learning_curve, to_jsonable
+    from mbrax.runs.runner import run_iterations
 
     resume_dir, quiet = args.resume, args.quiet
     if resume_dir is not None:
@@ -238,30 +230,18 @@ def train_sac(args: SACArgs) -> Path:
     resolved = {"algo": "sac", "task": args.task, "task_spec": to_jsonable(task.spec._asdict()),
                 "seed": args.seed, "eval_episodes": EVAL_EPISODES, "args": to_jsonable(run_args),
                 "sac": to_jsonable(args.sac)}  # fmt: skip
-    run_hash = config_hash(_identity(resolved))
-    rows: list[dict] = []
-    if resume_dir is not None:
-        try:
-            stored = json.loads((out / "config.json").read_text())
-            if config_hash(_identity(stored)) != run_hash:
-                raise UsageError(f"cannot resume {out}: its config.json does not match its run")
-            run, header = restore_state(out, run_hash, run,
-                                        warn=lambda m: print(m, file=sys.stderr))  # fmt: skip
-        except (CheckpointError, ValueError) as err:
-            raise UsageError(f"cannot resume: {err}") from None
-        have = int(run.sac.env_steps)
+
+    def adopt(state, header):
+        have = int(state.sac.env_steps)
         if have > steps:
             raise UsageError(f"cannot resume {out} to {steps} env steps: it has {have} already")
-        if stored != json.loads(json.dumps(resolved)):
-            rewrite_config(out, resolved)  # extended: the config now says how far it goes
-        rows = header["rows"]
-        _write_metrics(out, rows)  # drops a row of an evaluation whose checkpoint never landed
-    else:
-        try:
-            prepare_run_dir(out, resolved)
-        except RunDirError as err:
-            raise UsageError(str(err)) from None
+        return state
 
+    run_hash, restored, rows = open_run(out, resolved, _identity,
+                                        resume_like=run if resume_dir is not None else None,
+                                        adopt=adopt, write_rows=_write_metrics)  # fmt: skip
+    if restored is not None:
+        run = restored
     recorder = SACRecorder(out, run_hash, args.task, rows)
     iterate = make_iterate(sac, task, steps=steps, every=args.eval_every, eval_key=eval_key,
                            recorder=recorder)  # fmt: skip

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -16,7 +15,7 @@ import tyro
 from tyro.constructors import ConstructorRegistry
 
 from mbrax.algos.pets import PETSConfig
-from mbrax.cli.common import UsageError, _progress, check_choices, config_registry
+from mbrax.cli.common import UsageError, _progress, check_choices, config_registry, open_run
 
 ALGOS = ("pets", "ilqr", "pilco")
 
@@ -211,17 +210,8 @@ def train(algo: str, args: TrainArgs) -> Path:
     """Run one experiment (or continue one with ``--resume``); returns the run directory."""
     from mbrax.algos.pets import PETS, NonFiniteObservation
     from mbrax.data.buffer import buffer_grow, buffer_init, save_buffer
-    from mbrax.runs.checkpoint import CheckpointError, config_hash
-    from mbrax.runs.rundir import (
-        RunDirError,
-        plot_learning_curve,
-        prepare_run_dir,
-        rewrite_config,
-        rewrite_metrics,
-        save_model,
-        to_jsonable,
-    )
-    from mbrax.runs.runner import RunRecorder, restore_state, run_iterations
+    from mbrax.runs.rundir import plot_learning_curve, rewrite_metrics, save_model, to_jsonable
+    from mbrax.runs.runner import RunRecorder, run_iterations
 
     if algo not in ALGOS:
         raise UsageError(f"unknown algorithm '{algo}'; choose one of: {', '.join(ALGOS)}")
@@ -246,35 +236,23 @@ def train(algo: str, args: TrainArgs) -> Path:
     resolved = {"algo": algo, "task": args.task, "task_spec": to_jsonable(task.spec._asdict()),
                 "seed": args.seed, "args": to_jsonable(run_args),
                 "pets": to_jsonable(cfg)}  # fmt: skip
-    run_hash = config_hash(_identity(resolved))
-    rows: list[dict] = []
+    like = None
     if resume_dir is not None:
-        try:
-            stored = json.loads((out / "config.json").read_text())
-            if config_hash(_identity(stored)) != run_hash:
-                raise UsageError(f"cannot resume {out}: its config.json does not match its run")
-            # the buffer holds the episodes the run was started with; it grows when extended
-            spec = task.spec
-            like = pets.state._replace(buffer=buffer_init(started_with * spec.episode_len,
-                                                          spec.obs_dim, spec.act_dim))  # fmt: skip
-            restored, header = restore_state(out, run_hash, like,
-                                             warn=lambda m: print(m, file=sys.stderr))  # fmt: skip
-            if header["episode"] > cfg.episodes:
-                raise UsageError(f"cannot resume {out} to {cfg.episodes} episodes: it has "
-                                 f"{header['episode']} already")  # fmt: skip
-            grown = buffer_grow(restored.buffer, pets.buffer.capacity)
-            pets.state = restored._replace(buffer=grown)
-        except (CheckpointError, ValueError) as err:
-            raise UsageError(f"cannot resume: {err}") from None
-        if stored != json.loads(json.dumps(resolved)):
-            rewrite_config(out, resolved)  # extended: the config now says how far it goes
-        rows = header["rows"]
-        rewrite_metrics(out, rows)  # drops a row of an episode whose checkpoint never landed
-    else:
-        try:
-            prepare_run_dir(out, resolved)
-        except RunDirError as err:
-            raise UsageError(str(err)) from None
+        # the buffer holds the episodes the run was started with; it grows when extended
+        spec = task.spec
+        like = pets.state._replace(buffer=buffer_init(started_with * spec.episode_len,
+                                                      spec.obs_dim, spec.act_dim))  # fmt: skip
+
+    def adopt(restored, header):
+        if header["episode"] > cfg.episodes:
+            raise UsageError(f"cannot resume {out} to {cfg.episodes} episodes: it has "
+                             f"{header['episode']} already")  # fmt: skip
+        return restored._replace(buffer=buffer_grow(restored.buffer, pets.buffer.capacity))
+
+    run_hash, restored, rows = open_run(out, resolved, _identity, resume_like=like, adopt=adopt,
+                                        write_rows=rewrite_metrics)  # fmt: skip
+    if restored is not None:
+        pets.state = restored
 
     writer = _tensorboard_writer(out) if args.tensorboard else None
     recorder = RunRecorder(out, run_hash, args.task, rows, writer)

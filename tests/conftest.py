@@ -87,3 +87,19 @@ def tiny_run_copy(tiny_run_dir, tmp_path):
     dst = tmp_path / "run"
     shutil.copytree(tiny_run_dir, dst)
     return dst
+
+
+def metrics_rows(run_dir) -> list[dict]:
+    """A run's metrics.csv as written (strings), one dict per row."""
+    import csv
+
+    with open(Path(run_dir) / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def assert_same_rows(a: list[dict], b: list[dict], keys) -> None:
+    """Two runs' metrics rows agree exactly in ``keys``."""
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b, strict=True):
+        for k in keys:
+            assert ra[k] == rb[k], (ra["episode"], k, ra[k], rb[k])

@@ -1,7 +1,6 @@
 """`mbrax train sac`: the run directory and its rows, resumption that gives the uninterrupted
 run's numbers (extended from a shorter run, or from the previous checkpoint), one-line errors."""
 
-import csv
 import json
 import shutil
 from pathlib import Path
@@ -9,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import assert_same_rows, metrics_rows
 from mbrax.cli import main
 from mbrax.cli.sac import FIELDS, eval_points
 from mbrax.runs.checkpoint import LATEST, PREVIOUS
@@ -18,18 +18,6 @@ TINY = ["--task", "point-mass", "--hidden", "16", "--batch-size", "32", "--buffe
         "400", "--warmup-steps", "50", "--chunk-steps", "50", "--eval-every", "100",
         "--quiet"]  # fmt: skip
 COMPARED = tuple(k for k in FIELDS if k != "wall_s")
-
-
-def metrics(run_dir: Path) -> list[dict]:
-    with open(run_dir / "metrics.csv") as f:
-        return list(csv.DictReader(f))
-
-
-def same_rows(a, b):
-    assert len(a) == len(b)
-    for ra, rb in zip(a, b, strict=True):
-        for k in COMPARED:
-            assert ra[k] == rb[k], (ra["episode"], k, ra[k], rb[k])
 
 
 def header(path: Path) -> dict:
@@ -60,7 +48,7 @@ def copy_run(src: Path, dst: Path) -> Path:
 def test_the_run_directory_and_one_row_per_evaluation(reference):
     for name in ("config.json", "metrics.csv", "learning_curve.png", LATEST, PREVIOUS):
         assert (reference / name).exists(), name
-    rows = metrics(reference)
+    rows = metrics_rows(reference)
     assert list(rows[0]) == list(FIELDS)
     assert [int(r["episode"]) for r in rows] == [1, 2, 3]
     assert [int(r["env_steps"]) for r in rows] == [100, 200, 300]
@@ -86,9 +74,9 @@ def test_the_run_directory_and_one_row_per_evaluation(reference):
 def test_a_short_run_extended_by_resume_gives_the_uninterrupted_rows(tmp_path, reference):
     out = tmp_path / "run"
     assert main(["train", "sac", *TINY, "--steps", "100", "--out", str(out)]) == 0
-    assert len(metrics(out)) == 1
+    assert len(metrics_rows(out)) == 1
     assert main(["train", "sac", "--resume", str(out), "--steps", "300", "--quiet"]) == 0
-    same_rows(metrics(out), metrics(reference))
+    assert_same_rows(metrics_rows(out), metrics_rows(reference), COMPARED)
     assert json.loads((out / "config.json").read_text())["args"]["steps"] == 300
 
 
@@ -97,7 +85,7 @@ def test_resume_from_the_previous_checkpoint_redoes_the_last_evaluation(tmp_path
     out = copy_run(reference, tmp_path / "run")
     (out / LATEST).unlink()
     assert main(["train", "sac", "--resume", str(out), "--quiet"]) == 0
-    same_rows(metrics(out), metrics(reference))
+    assert_same_rows(metrics_rows(out), metrics_rows(reference), COMPARED)
     assert header(out / LATEST)["episode"] == 3
 
 

@@ -1,6 +1,5 @@
 """Runs survive: SIGKILL in the middle of an episode, resume, and get the uninterrupted run."""
 
-import csv
 import json
 import os
 import signal
@@ -12,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import assert_same_rows, metrics_rows
 from mbrax.cli import main
 from mbrax.runs.checkpoint import LATEST, PREVIOUS
 
@@ -19,18 +19,6 @@ TINY = ["--task", "pendulum-swingup", "--episodes", "4", "--population", "16", "
         "--horizon", "5", "--iterations", "1", "--hidden", "8", "--members", "1",
         "--particles", "1", "--max-epochs", "3", "--quiet"]  # fmt: skip
 COMPARED = ("episode", "env_steps", "return", "model_holdout_loss", "fit_epochs")
-
-
-def metrics(run_dir: Path) -> list[dict]:
-    with open(run_dir / "metrics.csv") as f:
-        return list(csv.DictReader(f))
-
-
-def same_rows(a, b):
-    assert len(a) == len(b)
-    for ra, rb in zip(a, b, strict=True):
-        for k in COMPARED:
-            assert ra[k] == rb[k], (k, ra[k], rb[k])
 
 
 @pytest.fixture(scope="module")
@@ -58,10 +46,10 @@ def test_sigkill_mid_episode_then_resume_equals_uninterrupted(tmp_path, referenc
     finally:
         if proc.poll() is None:
             proc.kill()
-    saved = len(metrics(out))
+    saved = len(metrics_rows(out))
     assert 2 <= saved < 4
     assert main(["train", "pets", "--resume", str(out)]) == 0
-    same_rows(metrics(out), metrics(reference))
+    assert_same_rows(metrics_rows(out), metrics_rows(reference), COMPARED)
 
 
 def flip_bytes(path: Path, where: float):
@@ -89,7 +77,7 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_previous(tmp_path, referenc
     err = capsys.readouterr().err
     assert "corrupt" in err and "checkpoint.prev.npz" in err
     # it redid episode 4 from the episode-3 checkpoint, and got the same numbers
-    same_rows(metrics(out), metrics(reference))
+    assert_same_rows(metrics_rows(out), metrics_rows(reference), COMPARED)
 
 
 def test_checkpoint_of_another_run_is_refused(tmp_path, reference, capsys):
@@ -127,8 +115,8 @@ def test_resume_with_more_episodes_extends_a_finished_run(tmp_path, reference, c
     for p in reference.iterdir():
         (out / p.name).write_bytes(p.read_bytes())
     assert main(["train", "pets", "--resume", str(out), "--episodes", "5"]) == 0
-    rows, ref = metrics(out), metrics(reference)
-    same_rows(rows[:4], ref)  # the finished episodes are kept as they were
+    rows, ref = metrics_rows(out), metrics_rows(reference)
+    assert_same_rows(rows[:4], ref, COMPARED)  # the finished episodes are kept as they were
     assert rows[4]["episode"] == "5" and int(rows[4]["env_steps"]) == 5 * 200
     assert np.isfinite(float(rows[4]["return"]))
     cfg = json.loads((out / "config.json").read_text())

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
 import jax.numpy as jnp
+import numpy as np
 import tyro
 
 from mbrax.cli.common import UsageError
@@ -195,7 +197,7 @@ def _assignments(items, flag: str, fields, system: str) -> dict[str, float]:
             value = float(text) if eq and name else None
         except ValueError:
             value = None
-        if value is None or not jnp.isfinite(value):
+        if value is None or not math.isfinite(value):
             raise UsageError(f"malformed {flag} '{item}': want NAME=VALUE with a finite number "
                              f"(e.g. {flag} {fields[-1]}=1.0)")  # fmt: skip
         if name not in fields:
@@ -262,7 +264,15 @@ def _from_data(args: SysidArgs) -> dict:
     if windows.targets.size <= len(free):
         raise UsageError(f"{args.data}: too few rows: {windows.targets.size} residuals for "
                          f"{len(free)} free parameters")  # fmt: skip
-    res = _identify(_step(dt, args.substeps), windows, init, free, args.horizon)
+    try:
+        res = _identify(_step(dt, args.substeps), windows, init, free, args.horizon)
+        failed = not all(map(math.isfinite, (*res.estimates, res.cost)))
+    except np.linalg.LinAlgError:
+        failed = True
+    if failed:
+        raise UsageError(f"the fit of {args.data} broke down (non-finite predictions): check "
+                         "the column names and units, --system and the time step, or give "
+                         "closer --guess values")  # fmt: skip
     held = ", ".join(f"{k}={v:g}" for k, v in fixed.items())
     print(f"{args.data}: {data.describe()} of a {args.system}, dt {dt:g} s, horizon "
           f"{args.horizon}" + (f"; fixed {held}" if held else ""))  # fmt: skip

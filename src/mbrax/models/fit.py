@@ -13,11 +13,19 @@ The multi-step loss (``horizon > 1``) rolls each member out on its own mean pred
 gradients through the whole rollout: the remedy for compounding error of Venkatraman et al. 2015
 ("Improving multi-step prediction of learned time series models") and the lecture's horizon
 losses. With ``horizon = 1`` it is the usual one-step loss.
+
+Non-finite numbers are never fitted silently. A transition with a NaN or infinite observation,
+action or reward (a diverging simulator, a damaged data set) is left out of the normalisers and
+of every window, and counted (``FitResult.dropped``). An epoch whose training loss, or whose
+holdout score of a member, is not finite ends the fit: the params returned are the best ones of
+the epochs before it, all finite (``FitResult.diverged``). Both are reported through ``warn``.
 """
 
 from __future__ import annotations
 
 import functools
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -79,6 +87,7 @@ class FitData(NamedTuple):
     n_train: Array  # int32
     holdout: Array  # [C] bool
     boot: Array  # [E, C] per-member bootstrap resample (indices into the window axis)
+    dropped: Array  # int: valid transitions left out for a non-finite number
 
 
 class FitResult(NamedTuple):
@@ -87,6 +96,7 @@ class FitResult(NamedTuple):
     epochs: int
     train_loss: float
     diverged: bool  # a non-finite loss stopped training (the best finite params are kept)
+    dropped: int = 0  # transitions left out for a non-finite number
 
     @property
     def elite_mse(self) -> float:
@@ -140,11 +150,18 @@ def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
 
     @jax.jit
     def prepare(params: EnsembleParams, buf: ReplayBuffer, key: PRNGKey):
-        d = buf.data
         c = buf.capacity
-        valid = valid_mask(buf)
-        starts = sequence_starts(buf, k)
+        # transitions with a non-finite number are left out, their numbers zeroed (a zero
+        # weight does not mask a NaN)
+        finite = jnp.ones((c,), bool)
+        for x in (buf.data.obs, buf.data.action, buf.data.next_obs, buf.data.reward):
+            finite &= jnp.all(jnp.isfinite(x.reshape(c, -1)), axis=1)
+        d = jax.tree.map(lambda x: jnp.where(jnp.isfinite(x), x, 0) if
+                         jnp.issubdtype(x.dtype, jnp.floating) else x, buf.data)  # fmt: skip
+        dropped = jnp.sum(valid_mask(buf) & ~finite)
+        valid = valid_mask(buf) & finite
         idx = (jnp.arange(c)[:, None] + jnp.arange(k)[None, :]) % c  # [C, k]
+        starts = sequence_starts(buf, k) & jnp.all(finite[idx], axis=1)
         obs = jnp.concatenate([d.obs[idx], d.next_obs[idx[:, -1:]]], axis=1)
         # normalisers from every valid transition
         in_norm = fit_normalizer(jnp.concatenate([d.obs, d.action], axis=1), valid)
@@ -170,7 +187,7 @@ def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
             pos = jnp.broadcast_to(jnp.arange(c), (n_members, c))
         boot = order[pos]
         data = FitData(obs, d.action[idx], d.reward[idx], d.terminated[idx], order, n_train,
-                       holdout, boot)  # fmt: skip
+                       holdout, boot, dropped)  # fmt: skip
         return params, data
 
     def total_loss(params, batch, weight):
@@ -261,13 +278,17 @@ def fit(
     cfg: FitConfig = FitConfig(),
     *,
     progress=None,
+    warn: Callable[[str], None] | None = None,
 ) -> tuple[EnsembleParams, FitResult]:
     """Fit ``params`` (warm start) on the valid data of ``buf``.
 
     Returns the best-on-holdout params of each member (with the normalisers fitted on the data,
     and for a deterministic model the per-dimension holdout MSE as its fixed variance) and a
     :class:`FitResult`. ``progress(epoch, train_loss, holdout_mse)`` is called after each epoch.
+    ``warn(line)`` (default: one line on stderr) reports left-out transitions and a rollback.
     """
+    if warn is None:
+        warn = lambda line: print(line, file=sys.stderr)  # noqa: E731
     if int(buf.size) == 0:
         raise ValueError("cannot fit a model on an empty buffer")
     _, opt, prepare, epoch, score, keep_best = _fitter(
@@ -275,6 +296,13 @@ def fit(
     )
     k_prep, key = jax.random.split(key)
     params, data = prepare(params, buf, k_prep)
+    dropped = int(data.dropped)
+    if dropped == int(buf.size):
+        raise ValueError(f"cannot fit a model: all {dropped} transitions in the buffer hold a "
+                         "NaN or an infinite number")  # fmt: skip
+    if dropped:
+        warn(f"mbrax: warning: {dropped} of {int(buf.size)} transitions hold a NaN or an "
+             "infinite number; the model fit leaves them out")  # fmt: skip
     if int(data.n_train) == 0:
         raise ValueError(
             f"no training windows of length {cfg.horizon} in the buffer (episodes too short?)"
@@ -291,9 +319,12 @@ def fit(
         if not np.isfinite(loss):
             diverged = True
             break
-        params, opt_state, train_loss, epochs = new, new_opt, loss, ep + 1
-        mse, per_dim = score(params, data)
+        mse, per_dim = score(new, data)
         mse, per_dim = np.asarray(mse), np.asarray(per_dim)
+        if not np.all(np.isfinite(mse)):  # the last step of the epoch left a member non-finite
+            diverged = True
+            break
+        params, opt_state, train_loss, epochs = new, new_opt, loss, ep + 1
         improved = mse < best_mse
         significant = np.any((best_mse - mse) / np.maximum(best_mse, 1e-12) > cfg.min_improvement)
         if improved.any():
@@ -310,4 +341,12 @@ def fit(
         best = best.replace(noise_logvar=jnp.asarray(lv, jnp.float32))
     n_elite = model.config.members if cfg.elites is None else min(cfg.elites, model.config.members)
     elites = np.argsort(best_mse)[:n_elite]
-    return best, FitResult(best_mse, elites, epochs, train_loss, diverged)
+    if diverged:
+        back = {0: "those it started from (refitted normalisers)",
+                1: "those of the finite epoch before it"}.get(
+            epochs, f"the best of the {epochs} finite epochs before it")  # fmt: skip
+        warn(
+            f"mbrax: warning: the model fit turned non-finite in epoch {epochs + 1}; its params "
+            f"were rolled back to {back}"
+        )
+    return best, FitResult(best_mse, elites, epochs, train_loss, diverged, dropped)

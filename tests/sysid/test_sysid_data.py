@@ -57,14 +57,10 @@ def write_csv(path, columns: dict):
     return path
 
 
-def assert_within_bound(summary, task, dataset, horizon=1, scale=None):
-    """|log(estimate / truth)| <= 3 s.e. + B_i + 2 max B^2 (see the module docstring); the
-    truth times ``scale[name]`` where a fixed parameter was set off by a scaling symmetry."""
-    true = task_params(task)
-    if scale:
-        true = true._replace(**{k: getattr(true, k) * v for k, v in scale.items()})
+def assert_within_bound(summary, true, dt, dataset, horizon=1):
+    """|log(estimate / truth)| <= 3 s.e. + B_i + 2 max B^2 (see the module docstring)."""
     names = tuple(summary["names"])
-    step = physics.make_step(task.spec.dt, "rk4", SUBSTEPS)
+    step = physics.make_step(dt, "rk4", SUBSTEPS)
     at = sysid.identify(step, dataset, true, names, max_iter=0, warn=False, horizon=horizon)
     bound = at.log_std_errors * np.sqrt(at.n_residuals - len(names))
     est = np.array([summary["estimates"][n] for n in names])
@@ -105,7 +101,7 @@ def test_cartpole_transitions_csv_identify_the_simulator(tmp_path, capsys):
     assert summary["system"] == "cartpole" and summary["layout"] == "transitions"
     assert tuple(summary["names"]) == CARTPOLE.free_params  # the task's identifiable set
     assert "true" not in summary and summary["converged"] and summary["warnings"] == []
-    assert_within_bound(summary, CARTPOLE, dataset)
+    assert_within_bound(summary, task_params(CARTPOLE), 0.05, dataset)
     # the file drives the physics model of the task: the estimates, the rest true values
     params = read_params(out, CARTPOLE)
     for name in CARTPOLE.free_params:
@@ -118,8 +114,9 @@ def test_cartpole_transitions_csv_identify_the_simulator(tmp_path, capsys):
     assert code == 0, err
     summary = json.loads(out.read_text())
     assert summary["fixed"] == {"gear": 20.0} and summary["params"]["gear"] == 20.0
-    double = {"cart_mass": 2.0, "pole_mass": 2.0, "cart_friction": 2.0, "gear": 2.0}
-    assert_within_bound(summary, CARTPOLE, dataset, scale=double)
+    true = task_params(CARTPOLE)
+    double = {k: 2 * getattr(true, k) for k in ("cart_mass", "pole_mass", "cart_friction", "gear")}
+    assert_within_bound(summary, true._replace(**double), 0.05, dataset)
 
 
 def test_cartpole_trajectories_npz_with_its_time_step_and_multiple_shooting(tmp_path, capsys):
@@ -134,7 +131,8 @@ def test_cartpole_trajectories_npz_with_its_time_step_and_multiple_shooting(tmp_
     summary = json.loads(out.read_text())
     assert summary["layout"] == "trajectories" and summary["dt"] == 0.05
     assert summary["horizon"] == 3 and summary["converged"] and summary["warnings"] == []
-    assert_within_bound(summary, CARTPOLE, sysid.make_dataset(xs, us, 3), horizon=3)
+    true = task_params(CARTPOLE)
+    assert_within_bound(summary, true, 0.05, sysid.make_dataset(xs, us, 3), horizon=3)
     read_params(out, CARTPOLE)
 
 
@@ -157,10 +155,37 @@ def test_pendulum_trajectories_csv_split_by_episode_time_step_from_t(tmp_path, c
     assert summary["dt"] == pytest.approx(0.05, rel=1e-9)
     assert tuple(summary["names"]) == PENDULUM.free_params
     assert summary["converged"] and summary["warnings"] == []
-    assert_within_bound(summary, PENDULUM, sysid.make_dataset(xs, us, 1))
+    assert_within_bound(summary, task_params(PENDULUM), 0.05, sysid.make_dataset(xs, us, 1))
     assert read_params(out, PENDULUM).mass == summary["estimates"]["mass"]
     with pytest.raises(ValueError, match="identifies a pendulum"):
         read_params(out, CARTPOLE)
+
+
+def test_acrobot_npz_columns_default_free_set(tmp_path, capsys):
+    """No acrobot task: the data come from a 10-substep RK4 of the model itself (link 1 and
+    the gear known, the default); the damping defaults to 0, so its guess starts at 0.1."""
+    true = physics.AcrobotParams(damping1=0.05, damping2=0.05)
+    actions = excitation.random_steps(jax.random.PRNGKey(1), 300, 1, min_hold=5, max_hold=25,
+                                      amplitude=0.5)  # fmt: skip
+
+    def one(x, u):
+        x = physics.step(true, x, u, 0.05, "rk4", 10)
+        return x, x
+
+    x0 = jax.numpy.array([0.2, 0.0, 0.0, 0.0])
+    xs = np.asarray(jax.numpy.concatenate([x0[None], jax.lax.scan(one, x0, actions)[1]]))
+    us = np.asarray(actions, np.float64)
+    names = sysid.STATE_NAMES["acrobot"]
+    data = tmp_path / "acrobot.npz"
+    np.savez(data, dt=0.05, u=np.append(us[:, 0], np.nan),  # the last row's action: unused
+             **{n: xs[:, i] for i, n in enumerate(names)})  # fmt: skip
+    out = tmp_path / "params.json"
+    code, _, err = run_cli(["sysid", "--data", data, "--system", "acrobot", "--out", out], capsys)
+    assert code == 0, err
+    summary = json.loads(out.read_text())
+    assert summary["names"] == ["mass2", "com2", "inertia2", "damping1", "damping2"]
+    assert summary["system"] == "acrobot" and summary["converged"] and not summary["warnings"]
+    assert_within_bound(summary, true, 0.05, sysid.make_dataset(xs, us, 1))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -23,6 +23,8 @@ DEFAULT_FREE = {
     "pendulum": ("mass", "length", "damping"),
     "acrobot": ("mass2", "com2", "inertia2", "damping1", "damping2"),
 }
+# where a free parameter's default is 0 (friction), its initial guess unless --guess
+ZERO_DEFAULT_GUESS = 0.1
 # the simulator options and what they mean when not given
 SIM_DEFAULTS = {"task": "cartpole-swingup", "signal": "random-steps", "steps": 300, "seed": 0,
                 "guess_scale": 1.4, "process_noise": 0.0, "obs_noise": 0.0}  # fmt: skip
@@ -65,7 +67,7 @@ class SysidArgs:
     (CartPoleParams, PendulumParams, AcrobotParams in mbrax.models.physics)"""
     guess: Annotated[tuple[str, ...], Repeatable] = ()
     """NAME=VALUE, repeatable, with --data: initial guess of a free parameter (default: the
-    system's params default)"""
+    system's params default, 0.1 where that is 0)"""
     guess_scale: float | None = None
     """simulator: initial guess of every free parameter, its true value times this (default
     1.4)"""
@@ -231,7 +233,8 @@ def _data_params(args: SysidArgs, params_cls):
     if stray:
         raise UsageError(f"--guess {', '.join(stray)}: not free (free: {', '.join(free)})")
     init = defaults._replace(**fixed)
-    init = init._replace(**{f: guess.get(f, getattr(init, f)) for f in free})
+    start = {f: getattr(init, f) if getattr(init, f) != 0 else ZERO_DEFAULT_GUESS for f in free}
+    init = init._replace(**{f: guess.get(f, start[f]) for f in free})
     nonpositive = [f for f in free if not getattr(init, f) > 0]
     if nonpositive:
         raise UsageError(f"free parameter(s) {', '.join(nonpositive)} need a positive "
@@ -274,7 +277,7 @@ def _from_data(args: SysidArgs) -> dict:
                          "the column names and units, --system and the time step, or give "
                          "closer --guess values")  # fmt: skip
     held = ", ".join(f"{k}={v:g}" for k, v in fixed.items())
-    print(f"{args.data}: {data.describe()} of a {args.system}, dt {dt:g} s, horizon "
+    print(f"{args.data}: {args.system}, {data.describe()}, dt {dt:g} s, horizon "
           f"{args.horizon}" + (f"; fixed {held}" if held else ""))  # fmt: skip
     print(sysid.format_table(res))
     summary = {"data": str(args.data), "system": args.system, "layout": data.layout,

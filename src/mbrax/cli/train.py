@@ -32,6 +32,7 @@ FLAT = {
     "safety": ("safety", "filter"),
     "safety_gamma": ("safety", "gamma"),
     "safety_margin": ("safety", "kappa"),
+    "safety_disturbance": ("safety", "disturbance"),
     "params": (None, "physics_params"),
 }
 

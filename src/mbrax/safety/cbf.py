@@ -25,6 +25,16 @@ the barrier condition, ``|a_k| s_k``. The affine constraint depends on the form:
 ``margin(x) -> [K]`` is an optional uncertainty margin (e.g. from ensemble disagreement) that
 tightens every constraint; it defaults to zero.
 
+Robust CBF (Jankovic 2018, "Robust control barrier functions for constrained stabilization of
+nonlinear systems"): with ``disturbance=D`` the model's next state may be off by any ``w`` with
+``|w_i| <= D_i`` (a box; a scalar D is the infinity-norm ball, the same bound on every
+dimension), ``x_{t+1} = F(x_t, u_t) + w``. To first order ``h_k(F + w) >= h_k(F) - m_k(F)``
+with ``m_k(z) = sum_i |dh_k/dx_i(z)| D_i`` (the dual, 1-norm of the gradient for the
+infinity norm; ``disturbance_margin``), exact for an affine ``h``, and the discrete condition
+becomes ``h(F(x, u)) - m(F(x, u)) >= (1 - gamma) h(x) + margin(x)``, linearised in ``u`` with
+the rest: ``h`` then stays non-negative under every disturbance within D. In the continuous
+form D bounds a disturbance of ``xdot`` and the condition gains ``m(x)`` on its right.
+
 High-order barriers (Nguyen & Sreenath 2016; Xiao & Belta 2019) for constraints of relative
 degree 2 (positions of second-order systems): ``hocbf`` builds ``psi_1 = dh/dt + alpha1 h`` and
 filters with the continuous condition on ``psi_1``: ``dpsi_1/dt + alpha2 psi_1 >= 0``.
@@ -135,6 +145,7 @@ def _constraint(
     dynamics_affine: AffineDynamics | None,
     dynamics: Dynamics | None,
     margin: Barrier | None,
+    disturbance: Array | None = None,
 ) -> tuple[Array, Array, Array]:
     """The barrier condition as ``a u >= b``: returns ``(a[K, A], b[K], h(x)[K])``."""
     hfun = lambda z: _vec(h(z))
@@ -146,6 +157,8 @@ def _constraint(
         else:
             f, g = control_affine_from(dynamics)(x, u_nom)
         dh = jax.jacfwd(hfun)(x)  # [K, S]
+        if disturbance is not None:
+            m = m + disturbance_margin(hfun, x, disturbance)
         return dh @ g, m - dh @ f - alpha * hx, hx
     # discrete
     if dynamics_affine is not None:
@@ -158,11 +171,22 @@ def _constraint(
         step = lambda z, u: z + dt * dynamics(z, u)
     else:
         step = dynamics
-    h_next = lambda u: hfun(step(x, u))
+    if disturbance is None:
+        h_next = lambda u: hfun(step(x, u))
+    else:  # the worst next h over the disturbances within D (first order, exact for affine h)
+        h_next = lambda u: hfun(step(x, u)) - disturbance_margin(hfun, step(x, u), disturbance)
     hn = h_next(u_nom)
     a = jax.jacfwd(h_next)(u_nom)  # [K, A]
     # h(x_next(u)) ~ hn + a (u - u_nom) >= (1 - gamma) h(x) + margin
     return a, (1.0 - gamma) * hx + m - hn + a @ u_nom, hx
+
+
+def disturbance_margin(h: Barrier, x: Array, bound: float | Array) -> Array:
+    """``m_k = sum_i |dh_k/dx_i(x)| D_i``, [K]: the most a disturbance ``w`` with
+    ``|w_i| <= D_i`` (``bound`` a scalar or [S]) lowers ``h_k(x + w)`` to first order (exactly
+    for an affine ``h``)."""
+    jac = jax.jacfwd(lambda z: _vec(h(z)))(x)  # [K, S]
+    return jnp.abs(jac) @ jnp.broadcast_to(jnp.asarray(bound, jac.dtype), x.shape[-1:])
 
 
 def cbf_filter(
@@ -177,6 +201,7 @@ def cbf_filter(
     gamma: float | Sequence[float] | Array = 0.5,
     dt: float | None = None,
     margin: Barrier | None = None,
+    disturbance: float | Sequence[float] | Array = 0.0,
     slack_weight: float = 1e4,
     feas_tol: float = 1e-3,
     iterations: int = 30,
@@ -197,6 +222,10 @@ def cbf_filter(
         ``x_next = x + dt xdot``; required with ``dynamics_affine`` in the discrete form.
       margin: optional ``x -> [K]`` uncertainty margin added to the required barrier condition
         (tightening it); default zero.
+      disturbance: ``D``, a bound on the disturbance of the next state (discrete form) or of
+        ``xdot`` (continuous form), ``|w_i| <= D_i``, scalar or [S], in the units of the state:
+        the condition is tightened by ``disturbance_margin`` (the robust CBF of the module
+        docstring); 0 (the default) leaves the filter as it was.
       slack_weight: ``rho``, the weight of the squared slack.
       feas_tol: ``info.feasible`` is ``max_k slack_k / |a_k| <= feas_tol`` (action units) and
         the QP converged.
@@ -214,6 +243,13 @@ def cbf_filter(
         raise ValueError("the discrete form with dynamics_affine needs dt")
     if slack_weight <= 0:
         raise ValueError(f"slack_weight must be > 0, got {slack_weight}")
+    dist = None
+    if isinstance(disturbance, jax.core.Tracer):  # a traced bound (a sweep under vmap)
+        dist = disturbance
+    elif np.any(np.asarray(disturbance) != 0):
+        if not np.all(np.asarray(disturbance) >= 0):
+            raise ValueError(f"disturbance bound must be >= 0, got {disturbance}")
+        dist = jnp.asarray(disturbance, jnp.float32)
     alpha_ = jnp.asarray(alpha, jnp.float32)
     gamma_ = jnp.asarray(gamma, jnp.float32)
     low_ = jnp.asarray(low, jnp.float32)
@@ -236,6 +272,7 @@ def cbf_filter(
             dynamics_affine=dynamics_affine,
             dynamics=dynamics,
             margin=margin,
+            disturbance=dist,
         )
 
     def init() -> CBFState:
@@ -314,7 +351,7 @@ def hocbf(
       **kwargs: passed to ``cbf_filter`` (``low``, ``high`` required; ``margin``,
         ``slack_weight``, ``feas_tol``, ``iterations``).
     """
-    for key in ("form", "dynamics", "h", "alpha", "dynamics_affine"):
+    for key in ("form", "dynamics", "h", "alpha", "dynamics_affine", "disturbance"):
         if key in kwargs:
             raise TypeError(f"hocbf does not take {key!r}")
     return cbf_filter(

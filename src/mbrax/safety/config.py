@@ -12,7 +12,7 @@ import numpy as np
 @dataclass(frozen=True)
 class SafetyConfig:
     """The safety filter after the planner: ``none`` or a discrete-time ``cbf`` filter,
-    ``h(x_{t+1}) - kappa std >= (1 - gamma) h(x_t)``."""
+    ``h(x_{t+1}) - kappa std - D |dh/dx|_1 >= (1 - gamma) h(x_t)``."""
 
     filter: Literal["none", "cbf"] = "none"
     """none, or cbf: filter every action through a discrete-time CBF (tasks with constraints)"""
@@ -22,6 +22,10 @@ class SafetyConfig:
     """the margin in standard deviations of the next h over the ensemble members"""
     offset: float = 1e-3
     """back-off from the boundary, in units of h"""
+    disturbance: float = 0.0
+    """D, a bound on the disturbance w added to the next state at every step, |w_i| <= D on
+    every dimension the filter sees (an infinity norm, in the units of the state): the
+    condition is tightened by D |dh_k/dx|_1 at the predicted next state (a robust CBF)"""
 
     def __post_init__(self):
         if self.filter not in ("none", "cbf"):
@@ -30,6 +34,8 @@ class SafetyConfig:
             raise ValueError(f"safety gamma must lie in (0, 1], got {self.gamma}")
         if not self.kappa >= 0.0:
             raise ValueError(f"safety margin must be >= 0, got {self.kappa}")
+        if not self.disturbance >= 0.0:
+            raise ValueError(f"safety disturbance bound must be >= 0, got {self.disturbance}")
 
 
 def safety_metrics(h_min, active, infeasible) -> dict:

@@ -244,6 +244,8 @@ def _from_columns(cols, system: str, source: str, *, csv_rows: bool, dt) -> SysI
         return SysIdData("transitions", (x,), (u,), x_next, dt)
 
     _require(cols, (*states, *ACTION_NAMES), source, "trajectories")
+    if n == 0:
+        raise ValueError(f"{source}: too few rows: no data")
     if "episode" in cols:
         ep = [str(c).strip() for c in cols["episode"][0]]
         new = np.array([i == 0 or ep[i] != ep[i - 1] for i in range(n)], bool)
@@ -262,8 +264,6 @@ def _from_columns(cols, system: str, source: str, *, csv_rows: bool, dt) -> SysI
         if diffs.size:
             rows = np.concatenate([np.arange(a + 1, b) for a, b in zip(starts, ends, strict=True)])
             dt = _uniform(diffs, source, "the spacing of 't'", lines, dt, rows)
-    if n == 0:
-        raise ValueError(f"{source}: too few rows: no data")
     xs = tuple(x[a:b] for a, b in zip(starts, ends, strict=True))
     us = tuple(u[a : b - 1] for a, b in zip(starts, ends, strict=True))
     return SysIdData("trajectories", xs, us, None, dt)

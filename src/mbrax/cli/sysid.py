@@ -261,9 +261,12 @@ def _from_data(args: SysidArgs) -> dict:
     try:
         data = io.read_data(args.data, args.system)
         dt = io.resolve_dt(data.dt, args.dt, str(args.data))
-        windows = io.windows(data, args.horizon)
     except ValueError as err:
         raise UsageError(str(err)) from None
+    try:
+        windows = io.windows(data, args.horizon)
+    except ValueError as err:
+        raise UsageError(f"{args.data}: {err}") from None
     if windows.targets.size <= len(free):
         raise UsageError(f"{args.data}: too few rows: {windows.targets.size} residuals for "
                          f"{len(free)} free parameters")  # fmt: skip

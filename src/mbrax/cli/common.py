@@ -156,12 +156,16 @@ def open_run(out, resolved: dict, identity, *, resume_like=None, adopt=None, wri
     before anything is written. Then an extended run's config.json is rewritten and
     ``write_rows(out, rows)`` rewrites the metrics with the checkpoint's rows (dropping a row
     whose checkpoint never landed). Returns ``(run_hash, state, rows)``, state None and rows
-    empty for a new run."""
+    empty for a new run. A write that fails (a full disk) is one line and exit status 1
+    (:class:`~mbrax.runs.runner.RunStopped`), the run as it was."""
     import json
 
     from mbrax.runs.checkpoint import CheckpointError, config_hash
     from mbrax.runs.rundir import RunDirError, prepare_run_dir, rewrite_config
-    from mbrax.runs.runner import restore_state
+    from mbrax.runs.runner import restore_state, stop_run, write_failure
+
+    def failed(err: OSError, again: str):
+        return stop_run(f"{write_failure(err)}; free space and {again}", 1)
 
     run_hash = config_hash(identity(resolved))
     if resume_like is None:
@@ -169,6 +173,8 @@ def open_run(out, resolved: dict, identity, *, resume_like=None, adopt=None, wri
             prepare_run_dir(out, resolved)
         except RunDirError as err:
             raise UsageError(str(err)) from None
+        except OSError as err:
+            raise failed(err, "run the command again") from None
         return run_hash, None, []
     try:
         stored = json.loads((out / "config.json").read_text())
@@ -180,8 +186,11 @@ def open_run(out, resolved: dict, identity, *, resume_like=None, adopt=None, wri
             state = adopt(state, header)
     except (CheckpointError, ValueError) as err:
         raise UsageError(f"cannot resume: {err}") from None
-    if stored != json.loads(json.dumps(resolved)):
-        rewrite_config(out, resolved)  # extended: the config now says how far it goes
     rows = header["rows"]
-    write_rows(out, rows)
+    try:
+        if stored != json.loads(json.dumps(resolved)):
+            rewrite_config(out, resolved)  # extended: the config now says how far it goes
+        write_rows(out, rows)
+    except OSError as err:
+        raise failed(err, f"resume again: mbrax train {resolved['algo']} --resume {out}") from None
     return run_hash, state, rows

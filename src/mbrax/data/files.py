@@ -3,11 +3,14 @@
 Every file mbrax saves that a later run reads back (buffers, models, checkpoints, run metadata)
 goes through :func:`write_atomic`: the content is written to a temporary file beside the target,
 flushed and fsynced, then renamed over the target, and the directory is fsynced so the rename
-itself survives a power cut.
+itself survives a power cut. A write that fails (a full disk, an interrupt) removes its
+temporary file and leaves the target and ``previous`` as they were; the error it raises names
+the target file.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -37,10 +40,17 @@ def write_atomic(
     """
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+    except BaseException as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if isinstance(err, OSError) and err.filename in (None, str(tmp)):
+            err.filename = str(path)  # the file that could not be written, not its stand-in
+        raise
     if previous is not None and path.exists():
         os.replace(path, previous)
     os.replace(tmp, path)

@@ -313,6 +313,7 @@ def test_a_pets_fit_that_turns_nan_is_rolled_back_and_recorded(tmp_path, monkeyp
     err = capsys.readouterr().err
     assert ("mbrax: warning: the model fit turned non-finite in epoch 2; its params were rolled "
             "back to those of the finite epoch before it") in err  # fmt: skip
+    assert err.count("non-finite") == 1  # said once
     rows = metrics_rows(out)
     assert [r["fit_diverged"] for r in rows] == ["0", "1", "0"]
     assert [r["fit_epochs"] for r in rows] == ["0", "1", "3"]

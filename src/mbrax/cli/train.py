@@ -263,12 +263,7 @@ def train(algo: str, args: TrainArgs) -> Path:
         bar = progress.add_task(f"{algo} on {args.task}", total=cfg.episodes,
                                 completed=len(rows), ret="-", loss="-")  # fmt: skip
 
-        def on_row(row: dict) -> None:
-            if row.get("fit_diverged"):
-                progress.console.print(
-                    f"mbrax: warning: the model fit of episode {row['episode']} turned "
-                    "non-finite; its params were rolled back to the last good ones"
-                )
+        def on_row(row: dict) -> None:  # a fit rolled back has said so (models.fit's warn)
             loss = row["model_holdout_loss"]
             progress.update(bar, advance=1, ret=f"{row['return']:.1f}",
                             loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip

@@ -6,6 +6,7 @@ of an uninterrupted run."""
 import errno
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -329,3 +330,21 @@ def test_a_pets_fit_that_turns_nan_is_rolled_back_and_recorded(tmp_path, monkeyp
 
     _, final, _ = load_model(out)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(final))
+
+
+def test_full_disk_while_a_resume_rewrites_the_metrics(tmp_path, reference, monkeypatch, capsys):
+    from mbrax.runs import rundir
+
+    out = tmp_path / "run"
+    shutil.copytree(reference, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real = rundir.write_atomic
+    monkeypatch.setattr(rundir, "write_atomic", lambda path, write, **kw: real(
+        path, lambda f: write(FullDisk(f, 10)), **kw))  # fmt: skip
+    capsys.readouterr()
+    stopped(["train", "pets", "--resume", str(out), "--episodes", "5"], 1)
+    assert lines(capsys.readouterr().err) == [
+        f"mbrax: no space left on device while writing {out / 'config.json'}; free space and "
+        "run the command again (the run is as it was)"
+    ]
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing changed, no tmp

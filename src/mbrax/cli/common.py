@@ -192,5 +192,5 @@ def open_run(out, resolved: dict, identity, *, resume_like=None, adopt=None, wri
             rewrite_config(out, resolved)  # extended: the config now says how far it goes
         write_rows(out, rows)
     except OSError as err:
-        raise failed(err, f"resume again: mbrax train {resolved['algo']} --resume {out}") from None
+        raise failed(err, "run the command again (the run is as it was)") from None
     return run_hash, state, rows

@@ -7,13 +7,14 @@ checkpoints the state, each leaf under its key path. :func:`restore_state` reads
 usable checkpoint back into a state of this run's structure, so a resumed run continues with
 the same numbers an uninterrupted one gives.
 
-A run stops early in two ways, each with one line on stderr and :class:`RunStopped` (a
-``SystemExit``: its code is the exit status):
+A run stops early in two ways, each ending with one line on stderr and :class:`RunStopped`
+(a ``SystemExit``: its code is the exit status):
 
-- SIGINT (Ctrl-C) or SIGTERM: the run ends once the iteration under way is recorded, never in
-  the middle of a write, with the command that resumes it; status 128 + the signal's number
-  (130, 143). A second signal stops the run at once (the iteration under way is lost, the last
-  checkpoint is kept), except while the recorder writes: then it waits for the write to end.
+- SIGINT (Ctrl-C) or SIGTERM: a line says it was heard; the run ends once the iteration under
+  way is recorded, never in the middle of a write, with a line that gives the command that
+  resumes it; status 128 + the signal's number (130, 143). A second signal stops the run at
+  once (the iteration under way is lost, the last checkpoint is kept), except while the
+  recorder writes: then the run stops as soon as the write is over.
 - A write that fails (a full disk): ``metrics.csv`` is put back to the rows of the last
   checkpoint, which is kept (writes are atomic; no temporary file stays); status 1.
 """
@@ -93,8 +94,9 @@ class _Signals:
             self.first = signum
             # os.write: a print here could land inside another write to stderr (the progress bar)
             name = signal.Signals(signum).name
-            os.write(2, f"mbrax: {name}: the run stops once the {self.unit} under way is saved "
-                        "(send it again to stop at once)\n".encode())  # fmt: skip
+            with contextlib.suppress(OSError):
+                os.write(2, f"mbrax: {name}: the run stops once the {self.unit} under way is "
+                            "saved (send it again to stop at once)\n".encode())  # fmt: skip
             return
         self.second = signum
         if not self.writing:

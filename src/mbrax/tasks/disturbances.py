@@ -136,7 +136,7 @@ def disturbed(task: Task, *disturbances: Disturbance) -> Task:
             clean = observe(x2)
             # the task's own observation noise is kept: obs2 - observe(x_in)
             obs2 = clean + (obs2 - observe(x_in))
-            r = task.reward(observe(state.x), action, clean)
+            r = task.reward(observe(state.x), jnp.clip(action, low, high), clean)
             done = task.terminated(clean)
             state2 = state2._replace(x=x2)
         if has["observation"]:

@@ -8,22 +8,21 @@ On a pure-JAX task a whole MPC episode is one compiled ``lax.scan``; on a Gymnas
 planner is one jitted call per step. Model params are arguments, so nothing recompiles after the
 first episode. ``model="oracle"`` plans through the task's true dynamics: the reference.
 
-Safety (``SafetyConfig(filter="cbf")``, pure-JAX tasks with constraints): at every real MPC step
-the planner's first action passes through a discrete-time CBF filter (``mbrax.safety``) on the
-task's barrier (``safety.task_barrier``), through the learned ensemble with the margin
-``kappa * std`` over the members (or through the true dynamics with the oracle model), inside
-the same compiled episode. Every episode of a task with constraints reports, as safe-control-gym
-does, ``violations`` (steps with a true ``h < 0``), ``failed``, ``min_h``, ``filter_active``
-(steps the filter changed) and ``infeasible`` (its QP needed slack or missed the condition). The
-planner ranks by ``return - violation_penalty * violations`` (0: blind to the constraints).
+Safety (``SafetyConfig(filter="cbf")``, pure-JAX tasks with constraints): the planner's first
+action passes through a discrete-time CBF filter on the task's barrier, through the ensemble
+with the margin ``kappa * std`` over the members (the true dynamics for the oracle), inside the
+compiled episode. Tasks with constraints report, as safe-control-gym does, ``violations``,
+``failed``, ``min_h``, ``filter_active`` and ``infeasible`` (slack needed or condition missed).
+The planner ranks by ``return - violation_penalty * violations``. With
+``ModelConfig.recalibrate`` the ensemble's variance is recalibrated after every fit on the
+last episode (``models.calibration``).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -31,98 +30,24 @@ import numpy as np
 
 from mbrax import acting
 from mbrax.acting import Actor, NonFiniteObservation, actor, uniform_actor  # noqa: F401
-from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init
+from mbrax.algos.pets_config import (  # noqa: F401
+    DEFAULT_ENSEMBLE,
+    DEFAULT_FITTING,
+    MODELS,
+    PETSConfig,
+)
+from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init, episode_transitions
 from mbrax.models.base import one_step_error
 from mbrax.models.build import build_model
-from mbrax.models.ensemble import EnsembleParams, ModelConfig
-from mbrax.models.fit import FitConfig, FitResult, fit
-from mbrax.planners.config import PlannerConfig, build_planner
-from mbrax.rollout import METHODS, model_objective, oracle_objective
+from mbrax.models.ensemble import EnsembleParams, fit_recalibration
+from mbrax.models.fit import FitResult, fit
+from mbrax.planners.config import PlannerConfig, build_planner  # noqa: F401
+from mbrax.rollout import model_objective, oracle_objective
 from mbrax.safety.barriers import task_barrier
-from mbrax.safety.config import SafetyConfig, safety_metrics
+from mbrax.safety.config import SafetyConfig, safety_metrics  # noqa: F401
 from mbrax.safety.learned import ensemble_cbf_filter, model_filter
 from mbrax.tasks.base import Task
 from mbrax.types import Array, PyTree, TaskSpec, Transition
-
-# Sized for 2 CPU cores (PETS-paper sizes cost seconds per step there): five members of three
-# 128-unit layers, one particle per member, iCEM with 160 samples: about 0.1 s per step.
-DEFAULT_ENSEMBLE = ModelConfig(kind="gaussian", members=5, hidden=(128, 128, 128))
-DEFAULT_FITTING = FitConfig(max_epochs=100, patience=10)
-
-
-@dataclass(frozen=True)
-class PETSConfig:
-    """Everything a PETS run needs besides the task."""
-
-    episodes: int = 15
-    """real episodes, the random seed episodes included"""
-    seed_episodes: int = 1
-    """episodes of uniformly random actions before the first fit (learned models only)"""
-    model: Literal["ensemble", "gp", "physics", "oracle"] = "ensemble"
-    """what the planner plans through: the MLP ensemble, a GP on at most ``gp_points`` points,
-    the task's physics with the parameters of ``physics_params``, or the task's true dynamics
-    from the true state (oracle, pure-JAX tasks)"""
-    propagation: Literal["ts1", "tsinf", "mean", "all"] = "tsinf"
-    """trajectory sampling: a member drawn per particle and step (ts1) or per particle (tsinf),
-    the members' mean (mean), or every member's own mean rollout (all)"""
-    particles: int | None = None
-    """trajectories sampled per candidate (ts1/tsinf: a multiple of the members used); None:
-    one per member used (``n_particles``)"""
-    assignment: Literal["random", "stratified"] = "random"
-    """tsinf: members assigned to particles at random in every planning call (PETS), or
-    particle p to member p mod members (stratified)"""
-    deterministic_noise: bool = False
-    """a deterministic ensemble's particles also draw noise of its holdout-MSE variance (off:
-    they follow the members' means, PETS's DE-TS)"""
-    planner: PlannerConfig = field(default_factory=PlannerConfig)
-    ensemble: ModelConfig = field(default_factory=lambda: DEFAULT_ENSEMBLE)
-    fitting: FitConfig = field(default_factory=lambda: DEFAULT_FITTING)
-    safety: SafetyConfig = field(default_factory=SafetyConfig)
-    gp_points: int = 256
-    """model gp: the most training points the GP keeps (chosen greedily beyond)"""
-    physics_params: str | None = None
-    """model physics: the parameter file `mbrax sysid --out FILE` saved (None: the true
-    ones)"""
-
-    def __post_init__(self):
-        if self.model == "learned":  # the name before GPs and physics models could be planned
-            object.__setattr__(self, "model", "ensemble")
-        if self.episodes <= 0:
-            raise ValueError(f"episodes must be positive, got {self.episodes}")
-        if self.seed_episodes < 0:
-            raise ValueError(f"seed episodes must be non-negative, got {self.seed_episodes}")
-        if self.particles is not None and self.particles <= 0:
-            raise ValueError(f"particles must be positive, got {self.particles}")
-        if self.propagation not in METHODS:
-            raise ValueError(
-                f"unknown propagation '{self.propagation}'; choose one of: {', '.join(METHODS)}"
-            )
-        if self.assignment not in ("random", "stratified"):
-            raise ValueError(f"unknown assignment '{self.assignment}'; choose random or stratified")
-        if self.model not in MODELS:
-            raise ValueError(f"unknown model '{self.model}'; choose one of: {', '.join(MODELS)}")
-        if self.gp_points <= 0:
-            raise ValueError(f"gp points must be positive, got {self.gp_points}")
-        if self.physics_params is not None and self.model != "physics":
-            raise ValueError("physics params are for the physics model (model='physics')")
-        n_used = self.members_used
-        if self.propagation in ("ts1", "tsinf") and self.n_particles % n_used:
-            raise ValueError(
-                f"particles ({self.particles}) must be a multiple of the members used ({n_used})"
-            )
-
-    n_particles = property(lambda self: self.particles or self.members_used,
-                           doc="``particles``, or one per member used")  # fmt: skip
-
-    @property
-    def members_used(self) -> int:
-        """How many members the planner propagates: the elites of the ensemble, else 1."""
-        if self.model != "ensemble":
-            return 1
-        return self.ensemble.members if self.fitting.elites is None else self.fitting.elites
-
-
-MODELS = ("ensemble", "gp", "physics", "oracle")
 
 
 class PETSState(NamedTuple):
@@ -354,9 +279,17 @@ class PETS:
             res = self._fit_gp(k_fit)
         else:
             params, res = fit(self.model, self.params, self.buffer, k_fit, self.cfg.fitting)
-            self.set_model(params, res.elites)
+            self.set_model(self._recalibrated(params), res.elites)
         self.last_fit = res
         return res
+
+    def _recalibrated(self, params: EnsembleParams) -> EnsembleParams:
+        """``params`` with the recalibration fitted on the last episode, which the model before
+        this fit planned (data it never saw); as they are before the first fit or without."""
+        if self.cfg.ensemble.recalibrate == "none" or self.episode <= self.cfg.seed_episodes:
+            return params
+        last = episode_transitions(self.buffer, self.episode - 1)
+        return params.replace(cal=fit_recalibration(self.model, self.params, self.elites, last))
 
     def _fit_gp(self, key) -> FitResult:
         n = int(self.buffer.size)

@@ -6,6 +6,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import tyro
@@ -21,6 +22,9 @@ class DiagnoseArgs:
     run_dir: tyro.conf.Positional[Path]
     horizon: int | None = None
     """longest k for the k-step error (default: the run's planning horizon)"""
+    recalibrate: Literal["isotonic", "temperature", "none"] = "isotonic"
+    """also show the calibration after a recalibration: the model's own if it has one, else
+    one of this kind fitted here on the episode before the held-out one"""
 
 
 def _load_model(run_dir: Path):
@@ -34,7 +38,13 @@ def _load_model(run_dir: Path):
 
 def diagnose_run(args: DiagnoseArgs) -> dict:
     from mbrax.data.buffer import load_buffer
-    from mbrax.runs.diagnose import diagnose, plot_diagnosis, split_episodes, write_summary
+    from mbrax.runs.diagnose import (
+        CAL_K,
+        diagnose,
+        plot_diagnosis,
+        split_episodes,
+        write_summary,  # fmt: skip
+    )
 
     run_dir = args.run_dir
     for name in ("config.json", "model.json", "model.npz", "buffer.npz"):
@@ -53,9 +63,11 @@ def diagnose_run(args: DiagnoseArgs) -> dict:
     # the final model was fitted before the last episode, which it then controlled: that
     # episode is the data collected after the last fit
     held = split_episodes(buf.data, size, [last])
-    d = diagnose(model, params, elites, held, horizon)
+    recalibrated, source = _recalibrated(model, params, elites, buf, last, args.recalibrate)
+    d = diagnose(model, params, elites, held, horizon, recalibrated=recalibrated)
     paths = plot_diagnosis(d, run_dir)
-    summary = write_summary(run_dir, d, {"held_out_episodes": [last + 1], "horizon": horizon})
+    summary = write_summary(run_dir, d, {"held_out_episodes": [last + 1], "horizon": horizon,
+                                         "recalibration": source})  # fmt: skip
     print(f"held-out episode {last + 1} ({d.true_next.shape[0]} transitions)")
     ks = [1, 5, 10, horizon]
     print(
@@ -64,12 +76,32 @@ def diagnose_run(args: DiagnoseArgs) -> dict:
             f"k={k}: {d.k_step_rmse[k - 1]:.4f}" for k in sorted(set(ks)) if k <= len(d.k_step_rmse)
         )
     )
-    print("expected calibration error per dim: " + ", ".join(f"{e:.3f}" for e in d.ece)
-          + f" (mean {d.ece.mean():.3f})")  # fmt: skip
+    ece_line = lambda e: ", ".join(f"{v:.3f}" for v in e) + f" (mean {np.mean(e):.3f})"
+    print("expected calibration error per dim, one step: " + ece_line(d.ece))
+    if d.ece_after is not None:
+        print(f"  recalibrated ({source}): " + ece_line(d.ece_after))
+        if d.ece_k is not None:
+            print(f"  {CAL_K} steps, sampled: {ece_line(d.ece_k)}; recalibrated: "
+                  f"{ece_line(d.ece_k_after)}")  # fmt: skip
     print(f"disagreement vs error (Spearman): {d.disagreement_error_corr:.2f}")
     for p in [*paths, summary]:
         print(f"  {p}")
     return d.summary()
+
+
+def _recalibrated(model, params, elites, buf, last: int, mode: str):
+    """The recalibrated (model, params) diagnose reports beside the raw ones, and where the
+    recalibration comes from (None, None without one)."""
+    from mbrax.data.buffer import episode_transitions
+    from mbrax.models.ensemble import fit_recalibration, with_calibration
+
+    if getattr(params, "cal", None) is not None:
+        return (model, params), f"the model's own ({model.config.recalibrate})"
+    if mode == "none" or last < 1:
+        return None, None
+    fitted, _ = with_calibration(model, params, None, mode)
+    cal = fit_recalibration(fitted, params, elites, episode_transitions(buf, last - 1))
+    return with_calibration(model, params, cal, mode), f"{mode}, fitted on episode {last}"
 
 
 @dataclass(frozen=True)

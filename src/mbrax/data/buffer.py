@@ -90,6 +90,14 @@ def sequence_starts(buf: ReplayBuffer, length: int) -> Array:
     return in_order & same_episode & ~jnp.any(ended, axis=1)
 
 
+def episode_transitions(buf: ReplayBuffer, episode: int) -> Transition:
+    """The valid transitions of episode ``episode`` (numpy, fields [T, ...], in time order)."""
+    n, c = int(buf.size), buf.capacity
+    order = (int(buf.ptr) - n + np.arange(n)) % c  # oldest first
+    keep = order[np.asarray(buf.data.episode)[order] == episode]
+    return jax.tree.map(lambda x: np.asarray(x)[keep], buf.data)
+
+
 def sample_transitions(buf: ReplayBuffer, key: PRNGKey, batch_size: int) -> Transition:
     """``batch_size`` transitions drawn uniformly (with replacement) from the valid entries."""
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buf.size, 1))

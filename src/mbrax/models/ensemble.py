@@ -24,9 +24,12 @@ from typing import Literal, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mbrax.data.normalizer import Normalizer
+from mbrax.models import calibration
 from mbrax.models.base import Prediction, member, member_predictions, sample  # noqa: F401
+from mbrax.models.calibration import Calibration
 from mbrax.models.nn import ACTIVATIONS, MLP, mlp_ensemble
 from mbrax.types import Array, PRNGKey
 
@@ -48,6 +51,10 @@ class ModelConfig:
     """a reward head, for tasks whose reward is not given"""
     learn_termination: bool = False
     """a termination head (a logit, trained with cross-entropy)"""
+    recalibrate: Literal["none", "temperature", "isotonic"] = "none"
+    """post-hoc recalibration of the predictive variance, fitted on the episode after each fit
+    (``models.calibration``): a variance scale per dimension, or that and an isotonic map of
+    the predictive CDF; used in trajectory sampling and the safety margins"""
 
     def __post_init__(self):
         if self.kind not in ("gaussian", "deterministic"):
@@ -60,6 +67,9 @@ class ModelConfig:
             raise ValueError(
                 f"unknown activation '{self.activation}'; choose one of {sorted(ACTIVATIONS)}"
             )
+        if self.recalibrate not in calibration.MODES:
+            raise ValueError(f"unknown recalibration '{self.recalibrate}'; choose one of "
+                             f"{', '.join(calibration.MODES)}")  # fmt: skip
 
 
 class EnsembleParams(eqx.Module):
@@ -73,6 +83,7 @@ class EnsembleParams(eqx.Module):
     noise_logvar: Array  # [E, G] fixed log-variance of a deterministic model (holdout MSE)
     in_norm: Normalizer  # [E, obs_dim + act_dim]
     out_norm: Normalizer  # [E, G]
+    cal: Calibration | None = None  # [E, D, ...] the recalibration (ModelConfig.recalibrate)
 
     def replace(self, **fields) -> EnsembleParams:
         """A copy with ``fields`` replaced."""
@@ -127,6 +138,7 @@ def make_model(config: ModelConfig, obs_dim: int, act_dim: int) -> DynamicsModel
     function objects, so jitted callers compile once."""
     g = obs_dim + int(config.learn_reward)
     gaussian = config.kind == "gaussian"
+    recal = config.recalibrate != "none"
     n_out = g * (2 if gaussian else 1) + int(config.learn_termination)
     sizes = (obs_dim + act_dim, *config.hidden, n_out)
 
@@ -142,6 +154,7 @@ def make_model(config: ModelConfig, obs_dim: int, act_dim: int) -> DynamicsModel
                 jnp.ones((e, obs_dim + act_dim), jnp.float32),
             ),
             out_norm=Normalizer(jnp.zeros((e, g), jnp.float32), jnp.ones((e, g), jnp.float32)),
+            cal=calibration.member_axis(calibration.identity(obs_dim), e) if recal else None,
         )
 
     def forward(p: EnsembleParams, obs: Array, action: Array) -> ModelOutput:
@@ -174,7 +187,7 @@ def make_model(config: ModelConfig, obs_dim: int, act_dim: int) -> DynamicsModel
     def predict(p: EnsembleParams, obs: Array, action: Array, *, key: PRNGKey | None = None):
         out = forward(p, obs, action)
         pred = Prediction(out.mean, out.var, out.reward, out.reward_var, out.term_logit)
-        return sample(pred, key)
+        return calibration.apply(p.cal, pred, key) if recal else sample(pred, key)
 
     return DynamicsModel(config, obs_dim, act_dim, init, forward, predict)
 
@@ -183,3 +196,43 @@ def ensemble_predict(model: DynamicsModel, params: EnsembleParams, obs: Array, a
     """Every member's (mean[E, D], var[E, D]) for one example."""
     pred = member_predictions(model, params, obs, action)
     return pred.mean, pred.var
+
+
+def predictive(model: DynamicsModel, params: EnsembleParams, members, obs, act, *,
+               calibrated: bool = True):  # fmt: skip
+    """The members' moment-matched prediction for a batch ``obs[T, D]``, ``act[T, A]``:
+    ``(mean[T, D], var[T, D], member_means[K, T, D])`` over ``members``, the mean of the means
+    and the mean of the variances plus the variance of the means. ``calibrated=False`` leaves
+    out the params' recalibration (the raw networks)."""
+    sub = jax.tree.map(lambda x: x[jnp.asarray(members)], params)
+    means, vars_ = _members_batch(model, calibrated, sub, jnp.asarray(obs), jnp.asarray(act))
+    return means.mean(0), vars_.mean(0) + means.var(0), means
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _members_batch(model, calibrated, sub, obs, act):
+    one = model.predict if calibrated else model.forward
+    return jax.vmap(lambda p: jax.vmap(lambda o, a: one(p, o, a)[:2])(obs, act))(sub)
+
+
+def fit_recalibration(model: DynamicsModel, params: EnsembleParams, members, batch) -> Calibration:
+    """The recalibration (``model.config.recalibrate``) of ``params``'s raw predictive, fitted
+    on the held-out transitions ``batch`` (fields ``[T, ...]``), with the member axis."""
+    mean, var, _ = predictive(model, params, members, batch.obs, batch.action, calibrated=False)
+    cal = calibration.fit_calibration(mean, np.sqrt(np.asarray(var)), batch.next_obs,
+                                      model.config.recalibrate)  # fmt: skip
+    return calibration.member_axis(cal, model.config.members)
+
+
+def uncalibrated(model: DynamicsModel, params: EnsembleParams):
+    """``(model, params)`` of the same networks without a recalibration."""
+    if model.config.recalibrate == "none":
+        return model, params
+    config = dataclasses.replace(model.config, recalibrate="none")
+    return make_model(config, model.obs_dim, model.act_dim), params.replace(cal=None)
+
+
+def with_calibration(model: DynamicsModel, params: EnsembleParams, cal: Calibration, mode: str):
+    """``(model, params)`` of the same networks with the recalibration ``cal`` (member axis)."""
+    config = dataclasses.replace(model.config, recalibrate=mode)
+    return make_model(config, model.obs_dim, model.act_dim), params.replace(cal=cal)

@@ -37,6 +37,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from mbrax.models.calibration import shrink_members
 from mbrax.models.ensemble import DynamicsModel, EnsembleParams
 from mbrax.safety.cbf import CBFState, SafetyFilter
 from mbrax.safety.qp import solve_qp
@@ -195,6 +196,8 @@ def ensemble_cbf_filter(
       model, params: the ensemble (``mbrax.models``; params with a leading member axis).
       barrier: ``h(obs) -> [K]``.
       members: the members to use (the elites), default all.
+        A recalibrated ensemble (``params.cal``) has the deviations of the members' means
+        from their average scaled by the square root of its variance scale.
       aleatoric: also add each member's predicted (aleatoric) variance, pushed through
         ``dh/dx``, to the variance of the next barrier values.
       **kwargs: ``low``, ``high`` (required), ``gamma``, ``kappa``, ... of :func:`margin_filter`.
@@ -203,10 +206,14 @@ def ensemble_cbf_filter(
         members = jnp.arange(jax.tree.leaves(params)[0].shape[0])
     sub = jax.tree.map(lambda x: x[members], params)
     hfun = lambda o: _vec(barrier(o))
+    cal = getattr(params, "cal", None)
+    cal = None if cal is None else jax.tree.map(lambda x: x[0], cal)
 
     def next_barrier(obs, u):
         pred = jax.vmap(lambda p: model.predict(p, obs, u))(sub)
-        means, var = pred.mean, pred.var  # [E, D]
+        # a recalibrated ensemble: its temperature on the disagreement too (the variances
+        # come recalibrated from predict)
+        means, var = shrink_members(cal, pred.mean), pred.var  # [E, D]
         hs = jax.vmap(hfun)(means)  # [E, K]
         v = jnp.var(hs, axis=0)
         if aleatoric:

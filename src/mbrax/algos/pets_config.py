@@ -1,0 +1,92 @@
+"""PETS's configuration: everything a run needs besides the task."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from mbrax.models.ensemble import ModelConfig
+from mbrax.models.fit import FitConfig
+from mbrax.planners.config import PlannerConfig
+from mbrax.rollout import METHODS
+from mbrax.safety.config import SafetyConfig
+
+# Sized for 2 CPU cores (PETS-paper sizes cost seconds per step there): five members of three
+# 128-unit layers, one particle per member, iCEM with 160 samples: about 0.1 s per step.
+DEFAULT_ENSEMBLE = ModelConfig(kind="gaussian", members=5, hidden=(128, 128, 128))
+DEFAULT_FITTING = FitConfig(max_epochs=100, patience=10)
+
+
+@dataclass(frozen=True)
+class PETSConfig:
+    """Everything a PETS run needs besides the task."""
+
+    episodes: int = 15
+    """real episodes, the random seed episodes included"""
+    seed_episodes: int = 1
+    """episodes of uniformly random actions before the first fit (learned models only)"""
+    model: Literal["ensemble", "gp", "physics", "oracle"] = "ensemble"
+    """what the planner plans through: the MLP ensemble, a GP on at most ``gp_points`` points,
+    the task's physics with the parameters of ``physics_params``, or the task's true dynamics
+    from the true state (oracle, pure-JAX tasks)"""
+    propagation: Literal["ts1", "tsinf", "mean", "all"] = "tsinf"
+    """trajectory sampling: a member drawn per particle and step (ts1) or per particle (tsinf),
+    the members' mean (mean), or every member's own mean rollout (all)"""
+    particles: int | None = None
+    """trajectories sampled per candidate (ts1/tsinf: a multiple of the members used); None:
+    one per member used (``n_particles``)"""
+    assignment: Literal["random", "stratified"] = "random"
+    """tsinf: members assigned to particles at random in every planning call (PETS), or
+    particle p to member p mod members (stratified)"""
+    deterministic_noise: bool = False
+    """a deterministic ensemble's particles also draw noise of its holdout-MSE variance (off:
+    they follow the members' means, PETS's DE-TS)"""
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    ensemble: ModelConfig = field(default_factory=lambda: DEFAULT_ENSEMBLE)
+    fitting: FitConfig = field(default_factory=lambda: DEFAULT_FITTING)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    gp_points: int = 256
+    """model gp: the most training points the GP keeps (chosen greedily beyond)"""
+    physics_params: str | None = None
+    """model physics: the parameter file `mbrax sysid --out FILE` saved (None: the true
+    ones)"""
+
+    def __post_init__(self):
+        if self.model == "learned":  # the name before GPs and physics models could be planned
+            object.__setattr__(self, "model", "ensemble")
+        if self.episodes <= 0:
+            raise ValueError(f"episodes must be positive, got {self.episodes}")
+        if self.seed_episodes < 0:
+            raise ValueError(f"seed episodes must be non-negative, got {self.seed_episodes}")
+        if self.particles is not None and self.particles <= 0:
+            raise ValueError(f"particles must be positive, got {self.particles}")
+        if self.propagation not in METHODS:
+            raise ValueError(
+                f"unknown propagation '{self.propagation}'; choose one of: {', '.join(METHODS)}"
+            )
+        if self.assignment not in ("random", "stratified"):
+            raise ValueError(f"unknown assignment '{self.assignment}'; choose random or stratified")
+        if self.model not in MODELS:
+            raise ValueError(f"unknown model '{self.model}'; choose one of: {', '.join(MODELS)}")
+        if self.gp_points <= 0:
+            raise ValueError(f"gp points must be positive, got {self.gp_points}")
+        if self.physics_params is not None and self.model != "physics":
+            raise ValueError("physics params are for the physics model (model='physics')")
+        n_used = self.members_used
+        if self.propagation in ("ts1", "tsinf") and self.n_particles % n_used:
+            raise ValueError(
+                f"particles ({self.particles}) must be a multiple of the members used ({n_used})"
+            )
+
+    n_particles = property(lambda self: self.particles or self.members_used,
+                           doc="``particles``, or one per member used")  # fmt: skip
+
+    @property
+    def members_used(self) -> int:
+        """How many members the planner propagates: the elites of the ensemble, else 1."""
+        if self.model != "ensemble":
+            return 1
+        return self.ensemble.members if self.fitting.elites is None else self.fitting.elites
+
+
+MODELS = ("ensemble", "gp", "physics", "oracle")

@@ -47,9 +47,7 @@ def newest(out: Path):
 
 def stopped(argv, code: int) -> None:
     """``mbrax argv`` in this process ends with exit status ``code``."""
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    assert exc.value.code == code
+    assert main(argv) == code
 
 
 def lines(text: str) -> list[str]:

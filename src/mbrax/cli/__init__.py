@@ -5,10 +5,13 @@
     mbrax train sac --task point-mass --steps 20000 --out DIR             (cli/sac.py)
     mbrax eval DIR --video;  mbrax diagnose DIR                           (cli/evaluate.py)
     mbrax export DIR --dataset-id ID;  mbrax fit-model --dataset ID ...   (cli/datasets.py)
-    mbrax sysid --task cartpole-swingup                                   (cli/sysid.py)
+    mbrax sysid --task cartpole-swingup;  mbrax sysid --data FILE --system cartpole
+                                                                          (cli/sysid.py)
     mbrax tasks
 
-Errors a user can cause print one line and exit with status 2; nothing saved is lost.
+Errors a user can cause print one line and exit with status 2; nothing saved is lost. A run
+stopped by SIGINT/SIGTERM exits 130/143 after printing the command that resumes it; a write
+that fails (a full disk) exits 1.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from mbrax.cli.pilco import PILCOArgs, train_pilco
 from mbrax.cli.sac import SACArgs, train_sac
 from mbrax.cli.sysid import SysidArgs, sysid_cmd
 from mbrax.cli.train import TrainArgs, train
+from mbrax.runs.runner import RunStopped
 
 ALGOS = ("pets", "ilqr", "pilco", "sac")  # the verbs of `mbrax train`
 
@@ -45,6 +49,7 @@ USAGE = (
     "       mbrax eval DIR [--episodes N] [--video]\n"
     "       mbrax diagnose DIR\n"
     "       mbrax sysid --task cartpole-swingup [--signal chirp] [--steps N]\n"
+    "       mbrax sysid --data FILE --system cartpole|pendulum|acrobot [--dt S] [--out FILE]\n"
     "       mbrax export DIR --dataset-id ID;  mbrax fit-model --dataset ID --out DIR\n"
     "       mbrax tasks\n"
     "algorithms: " + ", ".join(ALGOS) + "; `mbrax train pets --help` lists every flag"
@@ -98,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as err:
         print(f"mbrax: error: {err}", file=sys.stderr)
         return 2
+    except RunStopped as err:  # a stopped run: its line is printed already
+        return err.code
     except KeyboardInterrupt:
         print("mbrax: interrupted; everything saved so far is kept", file=sys.stderr)
         return 130

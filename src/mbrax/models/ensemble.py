@@ -51,6 +51,10 @@ class ModelConfig:
     """a reward head, for tasks whose reward is not given"""
     learn_termination: bool = False
     """a termination head (a logit, trained with cross-entropy)"""
+    dropout: float = 0.0
+    """above 0: an MC-dropout model (Gal and Ghahramani 2016) instead of independent members:
+    one network trained with this dropout rate on its hidden units, the members its fixed
+    dropout masks (a particle keeps its member's mask over the horizon)"""
     recalibrate: Literal["none", "temperature", "isotonic"] = "none"
     """post-hoc recalibration of the predictive variance, fitted on the episode after each fit
     (``models.calibration``): a variance scale per dimension, or that and an isotonic map of
@@ -67,6 +71,8 @@ class ModelConfig:
             raise ValueError(
                 f"unknown activation '{self.activation}'; choose one of {sorted(ACTIVATIONS)}"
             )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must lie in [0, 1), got {self.dropout}")
         if self.recalibrate not in calibration.MODES:
             raise ValueError(f"unknown recalibration '{self.recalibrate}'; choose one of "
                              f"{', '.join(calibration.MODES)}")  # fmt: skip
@@ -84,6 +90,7 @@ class EnsembleParams(eqx.Module):
     in_norm: Normalizer  # [E, obs_dim + act_dim]
     out_norm: Normalizer  # [E, G]
     cal: Calibration | None = None  # [E, D, ...] the recalibration (ModelConfig.recalibrate)
+    mask: Array | None = None  # [E, sum(hidden)] MC dropout: each member's mask, 0 or 1 / keep
 
     def replace(self, **fields) -> EnsembleParams:
         """A copy with ``fields`` replaced."""
@@ -144,8 +151,13 @@ def make_model(config: ModelConfig, obs_dim: int, act_dim: int) -> DynamicsModel
 
     def init(key: PRNGKey) -> EnsembleParams:
         e = config.members
+        net = mlp_ensemble(key, sizes, e, config.activation)
+        mask = None
+        if config.dropout > 0:  # one network (member 0's weights), E fixed masks
+            net = jax.tree.map(lambda w: jnp.broadcast_to(w[:1], w.shape), net)
+            mask = dropout_masks(jax.random.fold_in(key, 1), config, (e,))
         return EnsembleParams(
-            net=mlp_ensemble(key, sizes, e, config.activation),
+            net=net,
             max_logvar=jnp.full((e, g), 0.5, jnp.float32),
             min_logvar=jnp.full((e, g), -10.0, jnp.float32),
             noise_logvar=jnp.zeros((e, g), jnp.float32),
@@ -155,12 +167,13 @@ def make_model(config: ModelConfig, obs_dim: int, act_dim: int) -> DynamicsModel
             ),
             out_norm=Normalizer(jnp.zeros((e, g), jnp.float32), jnp.ones((e, g), jnp.float32)),
             cal=calibration.member_axis(calibration.identity(obs_dim), e) if recal else None,
+            mask=mask,
         )
 
     def forward(p: EnsembleParams, obs: Array, action: Array) -> ModelOutput:
         in_norm = jax.lax.stop_gradient(p.in_norm)
         out_norm = jax.lax.stop_gradient(p.out_norm)
-        raw = p.net((jnp.concatenate([obs, action]) - in_norm.mean) / in_norm.std)
+        raw = p.net((jnp.concatenate([obs, action]) - in_norm.mean) / in_norm.std, p.mask)
         mu = raw[:g]
         if gaussian:
             lv = p.max_logvar - jax.nn.softplus(p.max_logvar - raw[g : 2 * g])
@@ -190,6 +203,14 @@ def make_model(config: ModelConfig, obs_dim: int, act_dim: int) -> DynamicsModel
         return calibration.apply(p.cal, pred, key) if recal else sample(pred, key)
 
     return DynamicsModel(config, obs_dim, act_dim, init, forward, predict)
+
+
+def dropout_masks(key: PRNGKey, config: ModelConfig, shape: tuple[int, ...]) -> Array:
+    """Dropout masks ``shape + [sum(hidden)]``: each unit kept with probability ``1 - dropout``
+    and then scaled by ``1 / (1 - dropout)``, so a unit's expected output is unchanged."""
+    keep = 1.0 - config.dropout
+    kept = jax.random.bernoulli(key, keep, (*shape, sum(config.hidden)))
+    return kept.astype(jnp.float32) / keep
 
 
 def ensemble_predict(model: DynamicsModel, params: EnsembleParams, obs: Array, action: Array):

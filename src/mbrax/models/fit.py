@@ -36,7 +36,13 @@ import optax
 
 from mbrax.data.buffer import ReplayBuffer, sequence_starts, valid_mask
 from mbrax.data.normalizer import fit_normalizer
-from mbrax.models.ensemble import DynamicsModel, EnsembleParams, ModelConfig, make_model
+from mbrax.models.ensemble import (
+    DynamicsModel,
+    EnsembleParams,
+    ModelConfig,
+    dropout_masks,
+    make_model,
+)
 from mbrax.models.nn import weight_l2
 from mbrax.types import Array, PRNGKey
 
@@ -129,8 +135,12 @@ def _window_loss(model: DynamicsModel, cfg: FitConfig, p: EnsembleParams, obs, a
     return jnp.mean(nll), mse[0]
 
 
-def _member_loss(model, cfg, p, batch, weight):
-    losses, _ = jax.vmap(lambda *xs: _window_loss(model, cfg, p, *xs))(*batch)
+def _member_loss(model, cfg, p, batch, weight, masks=None):
+    if masks is None:
+        losses, _ = jax.vmap(lambda *xs: _window_loss(model, cfg, p, *xs))(*batch)
+    else:  # MC dropout: a fresh mask per window, kept along it
+        loss_fn = lambda m, *xs: _window_loss(model, cfg, p.replace(mask=m), *xs)  # noqa: E731
+        losses, _ = jax.vmap(loss_fn)(masks, *batch)
     loss = jnp.sum(losses * weight) / jnp.maximum(weight.sum(), 1.0)
     loss = loss + cfg.weight_decay * weight_l2(p.net)
     if model.config.kind == "gaussian":
@@ -190,10 +200,14 @@ def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
                        holdout, boot, dropped)  # fmt: skip
         return params, data
 
-    def total_loss(params, batch, weight):
-        return jnp.sum(
-            jax.vmap(lambda p, *b: _member_loss(model, cfg, p, b, weight))(params, *batch)
-        )
+    tied = config.dropout > 0  # MC dropout: the members share one network
+
+    def total_loss(params, batch, weight, masks):
+        if not tied:
+            member = lambda p, *b: _member_loss(model, cfg, p, b, weight)  # noqa: E731
+            return jnp.sum(jax.vmap(member)(params, *batch))
+        member = lambda p, m, *b: _member_loss(model, cfg, p, b, weight, m)  # noqa: E731
+        return jnp.sum(jax.vmap(member)(params, masks, *batch))
 
     @jax.jit
     def epoch(params, opt_state, data: FitData, key: PRNGKey):
@@ -211,7 +225,13 @@ def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
             weight = (b * bsz + jnp.arange(bsz) < data.n_train).astype(jnp.float32)
             idx = jnp.take_along_axis(data.boot, pos, axis=1)
             batch = (data.obs[idx], data.action[idx], data.reward[idx], data.terminated[idx])
-            loss, grads = jax.value_and_grad(total_loss)(params, batch, weight)
+            masks = None
+            if tied:
+                k_mask = jax.random.fold_in(jax.random.fold_in(key, 1), b)
+                masks = dropout_masks(k_mask, config, (n_members, bsz))
+            loss, grads = jax.value_and_grad(total_loss)(params, batch, weight, masks)
+            if tied:  # one network: every member steps by the gradient over all of them
+                grads = jax.tree.map(lambda g: jnp.broadcast_to(g.mean(0), g.shape), grads)
             updates, opt_state = opt.update(grads, opt_state, params)
             return optax.apply_updates(params, updates), opt_state, total + loss
 
@@ -326,6 +346,8 @@ def fit(
             break
         params, opt_state, train_loss, epochs = new, new_opt, loss, ep + 1
         improved = mse < best_mse
+        if model.config.dropout > 0:  # one network: its epoch is better on average, or not
+            improved = np.full_like(improved, mse.mean() < best_mse.mean())
         significant = np.any((best_mse - mse) / np.maximum(best_mse, 1e-12) > cfg.min_improvement)
         if improved.any():
             best = keep_best(best, params, jnp.asarray(improved))

@@ -21,14 +21,19 @@ ACTIVATIONS = {"silu": jax.nn.silu, "relu": jax.nn.relu, "tanh": jnp.tanh, "elu"
 
 
 class MLP(eqx.Module):
-    """``x -> layers[-1](act(... act(layers[0](x))))``: linear output, ``activation`` between."""
+    """``x -> layers[-1](act(... act(layers[0](x))))``: linear output, ``activation`` between.
+    ``mask`` (the hidden widths concatenated) multiplies the hidden activations: dropout."""
 
     layers: tuple[eqx.nn.Linear, ...]
     activation: Callable = eqx.field(static=True)
 
-    def __call__(self, x: Array) -> Array:
+    def __call__(self, x: Array, mask: Array | None = None) -> Array:
+        start = 0
         for layer in self.layers[:-1]:
             x = self.activation(layer(x))
+            if mask is not None:
+                x = x * mask[start : start + x.shape[-1]]
+                start += x.shape[-1]
         return self.layers[-1](x)
 
 

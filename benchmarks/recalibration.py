@@ -134,8 +134,10 @@ def main() -> None:
     update_section("recalibration", "\n".join(lines))
     figures = [{"name": f"ece_after_{m}_noise{n}", "value": float(np.mean(r["ece_after"])),
                 "unit": "ECE"} for (n, m), r in calib.items()]  # fmt: skip
-    figures += [{"name": "return_last3_none", "value": float(mean_none), "unit": "return"},
-                {"name": "return_last3_isotonic", "value": float(mean_iso), "unit": "return"}]
+    figures += [
+        {"name": "return_last3_none", "value": float(mean_none), "unit": "return"},
+        {"name": "return_last3_isotonic", "value": float(mean_iso), "unit": "return"},
+    ]
     write_results("recalibration", figures,
                   {"calibration": {f"{m}_noise{n}": r for (n, m), r in calib.items()},
                    "returns": {f"{s}_{k}": r for (s, k), r in returns.items()}})  # fmt: skip

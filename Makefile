@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 RUN_DIR ?= runs/pets-cartpole-$(shell date +%Y%m%d-%H%M%S)
 
-.PHONY: run test lint bench bench-peers peers clean
+.PHONY: run test lint bench bench-peers peers clean pythons
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -30,6 +30,20 @@ TEST_XLA_FLAGS ?= --xla_backend_optimization_level=0
 test: $(STAMP) lint
 	XLA_FLAGS="$$XLA_FLAGS $(TEST_XLA_FLAGS)" $(VENV)/bin/pytest -n 2 --dist loadfile --durations=15 tests
 	XLA_FLAGS="$$XLA_FLAGS --xla_cpu_max_isa=$(NUMERICS_ISA)" $(VENV)/bin/pytest -n 2 --dist loadfile -m numerics tests
+
+# requires-python admits 3.11 to 3.14: every pinned dependency has a wheel for each, which this
+# resolves from the package index without installing (the tests run on the Python at hand).
+PYTHONS ?= 3.11 3.12 3.13 3.14
+pythons: $(STAMP)
+	@deps=$$($(PY) -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); \
+	  print(' '.join(repr(x) for x in d['project']['dependencies'] + \
+	  d['project']['optional-dependencies']['dev']))"); \
+	for v in $(PYTHONS); do \
+	  eval $(PY) -m pip install --dry-run --quiet --ignore-installed --target .pythons-$$v \
+	    --python-version $$v --only-binary=:all: -c constraints.txt $$deps >/dev/null \
+	    && echo "Python $$v: every dependency resolves to a wheel" \
+	    || { echo "Python $$v: the dependencies do not resolve"; exit 1; }; \
+	done
 
 # mbrax's own benchmarks (hours on 2 cores); each writes its section of BENCHMARKS.md and
 # benchmarks/results/<name>.json.

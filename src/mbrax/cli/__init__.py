@@ -3,6 +3,7 @@
     mbrax train pets --task cartpole-swingup --seed 0 --episodes 15 --out DIR   (cli/train.py)
     mbrax train ilqr --task cartpole-swingup --out DIR
     mbrax train sac --task point-mass --steps 20000 --out DIR             (cli/sac.py)
+    mbrax train mbpo --task cartpole-swingup --steps 10000 --out DIR      (cli/mbpo.py)
     mbrax eval DIR --video;  mbrax diagnose DIR                           (cli/evaluate.py)
     mbrax export DIR --dataset-id ID;  mbrax fit-model --dataset ID ...   (cli/datasets.py)
     mbrax sysid --task cartpole-swingup;  mbrax sysid --data FILE --system cartpole
@@ -22,13 +23,14 @@ from mbrax.cli.common import UsageError, _parse
 from mbrax.cli.datasets import ExportArgs, FitModelArgs, export_run, fit_model_cmd
 from mbrax.cli.evaluate import DiagnoseArgs, EvalArgs, diagnose_run, eval_run
 from mbrax.cli.ilqr import ILQRArgs, train_ilqr
+from mbrax.cli.mbpo import MBPOArgs, train_mbpo
 from mbrax.cli.pilco import PILCOArgs, train_pilco
 from mbrax.cli.sac import SACArgs, train_sac
 from mbrax.cli.sysid import SysidArgs, sysid_cmd
 from mbrax.cli.train import TrainArgs, train
 from mbrax.runs.runner import RunStopped
 
-ALGOS = ("pets", "ilqr", "pilco", "sac")  # the verbs of `mbrax train`
+ALGOS = ("pets", "ilqr", "pilco", "sac", "mbpo")  # the verbs of `mbrax train`
 
 
 def list_tasks() -> None:
@@ -95,6 +97,11 @@ def main(argv: list[str] | None = None) -> int:
             if algo == "sac":
                 train_sac(_parse(SACArgs, rest[1:], prog="mbrax train sac"))
                 return 0
+            if algo == "mbpo":
+                from mbrax.cli.mbpo import parse_args
+
+                train_mbpo(parse_args(rest[1:]))
+                return 0
             args = _parse(TrainArgs, rest[1:], prog=f"mbrax train {algo}")
             train(algo, args)
             return 0
@@ -121,6 +128,7 @@ __all__ = [
     "ExportArgs",
     "FitModelArgs",
     "ILQRArgs",
+    "MBPOArgs",
     "SACArgs",
     "SysidArgs",
     "TrainArgs",
@@ -135,5 +143,6 @@ __all__ = [
     "sysid_cmd",
     "train",
     "train_ilqr",
+    "train_mbpo",
     "train_sac",
 ]

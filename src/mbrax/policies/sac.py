@@ -199,6 +199,11 @@ class SAC:
         keys = jax.random.split(key, obs.shape[0])
         return jax.vmap(self.sample, in_axes=(None, 0, 0))(net, keys, obs)
 
+    def explore_actor(self, net: MLP, warm) -> acting.Actor:
+        """The behaviour policy: uniform actions while ``warm`` (a traced bool), the stochastic
+        actor ``net`` otherwise."""
+        return acting.actor(self._act_fn(net, warm))
+
     def _act_fn(self, net, warm):
         """An actor step: uniform actions while ``warm``, the stochastic actor otherwise."""
         low = jnp.asarray(self.low, jnp.float32)
@@ -272,17 +277,23 @@ class SAC:
         }
         return new, metrics
 
-    def _update_many(self, state: SACState) -> tuple[SACState, dict]:
-        """``updates_per_env_step`` updates, each on a minibatch drawn from the buffer;
-        metrics are their means."""
+    def updates(self, state: SACState, sample, n: int) -> tuple[SACState, dict]:
+        """``n`` updates (a ``lax.scan``), each on the minibatch ``sample(key)`` (a
+        ``Transition`` with a leading axis); metrics are their means. The hook for a learner
+        that draws its own minibatches (MBPO mixes real and model data)."""
 
         def one(state, _):
             k_batch, key = jax.random.split(state.key)
-            batch = sample_transitions(state.buffer, k_batch, self.config.batch_size)
-            return self.update(state._replace(key=key), batch)
+            return self.update(state._replace(key=key), sample(k_batch))
 
-        state, metrics = jax.lax.scan(one, state, None, length=self.config.updates_per_env_step)
+        state, metrics = jax.lax.scan(one, state, None, length=n)
         return state, jax.tree.map(jnp.mean, metrics)
+
+    def _update_many(self, state: SACState) -> tuple[SACState, dict]:
+        """``updates_per_env_step`` updates, each on a minibatch drawn from the buffer;
+        metrics are their means."""
+        sample = lambda k: sample_transitions(state.buffer, k, self.config.batch_size)  # noqa: E731
+        return self.updates(state, sample, self.config.updates_per_env_step)
 
     def _train_chunk(self, state: SACState, envs: acting.EnvsState):
         cfg = self.config

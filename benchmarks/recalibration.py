@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/recalibration.py [--episodes 15] [--seeds 0 1 2] [--noise 0.2]
 
 PETS on cartpole-swingup with ``--ensemble.recalibrate isotonic`` (the variance scale and the
-isotonic map refitted after every fit on the episode the previous model planned), noise-free
+isotonic map refitted after every fit, on the last episode), noise-free
 and with heteroskedastic process noise, for the Gaussian ensemble and an MC-dropout model of the
 same size. Each final model is diagnosed on the last episode (collected after its last fit):
 the expected calibration error of its raw predictive distribution and of the recalibrated one,
@@ -96,9 +96,9 @@ def main() -> None:
         "",
         f"PETS on cartpole-swingup, {ep} episodes, seed 0, with `--ensemble.recalibrate "
         "isotonic`: after every fit a variance scale per dimension (temperature scaling) and an "
-        "isotonic map of the predictive CDF are fitted on the episode the previous model "
-        "planned. The final model is diagnosed on the last episode, which it planned (held "
-        "out). ECE per dimension (p / v / sin / cos / omega) of the raw predictive "
+        "isotonic map of the predictive CDF are fitted on the last episode. The final model "
+        "and its recalibration (fitted on the episode before) are diagnosed on the last "
+        "episode, which it planned (held out). ECE per dimension (p / v / sin / cos / omega) of the raw predictive "
         "distribution and of the recalibrated one: one step exact, "
         f"{CAL_K} steps by sampled particles (8 per member) through the raw and the "
         f"recalibrated model. MC dropout: one network of the same size with dropout "

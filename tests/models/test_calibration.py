@@ -95,20 +95,18 @@ CFG = PETSConfig(
 )
 
 
-def test_pets_recalibrates_on_the_episode_the_previous_model_planned(tmp_path):
+def test_pets_recalibrates_each_fit_on_the_last_episode(tmp_path):
     pets = PETS(tasks.make("pendulum-swingup"), CFG, seed=0)
     pets.run_episode()  # random
-    pets.run_episode()  # fitted, planned; no recalibration yet (the seed episode was random)
-    ident = cal_mod.member_axis(cal_mod.identity(3), 2)
-    for a, b in zip(jax.tree.leaves(pets.params.cal), jax.tree.leaves(ident), strict=True):
-        np.testing.assert_array_equal(a, b)
-    before, elites = pets.params, pets.elites
-    expected = fit_recalibration(pets.model, before, elites, episode_transitions(pets.buffer, 1))
-    pets.run_episode()  # refit; recalibrated on episode 1, which `before` planned
+    pets.run_episode()  # fitted on episode 0, recalibrated on it, planned episode 1
+    first = pets.params.cal
+    pets.run_episode()  # refit on episodes 0-1, recalibrated on episode 1
     got = pets.params.cal
+    expected = fit_recalibration(pets.model, pets.params, pets.elites,
+                                 episode_transitions(pets.buffer, 1))  # fmt: skip
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(expected), strict=True):
         np.testing.assert_array_equal(a, b)
-    assert not np.allclose(got.scale, 1.0)
+    assert not np.allclose(got.scale, 1.0) and not np.allclose(got.scale, first.scale)
     # stored with the model
     save_model(tmp_path, pets.model, pets.params, np.asarray(pets.elites))
     model, params, _ = load_model(tmp_path)

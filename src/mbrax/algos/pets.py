@@ -14,7 +14,7 @@ with the margin ``kappa * std`` over the members (the true dynamics for the orac
 compiled episode. Tasks with constraints report, as safe-control-gym does, ``violations``,
 ``failed``, ``min_h``, ``filter_active`` and ``infeasible`` (slack needed or condition missed).
 The planner ranks by ``return - violation_penalty * violations``. With
-``ModelConfig.recalibrate`` the ensemble's variance is recalibrated after every fit on the
+``ModelConfig.recalibrate`` the ensemble's variance is recalibrated after every fit, on the
 last episode (``models.calibration``).
 """
 
@@ -279,17 +279,17 @@ class PETS:
             res = self._fit_gp(k_fit)
         else:
             params, res = fit(self.model, self.params, self.buffer, k_fit, self.cfg.fitting)
-            self.set_model(self._recalibrated(params), res.elites)
+            self.set_model(self._recalibrated(params, res.elites), res.elites)
         self.last_fit = res
         return res
 
-    def _recalibrated(self, params: EnsembleParams) -> EnsembleParams:
-        """``params`` with the recalibration fitted on the last episode, which the model before
-        this fit planned (data it never saw); as they are before the first fit or without."""
-        if self.cfg.ensemble.recalibrate == "none" or self.episode <= self.cfg.seed_episodes:
+    def _recalibrated(self, params: EnsembleParams, elites) -> EnsembleParams:
+        """``params`` with the recalibration of their predictive distribution fitted on the last
+        episode (the next one measures it); as they are without one."""
+        if self.cfg.ensemble.recalibrate == "none":
             return params
         last = episode_transitions(self.buffer, self.episode - 1)
-        return params.replace(cal=fit_recalibration(self.model, self.params, self.elites, last))
+        return params.replace(cal=fit_recalibration(self.model, params, elites, last))
 
     def _fit_gp(self, key) -> FitResult:
         n = int(self.buffer.size)

@@ -16,7 +16,13 @@ their variances plus the variance of their means):
    interpolated linearly, kept strictly increasing by a small share of the identity. The
    recalibrated CDF is ``R(Phi((y - mu) / (sqrt(s) sigma)))``.
 
-How a model uses it (``ModelConfig.recalibrate``, the ensemble's ``params.cal``): each member's
+PETS (``ModelConfig.recalibrate``) fits it after every fit, with the new model, on the last
+episode; the next episode, which no model has seen, measures it. Fitting it instead with the
+previous model on the episode it planned, and carrying it over, was measured worse (one-step
+ECE 0.42 against 0.38 raw on the noise-free cart-pole): a model's spread and shape change from
+one fit to the next more than they differ between data it was fitted on and new data.
+
+How a model uses it (the ensemble's ``params.cal``): each member's
 prediction has its variance multiplied by ``s`` and its noise drawn through ``R``'s quantile,
 ``mean + sqrt(s var) Phi^-1(R^-1(Phi(eps)))`` with ``eps ~ N(0, 1)`` (so trajectory sampling
 propagates the recalibrated noise); without a key the member reports that distribution's mean

@@ -56,7 +56,7 @@ class ModelConfig:
     one network trained with this dropout rate on its hidden units, the members its fixed
     dropout masks (a particle keeps its member's mask over the horizon)"""
     recalibrate: Literal["none", "temperature", "isotonic"] = "none"
-    """post-hoc recalibration of the predictive variance, fitted on the episode after each fit
+    """post-hoc recalibration of the predictive variance, fitted after each fit on the last episode
     (``models.calibration``): a variance scale per dimension, or that and an isotonic map of
     the predictive CDF; used in trajectory sampling and the safety margins"""
 

@@ -174,7 +174,8 @@ class MBPO:
         start = sample_transitions(state.sac.buffer, k_start, cfg.rollout_batch_size).obs
         out = self.branch(state.params, state.elites, state.sac.actor, k_branch, start, k)
         m = cfg.rollout_batch_size
-        ids = state.refits * m + jnp.arange(m, dtype=jnp.int32)  # the rollout's id
+        # the rollout's id: the b-th of the batch after fit number `refits` (counted from 1)
+        ids = (state.refits - 1) * m + jnp.arange(m, dtype=jnp.int32)
         trs = out.transitions._replace(episode=jnp.broadcast_to(ids, out.valid.shape))
         flat = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), trs)  # time-major
         buf = add_masked(state.model_buffer, flat, out.valid.reshape(-1))

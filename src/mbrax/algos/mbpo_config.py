@@ -26,6 +26,8 @@ PAPER_FITTING = FitConfig(elites=5, holdout=0.2, patience=5)
 # CPU-sized defaults: a smaller ensemble, a cap on the epochs of each (warm-started) refit
 DEFAULT_ENSEMBLE = ModelConfig(kind="gaussian", members=7, hidden=(200, 200, 200))
 DEFAULT_FITTING = FitConfig(elites=5, max_epochs=30, patience=5)
+CPU_ENSEMBLE = ModelConfig(kind="gaussian", members=5, hidden=(128, 128, 128))
+CPU_FITTING = FitConfig(elites=4, max_epochs=5, patience=5)
 DEFAULT_SAC = SACConfig(buffer_capacity=100_000, warmup_steps=0, chunk_steps=250)
 
 
@@ -152,23 +154,28 @@ PRESETS: dict[str, MBPOConfig] = {
         rollout_schedule=(1, 15, 1, 1),
         init_steps=500,
     ),  # fmt: skip
-    # the built-ins, CPU-sized: a refit after every 200-step episode, two random episodes, the
-    # rollout length growing from 1 to 10 over the first 5 epochs (5000 env steps after them)
+    # the built-ins, CPU-sized (about 40 ms of CPU per env step on 2 cores): SAC with two
+    # layers of 128 and 5 updates per env step, PETS's ensemble (5 x 128 x 3, the best 4 roll
+    # out) refitted for at most 5 epochs after every 200-step episode, two random episodes
+    # first, the rollout length growing from 1 to 10 over the first 5 epochs of 1000 steps
     "cartpole-swingup": MBPOConfig(
-        sac=_sac(buffer_capacity=50_000, target_entropy=-1.0),
+        sac=_sac(hidden=(128, 128), buffer_capacity=50_000),
+        ensemble=CPU_ENSEMBLE,
+        fitting=CPU_FITTING,
         model_train_freq=200,
         rollout_batch_size=1000,
         rollout_schedule=(0, 5, 1, 10),
-        updates_per_step=10,
+        updates_per_step=5,
         init_steps=400,
-        fitting=dataclasses.replace(DEFAULT_FITTING, max_epochs=25),
     ),  # fmt: skip
     "pendulum-swingup": MBPOConfig(
-        sac=_sac(buffer_capacity=50_000),
+        sac=_sac(hidden=(128, 128), buffer_capacity=50_000),
+        ensemble=CPU_ENSEMBLE,
+        fitting=CPU_FITTING,
         model_train_freq=200,
         rollout_batch_size=1000,
         rollout_schedule=(0, 5, 1, 10),
-        updates_per_step=10,
+        updates_per_step=5,
         init_steps=400,
     ),  # fmt: skip
 }

@@ -1,0 +1,274 @@
+"""MBPO: branched rollouts in the model buffer (real starts, chained model steps, at most k
+steps, nothing after a predicted termination), the real/model mix of a minibatch, one compiled
+chunk and rollout whatever k, the schedule and presets, and `mbrax train mbpo` (resume gives
+the uninterrupted rows; bad input is one line and status 2)."""
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import assert_same_rows, metrics_rows
+from mbrax import tasks
+from mbrax.algos.mbpo import MBPO, add_masked, sample_newest
+from mbrax.algos.mbpo_config import PRESETS, MBPOConfig
+from mbrax.cli import main
+from mbrax.cli.mbpo import FIELDS
+from mbrax.data.buffer import buffer_init
+from mbrax.models.ensemble import ModelConfig
+from mbrax.models.fit import FitConfig
+from mbrax.policies.sac import SACConfig
+from mbrax.runs.checkpoint import LATEST
+from mbrax.types import Transition
+
+F = 50  # env steps per chunk and between refits
+TINY = MBPOConfig(
+    sac=SACConfig(hidden=(16,), batch_size=32, buffer_capacity=1000, warmup_steps=0),
+    ensemble=ModelConfig(members=3, hidden=(16,)),
+    fitting=FitConfig(elites=2, max_epochs=3),
+    epoch_length=F,
+    model_train_freq=F,
+    rollout_batch_size=40,
+    rollout_schedule=(0, 2, 1, 3),  # k = 1, 2, 3 at the refits after 50, 100, 150 steps
+    real_ratio=0.25,
+    updates_per_step=2,
+    model_retain_epochs=3,  # room for all three batches: storage order is time order
+    init_steps=F,
+)
+# the point mass (starts in |p| <= 1), its rollouts ending once the predicted position leaves
+# [-0.8, 0.8]: from some real states at once, from others not within k
+BOUND = 0.8
+
+
+def bounded_point_mass():
+    task = tasks.make("point-mass")
+    return task._replace(terminated=lambda next_obs: jnp.abs(next_obs[0]) > BOUND)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """Four iterations (200 env steps: the random one, then three with refits, k = 1, 2, 3)."""
+    mbpo = MBPO(bounded_point_mass(), TINY)
+    state = mbpo.init(jax.random.PRNGKey(0))
+    ks, sizes, metrics = [], [], []
+    for _ in range(4):
+        state, m = mbpo.iterate(state)
+        ks.append(int(state.rollout_length))
+        sizes.append(int(state.model_buffer.size))
+        metrics.append(m)
+    caches = (mbpo.train_chunk._cache_size(), mbpo.rollout._cache_size())
+    return mbpo, state, ks, sizes, metrics, caches
+
+
+def real_obs_set(state):
+    n = int(state.sac.buffer.size)
+    return {tuple(np.asarray(o)) for o in np.asarray(state.sac.buffer.data.obs[:n])}
+
+
+def test_the_loop_refits_on_schedule_and_updates_g_times_per_step(trained):
+    _, state, ks, sizes, metrics, _ = trained
+    assert int(state.sac.env_steps) == 4 * F and int(state.refits) == 3
+    assert ks == [0, 1, 2, 3]  # no rollouts before the first fit, then the schedule's k
+    assert sizes[0] == 0 and sizes[1] > 0
+    assert all(b > a for a, b in zip(sizes[1:], sizes[2:], strict=False))
+    # updates follow every env step after the first refit, G of them
+    assert int(state.sac.updates) == TINY.updates_per_step * 3 * F
+    assert metrics[0]["learned"] == 0 and all(m["learned"] == F for m in metrics[1:])
+    assert np.isfinite(float(state.model_loss)) and all(
+        np.isfinite(m["critic_loss"]) for m in metrics[1:]
+    )
+
+
+def test_nothing_recompiles_across_chunks_and_rollout_lengths(trained):
+    *_, caches = trained
+    assert caches == (1, 1)
+
+
+def test_the_model_buffer_holds_only_branched_rollouts(trained):
+    """Every stored transition, grouped by rollout id in storage order, is a chain: the first
+    obs a real state of the buffer, each next obs the previous step's next_obs, at most the k of
+    its batch, and a predicted termination only as the last step."""
+    mbpo, state, ks, sizes, _, _ = trained
+    buf = state.model_buffer
+    n, m = int(buf.size), TINY.rollout_batch_size
+    assert n < buf.capacity  # nothing overwritten yet: storage order is time order
+    d = jax.tree.map(lambda x: np.asarray(x)[:n], buf.data)
+    real = real_obs_set(state)
+    lengths, ended = [], 0
+    for rid in np.unique(d.episode):
+        rows = np.flatnonzero(d.episode == rid)
+        k = ks[1 + rid // m]  # the batch's k (refits 1, 2, 3)
+        assert 1 <= len(rows) <= k, (rid, len(rows), k)
+        assert tuple(d.obs[rows[0]]) in real
+        for a, b in zip(rows[:-1], rows[1:], strict=True):
+            np.testing.assert_array_equal(d.obs[b], d.next_obs[a])
+        assert not d.terminated[rows[:-1]].any()
+        # the task's termination on the predicted observation, stored with the transition
+        np.testing.assert_array_equal(d.terminated[rows], np.abs(d.next_obs[rows, 0]) > BOUND)
+        ended += bool(d.terminated[rows[-1]])
+        lengths.append(len(rows))
+    assert len(lengths) == 3 * m  # every rollout started stored its first step
+    assert ended > 0 and max(lengths) == 3  # some ended early, some ran the full k
+    assert sum(lengths) == n
+
+
+def test_a_rollout_stops_at_k_and_after_a_predicted_termination(trained):
+    mbpo, state, *_ = trained
+    start = jnp.asarray(np.linspace(-1.5, 1.5, 64)[:, None] * np.array([1.0, 0.0]), jnp.float32)
+    out = mbpo.branch(state.params, state.elites, state.sac.actor, jax.random.PRNGKey(3), start,
+                      jnp.int32(2))  # fmt: skip
+    valid, trs = np.asarray(out.valid), jax.tree.map(np.asarray, out.transitions)
+    assert valid.shape == (TINY.max_length, 64)
+    assert valid[0].all() and not valid[2:].any()  # k = 2 of max_length 3
+    np.testing.assert_array_equal(trs.obs[0], np.asarray(start))
+    np.testing.assert_array_equal(trs.obs[1], trs.next_obs[0])
+    stopped = trs.terminated[0]
+    assert stopped.any() and not stopped.all()
+    np.testing.assert_array_equal(valid[1], ~stopped)
+
+
+def test_add_masked_keeps_the_valid_transitions_in_order_around_the_ring():
+    buf = buffer_init(5, 1, 1)
+    tr = lambda v: Transition(jnp.asarray(v, jnp.float32)[:, None], jnp.zeros((len(v), 1)),  # noqa: E731
+                              jnp.zeros(len(v)), jnp.zeros((len(v), 1)), jnp.zeros(len(v), bool),
+                              jnp.zeros(len(v), bool), jnp.zeros(len(v), jnp.int32))  # fmt: skip
+    buf = add_masked(buf, tr([1, 2, 3, 4]), jnp.array([True, False, True, True]))
+    assert int(buf.size) == 3 and int(buf.ptr) == 3
+    np.testing.assert_array_equal(buf.data.obs[:3, 0], [1, 3, 4])
+    buf = add_masked(buf, tr([5, 6, 7]), jnp.array([True, True, True]))
+    assert int(buf.size) == 5 and int(buf.ptr) == 1
+    np.testing.assert_array_equal(buf.data.obs[:, 0], [7, 3, 4, 5, 6])
+    # the newest 2 are 7 and 6, whatever the draw
+    got = np.asarray(sample_newest(buf, jax.random.PRNGKey(0), 200, jnp.int32(2)).obs[:, 0])
+    assert set(got) == {6.0, 7.0}
+
+
+def test_a_minibatch_mixes_real_and_model_data_at_the_real_ratio(trained):
+    mbpo, state, *_ = trained
+    # mark the sources: real rewards +1, model rewards -1, model entries numbered by age
+    real = state.sac.buffer._replace(data=state.sac.buffer.data._replace(
+        reward=jnp.ones_like(state.sac.buffer.data.reward)))  # fmt: skip
+    mb = state.model_buffer
+    age = (mb.ptr - 1 - jnp.arange(mb.capacity)) % mb.capacity  # 0 = newest
+    model = mb._replace(data=mb.data._replace(reward=-jnp.ones_like(mb.data.reward),
+                                              episode=age.astype(jnp.int32)))  # fmt: skip
+    state = state._replace(sac=state.sac._replace(buffer=real), model_buffer=model)
+    batch = mbpo.sample_batch(state, jax.random.PRNGKey(7))
+    bs = TINY.sac.batch_size
+    assert batch.obs.shape[0] == bs
+    n_real = int(np.sum(np.asarray(batch.reward) > 0))
+    assert n_real == round(TINY.real_ratio * bs) == 8
+    # the model part comes from the newest retained window: one epoch of rollouts at k = 3
+    window = TINY.model_retain_epochs * TINY.rollouts_per_epoch * int(state.rollout_length)
+    ages = np.asarray(batch.episode)[n_real:]
+    assert ages.max() < min(window, int(mb.size))
+
+
+def test_the_rollout_schedule_and_the_papers_presets():
+    cfg = MBPOConfig()  # Hopper's schedule: 1 up to epoch 20, 15 from epoch 150
+    assert [cfg.rollout_length(e) for e in (0, 20, 85, 150, 400)] == [1, 1, 8, 15, 15]
+    hop, ip = PRESETS["hopper"], PRESETS["inverted-pendulum"]
+    assert (hop.model_train_freq, hop.rollout_batch_size, hop.real_ratio) == (250, 100_000, 0.05)
+    assert (hop.updates_per_step, hop.init_steps, hop.epoch_length) == (20, 5000, 1000)
+    assert (hop.ensemble.members, hop.fitting.elites, hop.ensemble.hidden) == (7, 5, (200,) * 4)
+    assert (ip.epoch_length, ip.updates_per_step, ip.init_steps) == (250, 10, 500)
+    assert [ip.rollout_length(e) for e in (0, 50)] == [1, 1]
+    # the model buffer holds one retained epoch of rollouts at the longest k
+    assert hop.model_retain_epochs == 1
+    assert hop.model_capacity == 100_000 * 1000 // 250 * 15
+
+
+# -- the command ------------------------------------------------------------------------------
+
+CLI = ["--task", "point-mass", "--sac.hidden", "16", "--sac.batch-size", "32",
+       "--sac.buffer-capacity", "1000", "--ensemble.members", "3", "--ensemble.hidden", "16",
+       "--fitting.elites", "2", "--fitting.max-epochs", "3", "--epoch-length", "50",
+       "--model-train-freq", "50", "--rollout-batch-size", "20", "--rollout-schedule", "0", "2",
+       "1", "3", "--updates-per-step", "2", "--init-steps", "50", "--eval-every", "100",
+       "--quiet"]  # fmt: skip
+COMPARED = tuple(k for k in FIELDS if k != "wall_s")
+
+
+def one_line_error(capsys, argv):
+    capsys.readouterr()
+    code = main(["train", "mbpo", *argv])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code == 2 and len(err) == 1 and err[0].startswith("mbrax: error: "), err
+    return err[0]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mbpo") / "run"
+    assert main(["train", "mbpo", *CLI, "--steps", "200", "--out", str(out)]) == 0
+    return out
+
+
+def test_the_run_directory_and_its_rows(reference):
+    rows = metrics_rows(reference)
+    assert list(rows[0]) == list(FIELDS)
+    assert [int(r["env_steps"]) for r in rows] == [100, 200]
+    assert [int(r["refits"]) for r in rows] == [1, 3]
+    assert [int(r["rollout_length"]) for r in rows] == [1, 3]  # refits at 50, 100, 150
+    assert [int(r["updates"]) for r in rows] == [100, 300]
+    assert int(rows[1]["model_buffer_size"]) > int(rows[0]["model_buffer_size"]) > 0
+    for r in rows:
+        for k in ("return", "model_loss", "critic_loss", "wall_s"):
+            assert np.isfinite(float(r[k])), k
+    cfg = json.loads((reference / "config.json").read_text())
+    assert cfg["algo"] == "mbpo" and cfg["mbpo"]["rollout_schedule"] == [0, 2, 1, 3]
+    with np.load(reference / LATEST) as z:
+        layout = json.loads(z["__header__"].tobytes().decode())["layout"]
+    for path in (".sac.buffer.data.obs", ".model_buffer.data.next_obs", ".sac.actor_opt",
+                 ".elites", ".key", ".envs.task.x", ".refits"):  # fmt: skip
+        assert any(k.startswith(path) for k in layout), path
+    assert any(k.startswith(".params.net.layers") for k in layout)
+
+
+def test_a_short_run_extended_by_resume_gives_the_uninterrupted_rows(tmp_path, reference):
+    out = tmp_path / "run"
+    assert main(["train", "mbpo", *CLI, "--steps", "100", "--out", str(out)]) == 0
+    assert main(["train", "mbpo", "--resume", str(out), "--steps", "200", "--quiet"]) == 0
+    assert_same_rows(metrics_rows(out), metrics_rows(reference), COMPARED)
+
+
+def test_resume_to_fewer_steps_is_refused(tmp_path, reference, capsys):
+    out = tmp_path / "run"
+    shutil.copytree(reference, out)
+    line = one_line_error(capsys, ["--resume", str(out), "--steps", "100"])
+    assert "it has 200 already" in line, line
+
+
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["--real-ratio", "1.5"], "real ratio must be in [0, 1]"),
+        (["--rollout-schedule", "3", "1", "1", "2"], "rollout schedule needs"),
+        (["--init-steps", "30"], "init steps (30) must be a non-negative multiple"),
+        (["--steps", "120"], "--steps (120) must be a multiple of --model-train-freq"),
+        (["--termination", "model"], "needs an ensemble with a termination head"),
+        (["--termination", "oracle"], "unknown termination 'oracle'"),
+        (["--sac.n-envs", "2"], "MBPO steps one environment"),
+        (["--epoch-length", "10"], "must hold one batch of rollouts"),
+        (["--preset", "ant"], "unknown preset 'ant'"),
+        (["--task", "Pendulum-v1"], "train mbpo supports the built-in tasks"),
+        (["--updates-per-step", "x"], "--updates-per-step"),
+    ],
+)
+def test_a_bad_value_is_one_line_and_status_2(tmp_path, capsys, argv, fragment):
+    out = tmp_path / "never"
+    line = one_line_error(capsys, [*CLI, *argv, "--out", str(out)])
+    assert fragment in line, line
+    assert not out.exists()
+
+
+def test_a_preset_sets_the_defaults_that_flags_override(tmp_path):
+    from mbrax.cli.mbpo import parse_args
+
+    args = parse_args(["--preset", "inverted-pendulum", "--updates-per-step", "3"])
+    assert args.preset == "inverted-pendulum" and args.mbpo.epoch_length == 250
+    assert args.mbpo.updates_per_step == 3 and args.mbpo.rollout_batch_size == 100_000
+    assert args.mbpo.sac.target_entropy == -0.05

@@ -223,7 +223,10 @@ def main() -> None:
         f"{BOUNDS['wall'][2]}, action noise std {BOUNDS['wall'][3]} (actions in [-1, 1]). "
         "Filter D = 0: the nominal condition; D: tightened by D |dh/dx|_1 at each member's "
         "predicted next observation (all observed dims). Failure: any true h < 0 of the "
-        "task's constraints in an episode; return lost against none at D = 0.",
+        "task's constraints in an episode; return lost against none at D = 0. Beyond D the "
+        "guarantee does not hold, and on the wall a step of 3 D (a push of 0.6 m/s^2) exceeds "
+        "the spare deceleration of its braking barrier (0.2 m/s^2 of the 1 m/s^2 actuator), "
+        "so no filter on that barrier can hold it.",
         "",
         "| task | disturbance | filter | failure rate | violating steps / ep | min h "
         "| mean return | return lost | filter active / ep | infeasible / ep |",

@@ -36,10 +36,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mbrax.models.calibration import shrink_members
 from mbrax.models.ensemble import DynamicsModel, EnsembleParams
-from mbrax.safety.cbf import CBFState, SafetyFilter
+from mbrax.safety.cbf import CBFState, SafetyFilter, disturbance_margin
 from mbrax.safety.qp import solve_qp
 from mbrax.types import Array
 
@@ -181,6 +182,13 @@ def margin_filter(
     return SafetyFilter(init=init, filter=filter_)
 
 
+def _bound(disturbance) -> Array | None:
+    """None for a bound that is statically zero (the filter as it was), else the bound."""
+    if isinstance(disturbance, jax.core.Tracer):
+        return disturbance
+    return jnp.asarray(disturbance, jnp.float32) if np.any(np.asarray(disturbance)) else None
+
+
 def ensemble_cbf_filter(
     model: DynamicsModel,
     params: EnsembleParams,
@@ -188,6 +196,7 @@ def ensemble_cbf_filter(
     barrier: Barrier,
     members: Array | None = None,
     aleatoric: bool = False,
+    disturbance: float | Array = 0.0,
     **kwargs,
 ) -> SafetyFilter:
     """The discrete CBF filter through a learned ensemble, margin ``kappa * std`` over members.
@@ -200,12 +209,16 @@ def ensemble_cbf_filter(
         from their average scaled by the square root of its variance scale.
       aleatoric: also add each member's predicted (aleatoric) variance, pushed through
         ``dh/dx``, to the variance of the next barrier values.
+      disturbance: ``D``, a bound on a disturbance of the next observation, ``|w_i| <= D``:
+        each member's next barrier values are lowered by ``disturbance_margin`` at its
+        prediction (``mbrax.safety.cbf``, the robust CBF); 0 leaves the filter as it was.
       **kwargs: ``low``, ``high`` (required), ``gamma``, ``kappa``, ... of :func:`margin_filter`.
     """
     if members is None:
         members = jnp.arange(jax.tree.leaves(params)[0].shape[0])
     sub = jax.tree.map(lambda x: x[members], params)
     hfun = lambda o: _vec(barrier(o))
+    disturbance = _bound(disturbance)
     cal = getattr(params, "cal", None)
     cal = None if cal is None else jax.tree.map(lambda x: x[0], cal)
 
@@ -219,6 +232,8 @@ def ensemble_cbf_filter(
         if aleatoric:
             jac = jax.vmap(jax.jacfwd(hfun))(means)  # [E, K, D]
             v = v + jnp.mean(jnp.einsum("ekd,ed->ek", jac**2, var), axis=0)
+        if disturbance is not None:
+            hs = hs - jax.vmap(lambda z: disturbance_margin(hfun, z, disturbance))(means)
         return jnp.mean(hs, axis=0), jnp.sqrt(v + 1e-12)
 
     return margin_filter(next_barrier, barrier=barrier, **kwargs)
@@ -228,6 +243,7 @@ def gaussian_cbf_filter(
     predict: Callable[[Array, Array], tuple[Array, Array]],
     *,
     barrier: Barrier,
+    disturbance: float | Array = 0.0,
     **kwargs,
 ) -> SafetyFilter:
     """The discrete CBF filter through a Gaussian one-step prediction (e.g. a GP).
@@ -237,23 +253,37 @@ def gaussian_cbf_filter(
     ``h`` to first order, ``sqrt(sum_d (dh_k/dx_d)^2 var_d)``, at the predictive mean.
     """
     hfun = lambda o: _vec(barrier(o))
+    disturbance = _bound(disturbance)
 
     def next_barrier(obs, u):
         mean, var = predict(obs, u)
         jac = jax.jacfwd(hfun)(mean)  # [K, D]
-        return hfun(mean), jnp.sqrt(jac**2 @ var + 1e-12)
+        h = hfun(mean)
+        if disturbance is not None:  # the robust CBF margin, sum_i |dh/dx_i| D_i
+            h = h - jnp.abs(jac) @ jnp.broadcast_to(disturbance, mean.shape)
+        return h, jnp.sqrt(jac**2 @ var + 1e-12)
 
     return margin_filter(next_barrier, barrier=barrier, **kwargs)
 
 
 def model_filter(
-    dynamics: Callable[[Array, Array], Array], *, barrier: Barrier, **kwargs
+    dynamics: Callable[[Array, Array], Array],
+    *,
+    barrier: Barrier,
+    disturbance: float | Array = 0.0,
+    **kwargs,
 ) -> SafetyFilter:
     """The discrete CBF filter through a known model ``dynamics(obs, u) -> next obs`` (no
-    margin): the filter of an oracle, or of a physical model."""
+    margin but the robust one of ``disturbance``): the filter of an oracle, or of a physical
+    model."""
+    disturbance = _bound(disturbance)
+    hfun = lambda o: _vec(barrier(o))
 
     def next_barrier(obs, u):
-        h = _vec(barrier(dynamics(obs, u)))
+        nxt = dynamics(obs, u)
+        h = hfun(nxt)
+        if disturbance is not None:
+            h = h - disturbance_margin(hfun, nxt, disturbance)
         return h, jnp.zeros_like(h)
 
     return margin_filter(next_barrier, barrier=barrier, **{**kwargs, "kappa": 0.0})

@@ -142,3 +142,25 @@ def test_safety_config_and_both_flags():
         assert _pets_config(args).safety.disturbance == 0.05
     with pytest.raises(UsageError, match="disturbance"):
         _pets_config(_parse(TrainArgs, ["--safety-disturbance", "-1"], prog="mbrax train pets"))
+
+
+def test_the_learned_model_filters_lower_the_next_barrier_by_the_robust_margin():
+    from mbrax.models import ModelConfig
+    from mbrax.models.ensemble import make_model
+    from mbrax.safety.learned import ensemble_cbf_filter, model_filter
+
+    model = make_model(ModelConfig(members=3, hidden=(16,)), 3, 1)
+    params = model.init(jax.random.PRNGKey(0))
+    c = jnp.asarray([1.0, -2.0, 0.5])
+    barrier = lambda o: jnp.stack([c @ o + 10.0, -(c @ o) + 10.0])  # affine, far from 0
+    obs, u, d = jnp.asarray([0.3, -0.2, 0.5]), jnp.asarray([0.1]), 0.02
+    margin = float(jnp.sum(jnp.abs(c))) * d  # |dh/dx|_1 D, the same for both barriers
+    for make in (
+        lambda **kw: ensemble_cbf_filter(model, params, barrier=barrier, **kw),
+        lambda **kw: model_filter(lambda o, a: o + 0.1 * a, barrier=barrier, **kw),
+    ):
+        h = []
+        for dist in (0.0, d):
+            flt = make(low=-1.0, high=1.0, disturbance=dist)
+            h.append(np.asarray(flt.filter(flt.init(), obs, u)[2].h_next))
+        np.testing.assert_allclose(h[0] - h[1], margin, rtol=1e-4)

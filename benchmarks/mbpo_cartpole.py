@@ -77,83 +77,98 @@ def at(table: list[dict], steps: int) -> dict | None:
     return next((r for r in table if int(r["env_steps"]) == steps), None)
 
 
-def report(mbpo_run: Path, sac_run: Path, command: str, seed: int, loads) -> None:
-    mbpo, sac, pets = rows(mbpo_run), rows(sac_run), pets_returns()
+def _median(values: list[float]) -> float:
+    import numpy as np
+
+    return float(np.median(values))
+
+
+def report(out: Path, seeds: list[int], command: str, loads) -> None:
+    runs = {(algo, sd): rows(out / f"{algo}-seed{sd}") for algo in ("mbpo", "sac") for sd in seeds}
+    pets = pets_returns()
     pets_last = max(pets)
-    figures, lines = [], []
-    steps_all = sorted({int(r["env_steps"]) for r in mbpo + sac})
-    lines.append("| env steps | MBPO return | MBPO wall s | k | model buffer | model loss | "
-                 "SAC return | SAC wall s | PETS return |")  # fmt: skip
-    lines.append("|---|---|---|---|---|---|---|---|---|")
-    fmt = lambda r, k, f="{:.1f}": "-" if r is None or k not in r else f.format(r[k])  # noqa: E731
+    steps_all = sorted({int(r["env_steps"]) for t in runs.values() for r in t})
+    lines = ["| env steps | MBPO (seeds " + ", ".join(map(str, seeds)) + ") | MBPO median | k | "
+             "SAC alone | SAC median | PETS |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+
+    def cells(algo: str, n: int, key: str = "return") -> list[float]:
+        return [r[key] for sd in seeds if (r := at(runs[algo, sd], n)) is not None]
+
     for n in steps_all:
-        m, s = at(mbpo, n), at(sac, n)
+        m, s_ = cells("mbpo", n), cells("sac", n)
+        k = cells("mbpo", n, "rollout_length")
         p = pets.get(n)
         p_txt = f"{p:.1f}" if p is not None else f"({pets[pets_last]:.1f} at {pets_last})"
-        lines.append(f"| {n} | {fmt(m, 'return')} | {fmt(m, 'wall_s', '{:.0f}')} | "
-                     f"{fmt(m, 'rollout_length', '{:.0f}')} | "
-                     f"{fmt(m, 'model_buffer_size', '{:.0f}')} | "
-                     f"{fmt(m, 'model_loss', '{:.3f}')} | {fmt(s, 'return')} | "
-                     f"{fmt(s, 'wall_s', '{:.0f}')} | {p_txt} |")  # fmt: skip
+        lines.append(f"| {n} | {' / '.join(f'{v:.1f}' for v in m) or '-'} | "
+                     f"{f'{_median(m):.1f}' if m else '-'} | {int(k[0]) if k else '-'} | "
+                     f"{' / '.join(f'{v:.1f}' for v in s_) or '-'} | "
+                     f"{f'{_median(s_):.1f}' if s_ else '-'} | {p_txt} |")  # fmt: skip
+    figures, walls = [], []
     for n in MARKS:
-        for name, table in (("mbpo", mbpo), ("sac", sac)):
-            r = at(table, n)
-            if r is not None:
-                figures.append({"name": f"{name}_return_at_{n}", "value": r["return"],
-                                "unit": "return"})  # fmt: skip
-                figures.append({"name": f"{name}_wall_s_at_{n}", "value": r["wall_s"],
-                                "unit": "s"})  # fmt: skip
+        for algo in ("mbpo", "sac"):
+            rets, wall = cells(algo, n), cells(algo, n, "wall_s")
+            if rets:
+                figures.append({"name": f"{algo}_median_return_at_{n}", "value": _median(rets),
+                                "unit": "return", "seeds": len(rets)})  # fmt: skip
+                figures.append({"name": f"{algo}_median_wall_s_at_{n}", "value": _median(wall),
+                                "unit": "s", "seeds": len(wall)})  # fmt: skip
+                walls.append(f"{algo.upper()} {_median(wall):.0f} s to {n}")
         p = pets.get(n, pets[pets_last])
         note = None if n in pets else f"PETS's last episode, ending at {pets_last}"
-        figures.append({"name": f"pets_return_at_{n}", "value": p, "unit": "return",
+        figures.append({"name": f"pets_median_return_at_{n}", "value": p, "unit": "return",
                         "note": note})  # fmt: skip
-    reached = int(mbpo[-1]["env_steps"]) if mbpo else 0
+    reached = {sd: int(runs["mbpo", sd][-1]["env_steps"]) if runs["mbpo", sd] else 0
+               for sd in seeds}  # fmt: skip
     write_results("mbpo_cartpole", figures, {
-        "seed": seed, "mbpo_reached_env_steps": reached,
-        "mbpo": mbpo, "sac": sac, "pets_median_by_steps": pets})  # fmt: skip
+        "seeds": seeds, "mbpo_reached_env_steps": reached,
+        "runs": {f"{a}-seed{sd}": t for (a, sd), t in runs.items()},
+        "pets_median_by_steps": pets})  # fmt: skip
     busy = "; other jobs shared the 2 cores" if loaded(loads) else ""
+    got = ", ".join(f"seed {sd}: {n}" for sd, n in reached.items())
     md = f"""## MBPO on cartpole-swingup against SAC alone and PETS
 
 Machine: {machine()}{busy}. Date: {time.strftime("%Y-%m-%d")}. Command: `{command}`.
-Seed {seed}. MBPO: `mbrax train mbpo --preset cartpole-swingup` (the ensemble, 5 x 128 x 3,
-refitted for at most 5 epochs every 200 env steps on all real data; 1000 branched rollouts per
-refit from real states through a random one of the 4 elites per step; k from 1 to 10 over the
-first 5 epochs of 1000 steps; 5 SAC updates per env step on minibatches of 256, 5% of them
-real; SAC's networks 2 x 128; 400 random steps first). SAC alone: the same networks and 400
+MBPO: `mbrax train mbpo --preset cartpole-swingup` (the ensemble, 5 x 128 x 3, refitted for at
+most 5 epochs every 200 env steps on all real data; 1000 branched rollouts per refit from real
+states through a random one of the 4 elites per step; k from 1 to 10 over the first 5 epochs of
+1000 steps; 5 SAC updates per env step on minibatches of 256, 5% of them real; SAC's networks
+2 x 128; 400 random steps first). SAC alone: `mbrax train sac` with the same networks and 400
 random steps, then one update per env step. Returns: the deterministic policy over 10
-episodes. PETS: the median over seeds 0-2 of the training episode ending at that step count (section
-pets_cartpole; its runs stop at 3000 steps, the last figure in brackets). MBPO reached
-{reached} env steps so far (rerun the command to continue).
+episodes. PETS: the median over seeds 0-2 of the training episode ending at that step count
+(section pets_cartpole; its runs stop at 3000 steps, the last figure in brackets). MBPO's env
+steps reached so far: {got} (rerun the command to continue).
 
 {chr(10).join(lines)}
+
+Wall time (median over seeds, evaluations included): {"; ".join(walls) or "-"}.
 """
     update_section("mbpo_cartpole", md)
 
 
 def cli() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--steps", type=int, default=10_000, help="MBPO's and SAC's env steps")
     ap.add_argument("--stage", type=int, default=2000, help="MBPO env steps per stage")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/mbpo_cartpole"))
     a = ap.parse_args()
     command = "nice -n 10 .venv/bin/python benchmarks/mbpo_cartpole.py " + " ".join(sys.argv[1:])
-    mbpo_run, sac_run = a.out / f"mbpo-seed{a.seed}", a.out / f"sac-seed{a.seed}"
     a.out.mkdir(parents=True, exist_ok=True)
     loads = []
     mbpo_flags = ["--preset", TASK]
-    first = min(MARKS[0], a.steps)
-    advance("mbpo", mbpo_run, first, mbpo_flags, a.seed)
-    loads.append(os.getloadavg()[0])
-    advance("sac", sac_run, a.steps, SAC_FLAGS, a.seed)
-    loads.append(os.getloadavg()[0])
-    report(mbpo_run, sac_run, command.strip(), a.seed, loads)
-    n = first
+
+    def stage(algo: str, n: int, flags: list[str]) -> None:
+        for sd in a.seeds:
+            advance(algo, a.out / f"{algo}-seed{sd}", n, flags, sd)
+            loads.append(os.getloadavg()[0])
+            report(a.out, a.seeds, command.strip(), loads)
+
+    n = min(MARKS[0], a.steps)
+    stage("mbpo", n, mbpo_flags)
+    stage("sac", a.steps, SAC_FLAGS)
     while n < a.steps:
         n = min(n + a.stage, a.steps)
-        advance("mbpo", mbpo_run, n, mbpo_flags, a.seed)
-        loads.append(os.getloadavg()[0])
-        report(mbpo_run, sac_run, command.strip(), a.seed, loads)
+        stage("mbpo", n, mbpo_flags)
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ the uninterrupted rows; bad input is one line and status 2)."""
 import json
 import shutil
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -128,6 +129,36 @@ def test_a_rollout_stops_at_k_and_after_a_predicted_termination(trained):
     stopped = trs.terminated[0]
     assert stopped.any() and not stopped.all()
     np.testing.assert_array_equal(valid[1], ~stopped)
+
+
+def test_the_learned_termination_head_ends_rollouts():
+    """With ``termination='model'`` a step terminates where the member's logit is positive (one
+    member: the draw is always it); the task's own termination is not consulted."""
+    cfg = MBPOConfig(sac=TINY.sac, ensemble=ModelConfig(members=1, hidden=(16,),
+                     learn_termination=True), fitting=FitConfig(elites=1), epoch_length=F,
+                     model_train_freq=F, rollout_batch_size=8, rollout_schedule=(0, 0, 3, 3),
+                     termination="model", init_steps=F)  # fmt: skip
+    mbpo = MBPO(bounded_point_mass(), cfg)
+    state = mbpo.init(jax.random.PRNGKey(1))
+    # a network whose termination logit is 16 silu(action): positive where the action is
+    net = state.params.net
+    first, last = net.layers
+    first = eqx.tree_at(lambda ly: (ly.weight, ly.bias), first,
+                        (jnp.zeros_like(first.weight).at[:, :, 2].set(1.0),
+                         jnp.zeros_like(first.bias)))  # fmt: skip
+    last = eqx.tree_at(lambda ly: (ly.weight, ly.bias), last,
+                       (jnp.zeros_like(last.weight).at[:, -1, :].set(1.0),
+                        jnp.zeros_like(last.bias)))  # fmt: skip
+    params = state.params.replace(net=eqx.tree_at(lambda n: n.layers, net, (first, last)))
+    start = jnp.zeros((64, 2), jnp.float32)
+    out = mbpo.branch(params, state.elites, state.sac.actor, jax.random.PRNGKey(2), start,
+                      jnp.int32(3))  # fmt: skip
+    trs, valid = jax.tree.map(np.asarray, out.transitions), np.asarray(out.valid)
+    logit = jax.vmap(lambda o, a: mbpo.model.forward(jax.tree.map(lambda x: x[0], params), o, a)
+                     .term_logit)(trs.obs[0], trs.action[0])  # fmt: skip
+    np.testing.assert_array_equal(trs.terminated[0], np.asarray(logit) > 0)
+    assert trs.terminated[0].any() and not trs.terminated[0].all()
+    np.testing.assert_array_equal(valid[1], ~trs.terminated[0])
 
 
 def test_add_masked_keeps_the_valid_transitions_in_order_around_the_ring():

@@ -74,6 +74,8 @@ def propagate(
     members: Array | None = None,
     sample: bool | None = None,
     assignment: Assignment = "random",
+    support: Array | None = None,
+    support_margin: float = 0.0,
     return_obs: bool = False,
 ) -> Rollout:
     """Predicted returns of action sequences ``actions[N, H, A]`` from ``obs[D]``.
@@ -84,7 +86,9 @@ def propagate(
     some members (the elites). ``sample`` draws the aleatoric noise in ``ts1``/``tsinf``;
     ``None`` (default) samples exactly when the model is probabilistic (``kind='gaussian'``).
     ``assignment`` is how ``tsinf`` gives particles to members: ``'random'`` or
-    ``'stratified'`` (see the module docstring).
+    ``'stratified'`` (see the module docstring). ``support[2, D]``, the box of the data
+    (:func:`data_support`), makes a predicted state outside it (:func:`support_box`, with
+    ``support_margin``) a termination: the model is not trusted where it saw no data.
     """
     if method not in METHODS:
         raise ValueError(f"unknown propagation '{method}'; choose one of: {', '.join(METHODS)}")
@@ -110,6 +114,8 @@ def propagate(
         raise ValueError("no reward function given and the model has no reward head")
     learned_term = terminated_fn is None and model.has_termination
 
+    box = None if support is None else support_box(support, obs, support_margin)
+
     def step_terms(o, a, out_mean, out_reward, out_term_logit):
         r = out_reward if use_learned_reward else reward_fn(o, a, out_mean)
         if terminated_fn is not None:
@@ -118,6 +124,8 @@ def propagate(
             done = out_term_logit > 0.0
         else:
             done = jnp.zeros((), bool)
+        if box is not None:
+            done = done | jnp.any((out_mean < box[0]) | (out_mean > box[1]))
         v = (
             jnp.any(constraints_fn(out_mean) < 0.0).astype(jnp.float32)
             if constraints_fn is not None
@@ -211,6 +219,25 @@ def propagate(
     return Rollout(returns, violations, traj_obs)
 
 
+def data_support(obs: Array, next_obs: Array, valid: Array) -> Array:
+    """The box of the observations seen, ``[2, D]`` (row 0 the least, row 1 the greatest of
+    every dimension over ``obs`` and ``next_obs`` where ``valid``); ``+-inf`` rows with none."""
+    both = jnp.concatenate([obs, next_obs], 0)
+    ok = jnp.concatenate([valid, valid], 0)[:, None] & jnp.isfinite(both)
+    lo = jnp.min(jnp.where(ok, both, jnp.inf), 0)
+    hi = jnp.max(jnp.where(ok, both, -jnp.inf), 0)
+    return jnp.stack([lo, hi])
+
+
+def support_box(support: Array, obs: Array, margin: float) -> tuple[Array, Array]:
+    """The box ``support[2, D]`` (:func:`data_support`) stretched to hold the current ``obs``
+    and widened by ``margin`` times its width on both sides of every dimension."""
+    lo = jnp.minimum(support[0], obs)
+    hi = jnp.maximum(support[1], obs)
+    pad = margin * (hi - lo)
+    return lo - pad, hi + pad
+
+
 def model_objective(
     model: Model,
     params: PyTree,
@@ -224,6 +251,8 @@ def model_objective(
     members: Array | None = None,
     sample: bool | None = None,
     assignment: Assignment = "random",
+    support: Array | None = None,
+    support_margin: float = 0.0,
 ) -> Objective:
     """The planner's objective for a learned model: ``objective(key, actions[N, H, A])``.
 
@@ -246,6 +275,8 @@ def model_objective(
             members=members,
             sample=sample,
             assignment=assignment,
+            support=support,
+            support_margin=support_margin,
         )
         return r.returns, r.violations
 

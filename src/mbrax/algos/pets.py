@@ -36,13 +36,19 @@ from mbrax.algos.pets_config import (  # noqa: F401
     MODELS,
     PETSConfig,
 )
-from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init, episode_transitions
+from mbrax.data.buffer import (
+    ReplayBuffer,
+    buffer_add,
+    buffer_init,
+    episode_transitions,
+    valid_mask,
+)
 from mbrax.models.base import one_step_error
 from mbrax.models.build import build_model
 from mbrax.models.ensemble import EnsembleParams, fit_recalibration
 from mbrax.models.fit import FitResult, fit
 from mbrax.planners.config import PlannerConfig, build_planner  # noqa: F401
-from mbrax.rollout import model_objective, oracle_objective
+from mbrax.rollout import data_support, model_objective, oracle_objective
 from mbrax.safety.barriers import task_barrier
 from mbrax.safety.config import SafetyConfig, safety_metrics  # noqa: F401
 from mbrax.safety.learned import ensemble_cbf_filter, model_filter
@@ -87,7 +93,8 @@ class PETS:
         self.model, params = build_model(task, cfg.model, cfg.ensemble, k_init,
                                          gp_points=cfg.gp_points,
                                          physics_params=cfg.physics_params)  # fmt: skip
-        buffer = buffer_init(cfg.episodes * spec.episode_len, spec.obs_dim, spec.act_dim)
+        capacity = cfg.episodes * spec.episode_len + cfg.seed_steps
+        buffer = buffer_init(capacity, spec.obs_dim, spec.act_dim)
         self.state = PETSState(params, jnp.arange(cfg.members_used, dtype=jnp.int32), buffer,
                                key, jnp.zeros((), jnp.int32))  # fmt: skip
         self.last_fit: FitResult | None = None
@@ -106,7 +113,7 @@ class PETS:
 
     # -- pieces ------------------------------------------------------------------------------
 
-    def _objective(self, params, members, obs, true_x=None):
+    def _objective(self, params, members, obs, true_x=None, support=None):
         task, cfg = self.task, self.cfg
         constraints = getattr(task, "constraints", None)
         if cfg.model == "oracle":
@@ -117,7 +124,16 @@ class PETS:
                                terminated_fn=task.terminated, constraints_fn=constraints,
                                method=cfg.propagation, particles=cfg.n_particles,
                                members=members, assignment=cfg.assignment,
-                               sample=True if cfg.deterministic_noise else None)  # fmt: skip
+                               sample=True if cfg.deterministic_noise else None,
+                               support=support,
+                               support_margin=cfg.support_margin or 0.0)  # fmt: skip
+
+    def support(self):
+        """The box of the data so far ``[2, D]`` (``support_margin``), else None."""
+        if self.cfg.support_margin is None or self.cfg.model == "oracle":
+            return None
+        d = self.buffer.data
+        return data_support(d.obs, d.next_obs, valid_mask(self.buffer))
 
     def _filter(self, params, members, obs, x, u_nom):
         """The safe action for ``u_nom`` and the filter's info (inside the compiled episode)."""
@@ -133,7 +149,7 @@ class PETS:
         u, _, info = flt.filter(flt.init(), z, u_nom)
         return u, info
 
-    def actor(self, params, members, random_actions: bool) -> Actor:
+    def actor(self, params, members, random_actions: bool, support=None) -> Actor:
         """The acting policy of an episode: uniform random actions, or MPC through the model
         (then the safety filter). Its extras are the filter's (active, infeasible) flags."""
         planner, spec, safe = self.planner, self.spec, self.safe
@@ -151,7 +167,7 @@ class PETS:
 
         def act(pstate, key, obs, task_state):
             x = None if task_state is None else task_state.x
-            objective = self._objective(params, members, obs, x)
+            objective = self._objective(params, members, obs, x, support)
             seq, pstate, _ = planner.plan(pstate, key, obs, objective)
             action = seq[0]
             if not safe:
@@ -167,8 +183,8 @@ class PETS:
         if name not in self._compiled:
 
             @jax.jit
-            def run(params, members, key, episode_id):
-                act = self.actor(params, members, random_actions)
+            def run(params, members, key, episode_id, support):
+                act = self.actor(params, members, random_actions, support)
                 return acting.episode(self.task, act, key, episode_id=episode_id)
 
             self._compiled[name] = run
@@ -178,21 +194,34 @@ class PETS:
         if "plan" not in self._compiled:
 
             @jax.jit
-            def act(params, members, pstate, key, obs):
-                a, pstate, _ = self.actor(params, members, False).act(pstate, key, obs, None)
+            def act(params, members, pstate, key, obs, support):
+                act = self.actor(params, members, False, support)
+                a, pstate, _ = act.act(pstate, key, obs, None)
                 return a, pstate
 
             self._compiled["plan"] = act
         return self._compiled["plan"]
 
     def collect(self, random_actions: bool) -> EpisodeResult:
-        """Run one real episode (random actions, or MPC through the current model)."""
-        self.key, k_ep = jax.random.split(self.key)
+        """Run one real episode (random actions, or MPC through the current model). A random
+        one goes on from new resets until it holds ``cfg.seed_steps`` steps; its return is the
+        mean over its resets (its safety metrics those of the first)."""
         t0 = time.perf_counter()
+        parts = [self._collect_one(random_actions)]
+        while random_actions and sum(p[0].obs.shape[0] for p in parts) < self.cfg.seed_steps:
+            parts.append(self._collect_one(random_actions))
+        trs = jax.tree.map(lambda *xs: np.concatenate(xs), *(p[0] for p in parts))
+        ret = float(np.mean([np.sum(p[0].reward) for p in parts]))
+        wall = time.perf_counter() - t0
+        steps = trs.obs.shape[0]
+        return EpisodeResult(trs, ret, 1e3 * wall / max(steps, 1), wall, parts[0][1])
+
+    def _collect_one(self, random_actions: bool):
+        self.key, k_ep = jax.random.split(self.key)
         safety = None
         if self.is_jax:
             run = self._jax_episode_fn(random_actions)
-            ep = run(self.params, self.elites, k_ep, jnp.int32(self.episode))
+            ep = run(self.params, self.elites, k_ep, jnp.int32(self.episode), self.support())
             trs = self._keep_finite(acting.check_finite, ep.kept(), self.episode)
             if self.task.constraints is not None:  # a task with constraints reports them
                 n = trs.obs.shape[0]
@@ -203,10 +232,7 @@ class PETS:
                 safety = safety_metrics(self._true_h_min(ep.x[1 : n + 1]), active, infeasible)
         else:
             trs = self._keep_finite(self._gym_episode, k_ep, random_actions)
-        ret = float(np.sum(trs.reward))
-        wall = time.perf_counter() - t0
-        steps = trs.obs.shape[0]
-        return EpisodeResult(trs, ret, 1e3 * wall / max(steps, 1), wall, safety)
+        return trs, safety
 
     def _true_h_min(self, xs):
         """min_k h_k of the noise-free observations of states xs[T, S] (a violation is h < 0)."""
@@ -231,8 +257,9 @@ class PETS:
             act = lambda s, k, obs: (rng.uniform(low, high).astype(np.float32), s)
             state = None
         else:
-            plan = self._gym_act_fn()
-            act = lambda s, k, obs: plan(self.params, self.elites, s, k, jnp.asarray(obs))
+            plan, support = self._gym_act_fn(), self.support()
+            act = lambda s, k, obs: plan(self.params, self.elites, s, k, jnp.asarray(obs),
+                                         support)  # fmt: skip
             state = self.planner.init()
         on_step = None
         if self.frames is not None:

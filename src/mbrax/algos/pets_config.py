@@ -16,6 +16,11 @@ from mbrax.safety.config import SafetyConfig
 DEFAULT_ENSEMBLE = ModelConfig(kind="gaussian", members=5, hidden=(128, 128, 128))
 DEFAULT_FITTING = FitConfig(max_epochs=100, patience=10)
 
+# A preset for tasks whose reward is an alive bonus that a termination ends (InvertedPendulum,
+# Hopper): random seed episodes last a few steps there, and every plan that survives the
+# horizon scores the same, so the planner drifts to a rail end or a limit the model never saw.
+ALIVE_BONUS = dict(seed_steps=200, support_margin=0.0)
+
 
 @dataclass(frozen=True)
 class PETSConfig:
@@ -25,6 +30,9 @@ class PETSConfig:
     """real episodes, the random seed episodes included"""
     seed_episodes: int = 1
     """episodes of uniformly random actions before the first fit (learned models only)"""
+    seed_steps: int = 0
+    """the seed episodes go on, from new resets, until they hold at least this many steps
+    (random episodes of a task that terminates early can last a few steps)"""
     model: Literal["ensemble", "gp", "physics", "oracle"] = "ensemble"
     """what the planner plans through: the MLP ensemble, a GP on at most ``gp_points`` points,
     the task's physics with the parameters of ``physics_params``, or the task's true dynamics
@@ -41,6 +49,12 @@ class PETSConfig:
     deterministic_noise: bool = False
     """a deterministic ensemble's particles also draw noise of its holdout-MSE variance (off:
     they follow the members' means, PETS's DE-TS)"""
+    support_margin: float | None = None
+    """a predicted state outside the box of the data seen so far (every dimension's range,
+    widened by this share of it) ends the imagined trajectory like a termination, so the
+    planner keeps to where the model has data: the unseen rail end, wall or joint limit is
+    not driven into. For rewards that are positive while alive (a termination costs them);
+    None: off"""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     ensemble: ModelConfig = field(default_factory=lambda: DEFAULT_ENSEMBLE)
     fitting: FitConfig = field(default_factory=lambda: DEFAULT_FITTING)
@@ -58,6 +72,8 @@ class PETSConfig:
             raise ValueError(f"episodes must be positive, got {self.episodes}")
         if self.seed_episodes < 0:
             raise ValueError(f"seed episodes must be non-negative, got {self.seed_episodes}")
+        if self.seed_steps < 0:
+            raise ValueError(f"seed steps must be non-negative, got {self.seed_steps}")
         if self.particles is not None and self.particles <= 0:
             raise ValueError(f"particles must be positive, got {self.particles}")
         if self.propagation not in METHODS:
@@ -68,6 +84,8 @@ class PETSConfig:
             raise ValueError(f"unknown assignment '{self.assignment}'; choose random or stratified")
         if self.model not in MODELS:
             raise ValueError(f"unknown model '{self.model}'; choose one of: {', '.join(MODELS)}")
+        if self.support_margin is not None and not self.support_margin >= 0:
+            raise ValueError(f"support margin must be >= 0, got {self.support_margin}")
         if self.gp_points <= 0:
             raise ValueError(f"gp points must be positive, got {self.gp_points}")
         if self.physics_params is not None and self.model != "physics":

@@ -241,8 +241,9 @@ def train(algo: str, args: TrainArgs) -> Path:
     if resume_dir is not None:
         # the buffer holds the episodes the run was started with; it grows when extended
         spec = task.spec
-        like = pets.state._replace(buffer=buffer_init(started_with * spec.episode_len,
-                                                      spec.obs_dim, spec.act_dim))  # fmt: skip
+        capacity = started_with * spec.episode_len + cfg.seed_steps  # as PETS sizes it
+        like = pets.state._replace(buffer=buffer_init(capacity, spec.obs_dim,
+                                                      spec.act_dim))  # fmt: skip
 
     def adopt(restored, header):
         if header["episode"] > cfg.episodes:

@@ -287,6 +287,7 @@ def test_resume_to_fewer_steps_is_refused(tmp_path, reference, capsys):
         (["--preset", "ant"], "unknown preset 'ant'"),
         (["--task", "Pendulum-v1"], "train mbpo supports the built-in tasks"),
         (["--updates-per-step", "x"], "--updates-per-step"),
+        (["--obs", "pixels"], "unknown obs 'pixels'; choose one of: state"),
     ],
 )
 def test_a_bad_value_is_one_line_and_status_2(tmp_path, capsys, argv, fragment):

@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import json
+import sys
 import time
 
 from _report import RESULTS, ROOT, machine, update_section
@@ -46,10 +48,21 @@ def load() -> dict:
     return {"benchmark": "pets_registry", "runs": {}}
 
 
-def save(results: dict) -> None:
+def save(results: dict, key: str) -> None:
+    """Write the run ``key`` of ``results`` into the results file, under a lock, keeping the
+    runs other processes of this script wrote (several may run at once, on other tasks)."""
     RESULTS.mkdir(parents=True, exist_ok=True)
-    results["machine"], results["date"] = machine(), time.strftime("%Y-%m-%d")
-    PATH.write_text(json.dumps(results, indent=1) + "\n")
+    lock_path = ROOT / "benchmarks" / "out" / "pets_registry.lock"
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        fresh = load()
+        fresh["runs"][key] = results["runs"][key]
+        fresh["machine"], fresh["date"] = machine(), time.strftime("%Y-%m-%d")
+        tmp = PATH.with_suffix(".tmp")
+        tmp.write_text(json.dumps(fresh, indent=1) + "\n")
+        tmp.replace(PATH)
+    results.update(fresh)
 
 
 def run(results: dict, name: str, seed: int, cfg: PETSConfig, *, minutes: float,
@@ -63,7 +76,7 @@ def run(results: dict, name: str, seed: int, cfg: PETSConfig, *, minutes: float,
         pets = PETS(task, cfg, seed=seed)
     except (ValueError, ImportError, OSError) as err:  # a task PETS cannot run, a missing env
         entry.update(done=True, skipped=str(err))
-        save(results)
+        save(results, key)
         print(f"{key}: skipped ({err})", flush=True)
         return
     t0 = time.perf_counter()
@@ -71,7 +84,7 @@ def run(results: dict, name: str, seed: int, cfg: PETSConfig, *, minutes: float,
         row = pets.run_episode()
         keep = ("episode", "env_steps", "return", "model_holdout_loss", "plan_ms", "fit_s")
         entry["rows"].append({k: row[k] for k in keep} | {"wall_s": time.perf_counter() - t0})
-        save(results)
+        save(results, key)
         print(f"{key}: episode {row['episode']:3d}, {row['env_steps']:5d} steps, return "
               f"{row['return']:8.1f} ({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
         if time.perf_counter() - t0 > 60 * minutes:
@@ -82,7 +95,7 @@ def run(results: dict, name: str, seed: int, cfg: PETSConfig, *, minutes: float,
         if max_steps is not None and row["return"] >= 1000:  # the maximum: solved
             break
     entry["done"] = True
-    save(results)
+    save(results, key)
 
 
 def plot(results: dict) -> None:
@@ -163,9 +176,7 @@ def main() -> None:
     ap.add_argument("--again", action="store_true", help="rerun the runs that finished")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
-    command = "PYTHONPATH=benchmarks .venv/bin/python benchmarks/pets_registry.py"
-    if args.tasks is not None:
-        command += " --tasks " + " ".join(args.tasks)
+    command = " ".join([".venv/bin/python benchmarks/pets_registry.py", *sys.argv[1:]])
     results = load()
     names = registry_tasks() if args.tasks is None else args.tasks
     for name in names if not args.report_only else []:
@@ -181,6 +192,7 @@ def main() -> None:
             else:
                 run(results, name, seed, PETSConfig(episodes=args.episodes),
                     minutes=args.minutes, max_steps=None, preset="default")  # fmt: skip
+    results = load()  # with the runs of other processes
     plot(results)
     report(results, command)
 

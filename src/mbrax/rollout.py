@@ -76,6 +76,7 @@ def propagate(
     assignment: Assignment = "random",
     support: Array | None = None,
     support_margin: float = 0.0,
+    support_cost: float = 1.0,
     return_obs: bool = False,
 ) -> Rollout:
     """Predicted returns of action sequences ``actions[N, H, A]`` from ``obs[D]``.
@@ -87,8 +88,11 @@ def propagate(
     ``None`` (default) samples exactly when the model is probabilistic (``kind='gaussian'``).
     ``assignment`` is how ``tsinf`` gives particles to members: ``'random'`` or
     ``'stratified'`` (see the module docstring). ``support[2, D]``, the box of the data
-    (:func:`data_support`), makes a predicted state outside it (:func:`support_box`, with
-    ``support_margin``) a termination: the model is not trusted where it saw no data.
+    (:func:`data_support`), costs ``support_cost`` times the distance of every predicted state
+    (before a termination) out of it (:func:`support_box`, with ``support_margin``), in box
+    widths summed over the dimensions, taken off the return: the model is not trusted where
+    it saw no data. A small cost only breaks ties between plans that earn the same (as under
+    an alive bonus every plan does that survives the horizon), and pulls the plans back.
     """
     if method not in METHODS:
         raise ValueError(f"unknown propagation '{method}'; choose one of: {', '.join(METHODS)}")
@@ -124,14 +128,18 @@ def propagate(
             done = out_term_logit > 0.0
         else:
             done = jnp.zeros((), bool)
-        if box is not None:
-            done = done | jnp.any((out_mean < box[0]) | (out_mean > box[1]))
+        outside = jnp.zeros(())
+        if box is not None:  # how far out of the box, in box widths, summed over dimensions
+            lo, hi = box
+            width = jnp.maximum(hi - lo, 1e-3)
+            gap = jnp.maximum(lo - out_mean, 0.0) + jnp.maximum(out_mean - hi, 0.0)
+            outside = jnp.sum(gap / width)
         v = (
             jnp.any(constraints_fn(out_mean) < 0.0).astype(jnp.float32)
             if constraints_fn is not None
             else jnp.zeros(())
         )
-        return r, done, v
+        return r - support_cost * outside, done, v
 
     group_params = jax.tree.map(lambda x: x[members], params)  # [K, ...]
 
@@ -253,6 +261,7 @@ def model_objective(
     assignment: Assignment = "random",
     support: Array | None = None,
     support_margin: float = 0.0,
+    support_cost: float = 1.0,
 ) -> Objective:
     """The planner's objective for a learned model: ``objective(key, actions[N, H, A])``.
 
@@ -277,6 +286,7 @@ def model_objective(
             assignment=assignment,
             support=support,
             support_margin=support_margin,
+            support_cost=support_cost,
         )
         return r.returns, r.violations
 

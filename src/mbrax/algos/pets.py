@@ -125,12 +125,12 @@ class PETS:
                                method=cfg.propagation, particles=cfg.n_particles,
                                members=members, assignment=cfg.assignment,
                                sample=True if cfg.deterministic_noise else None,
-                               support=support,
-                               support_margin=cfg.support_margin or 0.0)  # fmt: skip
+                               support=support, support_margin=cfg.support_margin,
+                               support_cost=cfg.support_cost or 0.0)  # fmt: skip
 
     def support(self):
-        """The box of the data so far ``[2, D]`` (``support_margin``), else None."""
-        if self.cfg.support_margin is None or self.cfg.model == "oracle":
+        """The box of the data so far ``[2, D]`` (``support_cost``), else None."""
+        if self.cfg.support_cost is None or self.cfg.model == "oracle":
             return None
         d = self.buffer.data
         return data_support(d.obs, d.next_obs, valid_mask(self.buffer))

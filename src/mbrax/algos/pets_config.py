@@ -19,7 +19,7 @@ DEFAULT_FITTING = FitConfig(max_epochs=100, patience=10)
 # A preset for tasks whose reward is an alive bonus that a termination ends (InvertedPendulum,
 # Hopper): random seed episodes last a few steps there, and every plan that survives the
 # horizon scores the same, so the planner drifts to a rail end or a limit the model never saw.
-ALIVE_BONUS = dict(seed_steps=200, support_margin=0.0)
+ALIVE_BONUS = dict(seed_steps=200, support_cost=0.05)
 
 
 @dataclass(frozen=True)
@@ -49,12 +49,14 @@ class PETSConfig:
     deterministic_noise: bool = False
     """a deterministic ensemble's particles also draw noise of its holdout-MSE variance (off:
     they follow the members' means, PETS's DE-TS)"""
-    support_margin: float | None = None
-    """a predicted state outside the box of the data seen so far (every dimension's range,
-    widened by this share of it) ends the imagined trajectory like a termination, so the
-    planner keeps to where the model has data: the unseen rail end, wall or joint limit is
-    not driven into. For rewards that are positive while alive (a termination costs them);
-    None: off"""
+    support_cost: float | None = None
+    """cost per box width that an imagined state (before a termination) lies out of the box
+    of the data seen so far, summed over the dimensions and the steps, taken off the return
+    the planner ranks: the model is not trusted where it saw no data (a rail end, a wall, a
+    joint limit it never hit). Small, it breaks the ties between plans that earn the same, as
+    every plan that survives the horizon does under an alive bonus; None: off"""
+    support_margin: float = 0.0
+    """the box of ``support_cost``, widened by this share of its width on both sides"""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     ensemble: ModelConfig = field(default_factory=lambda: DEFAULT_ENSEMBLE)
     fitting: FitConfig = field(default_factory=lambda: DEFAULT_FITTING)
@@ -84,8 +86,10 @@ class PETSConfig:
             raise ValueError(f"unknown assignment '{self.assignment}'; choose random or stratified")
         if self.model not in MODELS:
             raise ValueError(f"unknown model '{self.model}'; choose one of: {', '.join(MODELS)}")
-        if self.support_margin is not None and not self.support_margin >= 0:
+        if not self.support_margin >= 0:
             raise ValueError(f"support margin must be >= 0, got {self.support_margin}")
+        if self.support_cost is not None and not self.support_cost >= 0:
+            raise ValueError(f"support cost must be >= 0, got {self.support_cost}")
         if self.gp_points <= 0:
             raise ValueError(f"gp points must be positive, got {self.gp_points}")
         if self.physics_params is not None and self.model != "physics":

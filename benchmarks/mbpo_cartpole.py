@@ -125,6 +125,8 @@ def report(out: Path, seeds: list[int], command: str, loads) -> None:
         "pets_median_by_steps": pets})  # fmt: skip
     busy = "; other jobs shared the 2 cores" if loaded(loads) else ""
     got = ", ".join(f"seed {sd}: {n}" for sd, n in reached.items())
+    if min(reached.values()) < max(MARKS):
+        got += " (rerun the command to continue)"
     md = f"""## MBPO on cartpole-swingup against SAC alone and PETS
 
 Machine: {machine()}{busy}. Date: {time.strftime("%Y-%m-%d")}. Command: `{command}`.
@@ -136,7 +138,7 @@ states through a random one of the 4 elites per step; k from 1 to 10 over the fi
 random steps, then one update per env step. Returns: the deterministic policy over 10
 episodes. PETS: the median over seeds 0-2 of the training episode ending at that step count
 (section pets_cartpole; its runs stop at 3000 steps, the last figure in brackets). MBPO's env
-steps reached so far: {got} (rerun the command to continue).
+steps reached: {got}.
 
 {chr(10).join(lines)}
 

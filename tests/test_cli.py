@@ -145,7 +145,13 @@ def test_train_with_safety_filter_logs_the_safety_metrics(tmp_path, capsys):
         assert rows[0][col] != "", col
     assert int(rows[0]["failed"]) == int(int(rows[0]["violations"]) > 0)
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["pets"]["safety"] == {"filter": "cbf", "gamma": 0.2, "kappa": 2.0, "offset": 1e-3}
+    assert cfg["pets"]["safety"] == {
+        "filter": "cbf",
+        "gamma": 0.2,
+        "kappa": 2.0,
+        "offset": 1e-3,
+        "disturbance": 0.0,
+    }
 
 
 def test_a_task_with_constraints_reports_violations_without_a_filter(tmp_path, capsys):

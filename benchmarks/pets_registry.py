@@ -28,6 +28,7 @@ from _report import RESULTS, ROOT, machine, update_section
 from mbrax import tasks
 from mbrax.algos.pets import PETS
 from mbrax.algos.pets_config import ALIVE_BONUS, PETSConfig
+from mbrax.data.buffer import buffer_init
 from mbrax.tasks.gym_rewards import GYM_REWARDS
 
 PENDULUM = "InvertedPendulum-v5"
@@ -67,13 +68,20 @@ def save(results: dict, key: str) -> None:
 
 def run(results: dict, name: str, seed: int, cfg: PETSConfig, *, minutes: float,
         max_steps: int | None, preset: str) -> None:  # fmt: skip
+    """Run PETS with ``cfg`` until its episodes, ``minutes`` or ``max_steps`` env steps."""
     key = f"{name} seed {seed}"
     entry = {"task": name, "seed": seed, "preset": preset, "done": False, "rows": [],
-             "config": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}  # fmt: skip
+             "config": json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
+             "command": " ".join([".venv/bin/python benchmarks/pets_registry.py",
+                                  *sys.argv[1:]])}  # fmt: skip
     results["runs"][key] = entry
     try:
         task = make_task(name)
         pets = PETS(task, cfg, seed=seed)
+        if max_steps is not None:  # room for the step budget, not episodes * episode_len
+            spec = task.spec
+            room = max_steps + spec.episode_len + cfg.seed_steps
+            pets.buffer = buffer_init(room, spec.obs_dim, spec.act_dim)
     except (ValueError, ImportError, OSError) as err:  # a task PETS cannot run, a missing env
         entry.update(done=True, skipped=str(err))
         save(results, key)
@@ -131,12 +139,14 @@ def plot(results: dict) -> None:
     plt.close(fig)
 
 
-def report(results: dict, command: str) -> None:
+def report(results: dict) -> None:
+    commands = sorted({r.get("command", "") for r in results["runs"].values()} - {""})
+    command = "`, `".join(commands) or ".venv/bin/python benchmarks/pets_registry.py"
     lines = [
         "## PETS on the registry tasks",
         "",
         f"Machine: {results.get('machine', machine())}. Date: {results.get('date', '')}. "
-        f"Command: `{command}`. Default PETS config on every task, for 10 episodes or 30 "
+        f"Commands: `{command}`. Default PETS config on every task, for 10 episodes or 30 "
         f"minutes; {PENDULUM} with the alive-bonus preset (`ALIVE_BONUS`: "
         f"{', '.join(f'{k}={v}' for k, v in ALIVE_BONUS.items())}) until 3,000 env steps "
         "(target: a return of at least 950 within 3,000 env steps on every seed). Every cell "
@@ -176,7 +186,6 @@ def main() -> None:
     ap.add_argument("--again", action="store_true", help="rerun the runs that finished")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
-    command = " ".join([".venv/bin/python benchmarks/pets_registry.py", *sys.argv[1:]])
     results = load()
     names = registry_tasks() if args.tasks is None else args.tasks
     for name in names if not args.report_only else []:
@@ -194,7 +203,7 @@ def main() -> None:
                     minutes=args.minutes, max_steps=None, preset="default")  # fmt: skip
     results = load()  # with the runs of other processes
     plot(results)
-    report(results, command)
+    report(results)
 
 
 if __name__ == "__main__":

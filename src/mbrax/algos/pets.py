@@ -16,6 +16,12 @@ compiled episode. Tasks with constraints report, as safe-control-gym does, ``vio
 The planner ranks by ``return - violation_penalty * violations``. With
 ``ModelConfig.recalibrate`` the ensemble's variance is recalibrated after every fit, on the
 last episode (``models.calibration``).
+
+Tasks with an alive bonus (``ALIVE_BONUS``): ``seed_steps`` makes the random seed phase go on
+from new resets until it holds that many steps (a random episode of InvertedPendulum lasts
+5-10), and ``support_cost`` takes off the return the planner ranks the distance of imagined
+states out of the box of the data seen so far: every plan that keeps the pole up over the
+horizon earns the same there, and without it the cart drifts into the rail end.
 """
 
 from __future__ import annotations

@@ -150,7 +150,16 @@ def report(results: dict) -> None:
         f"minutes; {PENDULUM} with the alive-bonus preset (`ALIVE_BONUS`: "
         f"{', '.join(f'{k}={v}' for k, v in ALIVE_BONUS.items())}) until 3,000 env steps "
         "(target: a return of at least 950 within 3,000 env steps on every seed). Every cell "
-        "is `return (env steps so far)`; curves in `benchmarks/out/pets_registry.png`.",
+        "is `return (env steps so far)`; curves in `benchmarks/out/pets_registry.png`."
+        + "".join(
+            sorted(
+                {
+                    f" Code of `{r['task']}` seed {r['seed']}: commit {r['commit']}."
+                    for r in results["runs"].values()
+                    if r.get("commit")
+                }
+            )
+        ),
         "",
         "| task | seed | preset | returns per episode (env steps) | best | env steps to 950 |",
         "|---|---|---|---|---|---|",

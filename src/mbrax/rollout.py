@@ -118,7 +118,7 @@ def propagate(
         raise ValueError("no reward function given and the model has no reward head")
     learned_term = terminated_fn is None and model.has_termination
 
-    box = None if support is None else support_box(support, obs, support_margin)
+    box = None if support is None else support_box(support, support_margin)
 
     def step_terms(o, a, out_mean, out_reward, out_term_logit):
         r = out_reward if use_learned_reward else reward_fn(o, a, out_mean)
@@ -237,11 +237,11 @@ def data_support(obs: Array, next_obs: Array, valid: Array) -> Array:
     return jnp.stack([lo, hi])
 
 
-def support_box(support: Array, obs: Array, margin: float) -> tuple[Array, Array]:
-    """The box ``support[2, D]`` (:func:`data_support`) stretched to hold the current ``obs``
-    and widened by ``margin`` times its width on both sides of every dimension."""
-    lo = jnp.minimum(support[0], obs)
-    hi = jnp.maximum(support[1], obs)
+def support_box(support: Array, margin: float) -> tuple[Array, Array]:
+    """The box ``support[2, D]`` (:func:`data_support`) widened by ``margin`` times its width
+    on both sides of every dimension. It does not stretch to hold the current observation:
+    a real state out of it is pulled back, not followed."""
+    lo, hi = support[0], support[1]
     pad = margin * (hi - lo)
     return lo - pad, hi + pad
 

@@ -115,11 +115,22 @@ def test_a_plan_that_keeps_the_pole_up_longer_outranks_the_support_cost(task):
     assert r[0] > r[1]
 
 
-def test_support_box_holds_the_current_observation_and_its_margin():
+def test_support_box_is_widened_by_its_margin():
     support = jnp.array([[0.0, -1.0], [1.0, 1.0]])
-    lo, hi = support_box(support, jnp.array([2.0, 0.0]), 0.25)
-    np.testing.assert_allclose(lo, [-0.5, -1.5])
-    np.testing.assert_allclose(hi, [2.5, 1.5])
+    lo, hi = support_box(support, 0.25)
+    np.testing.assert_allclose(lo, [-0.25, -1.5])
+    np.testing.assert_allclose(hi, [1.25, 1.5])
+
+
+def test_a_state_out_of_the_box_is_pulled_back(task):
+    # the cart starts at x = 0.6, out of [-0.5, 0.5]: coming back costs less than staying
+    support = jnp.array([[-0.5, -0.2, -2.0, -5.0], [0.5, 0.2, 2.0, 5.0]])
+    actions = jnp.stack([-jnp.ones((H, 1)), jnp.zeros((H, 1)), jnp.ones((H, 1))])
+    r = propagate(RailBlind(), jnp.zeros((1, 1)), jax.random.PRNGKey(0),
+                  jnp.array([0.6, 0.0, 0.0, 0.0]), actions, reward_fn=task.reward,
+                  terminated_fn=task.terminated, method="all", support=support,
+                  support_cost=0.02).returns  # fmt: skip
+    assert r[0] > r[1] > r[2]
 
 
 def test_data_support_is_the_box_of_the_valid_finite_transitions():

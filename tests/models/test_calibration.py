@@ -10,7 +10,7 @@ import pytest
 
 from mbrax import tasks
 from mbrax.algos.pets import PETS, PETSConfig, PlannerConfig
-from mbrax.data.buffer import episode_transitions
+from mbrax.data.buffer import buffer_init, episode_transitions
 from mbrax.models import FitConfig, ModelConfig
 from mbrax.models import calibration as cal_mod
 from mbrax.models.base import prediction
@@ -146,3 +146,26 @@ def test_the_safety_margin_of_a_recalibrated_ensemble_shrinks_with_its_scale():
         margins.append(np.asarray(flt.filter(flt.init(), obs, u)[2].margin))
     assert np.all(margins[0] > 0)
     np.testing.assert_allclose(margins[1], 0.5 * margins[0], rtol=1e-3)  # sqrt(0.25)
+
+
+def test_recalibration_and_dropout_are_refused_for_models_other_than_the_ensemble():
+    for ens in (ModelConfig(recalibrate="isotonic"), ModelConfig(dropout=0.1)):
+        with pytest.raises(ValueError, match="options of the ensemble"):
+            PETSConfig(model="gp", ensemble=ens)
+
+
+def test_an_episode_too_short_to_recalibrate_on_keeps_the_recalibration_it_had():
+    from mbrax.algos.pets import MIN_RECALIBRATION
+
+    pets = PETS(tasks.make("pendulum-swingup"), CFG, seed=0)
+    pets.run_episode()
+    pets.run_episode()
+    before = pets.params.cal
+    short = jax.tree.map(lambda x: np.asarray(x)[: MIN_RECALIBRATION - 1],
+                         episode_transitions(pets.buffer, 1))  # fmt: skip
+    pets.buffer = buffer_init(pets.buffer.capacity, 3, 1)
+    pets.add(short._replace(episode=np.full(MIN_RECALIBRATION - 1, 1, np.int32)))
+    pets.episode = 2
+    params = pets._recalibrated(pets.params, pets.elites)
+    for a, b in zip(jax.tree.leaves(params.cal), jax.tree.leaves(before), strict=True):
+        np.testing.assert_array_equal(a, b)

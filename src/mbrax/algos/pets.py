@@ -61,6 +61,9 @@ from mbrax.safety.learned import ensemble_cbf_filter, model_filter
 from mbrax.tasks.base import Task
 from mbrax.types import Array, PyTree, TaskSpec, Transition
 
+# the fewest transitions of an episode a recalibration is fitted on (fewer: the last one is kept)
+MIN_RECALIBRATION = 20
+
 
 class PETSState(NamedTuple):
     """Everything a PETS run carries from one iteration to the next. The optimiser and
@@ -144,7 +147,8 @@ class PETS:
     def _filter(self, params, members, obs, x, u_nom):
         """The safe action for ``u_nom`` and the filter's info (inside the compiled episode)."""
         task, spec, s, barrier = self.task, self.spec, self.cfg.safety, self.barrier
-        kw = dict(low=spec.act_low, high=spec.act_high, gamma=s.gamma, offset=s.offset)
+        kw = dict(low=spec.act_low, high=spec.act_high, gamma=s.gamma, offset=s.offset,
+                  disturbance=s.disturbance)  # fmt: skip
         if self.cfg.model == "oracle":
             flt = model_filter(task.dynamics, barrier=lambda z: barrier(task.observe(z)), **kw)
             z = x
@@ -322,6 +326,8 @@ class PETS:
         if self.cfg.ensemble.recalibrate == "none":
             return params
         last = episode_transitions(self.buffer, self.episode - 1)
+        if last.obs.shape[0] < MIN_RECALIBRATION:  # too short: keep the one it has
+            return params
         return params.replace(cal=fit_recalibration(self.model, params, elites, last))
 
     def _fit_gp(self, key) -> FitResult:

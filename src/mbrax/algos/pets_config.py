@@ -94,6 +94,10 @@ class PETSConfig:
             raise ValueError(f"gp points must be positive, got {self.gp_points}")
         if self.physics_params is not None and self.model != "physics":
             raise ValueError("physics params are for the physics model (model='physics')")
+        if self.model != "ensemble" and (self.ensemble.recalibrate != "none"
+                                         or self.ensemble.dropout > 0):  # fmt: skip
+            raise ValueError("recalibration and MC dropout are options of the ensemble "
+                             f"(model='ensemble'), not of model='{self.model}'")  # fmt: skip
         n_used = self.members_used
         if self.propagation in ("ts1", "tsinf") and self.n_particles % n_used:
             raise ValueError(

@@ -142,8 +142,8 @@ def test_the_safety_margin_of_a_recalibrated_ensemble_shrinks_with_its_scale():
     barrier = lambda o: jnp.stack([o[0] + 10.0, 2.0 * o[2] - o[1] + 10.0])  # linear, far away
     margins = []
     for m, p in ((raw_model, params), (cal_model, cal_params)):
-        flt = ensemble_cbf_filter(m, p, barrier=barrier, low=-1.0, high=1.0, kappa=2.0)
-        margins.append(np.asarray(flt.filter(flt.init(), obs, u)[2].margin))
+        flt = ensemble_cbf_filter(m, p, barrier=barrier, low=-1.0, high=1.0, kappa=2.0, sqp_steps=1)
+        margins.append(np.asarray(jax.jit(flt.filter)(flt.init(), obs, u)[2].margin))
     assert np.all(margins[0] > 0)
     np.testing.assert_allclose(margins[1], 0.5 * margins[0], rtol=1e-3)  # sqrt(0.25)
 

@@ -161,8 +161,8 @@ def test_the_learned_model_filters_lower_the_next_barrier_by_the_robust_margin()
     ):
         h = []
         for dist in (0.0, d):
-            flt = make(low=-1.0, high=1.0, disturbance=dist)
-            h.append(np.asarray(flt.filter(flt.init(), obs, u)[2].h_next))
+            flt = make(low=-1.0, high=1.0, disturbance=dist, sqp_steps=1)
+            h.append(np.asarray(jax.jit(flt.filter)(flt.init(), obs, u)[2].h_next))
         np.testing.assert_allclose(h[0] - h[1], margin, rtol=1e-4)
 
 
@@ -178,6 +178,6 @@ def test_pets_passes_the_disturbance_bound_to_its_filter():
                          safety=SafetyConfig(filter="cbf", disturbance=d))  # fmt: skip
         pets = PETS(task, cfg, seed=0)
         obs = jnp.asarray(task.observe(jnp.asarray([0.5, 0.2])))
-        _, info = pets._filter(pets.params, pets.elites, obs, None, jnp.zeros(1))
+        _, info = jax.jit(pets._filter)(pets.params, pets.elites, obs, None, jnp.zeros(1))
         h.append(np.asarray(info.h_next))
     assert np.all(h[1] < h[0])  # the next barrier values are lowered by the robust margin

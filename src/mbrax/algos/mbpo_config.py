@@ -140,6 +140,18 @@ def _sac(**kw) -> SACConfig:
     return dataclasses.replace(DEFAULT_SAC, **kw)
 
 
+# the built-ins, CPU-sized (see PRESETS below), one config for both swing-ups
+BUILTIN = MBPOConfig(
+    sac=_sac(hidden=(128, 128), buffer_capacity=50_000),
+    ensemble=CPU_ENSEMBLE,
+    fitting=CPU_FITTING,
+    model_train_freq=200,
+    rollout_batch_size=1000,
+    rollout_schedule=(0, 5, 1, 10),
+    updates_per_step=5,
+    init_steps=400,
+)
+
 PRESETS: dict[str, MBPOConfig] = {
     # the paper's values (Table 1 / the official per-environment configs)
     "hopper": _paper(
@@ -158,26 +170,8 @@ PRESETS: dict[str, MBPOConfig] = {
     # layers of 128 and 5 updates per env step, PETS's ensemble (5 x 128 x 3, the best 4 roll
     # out) refitted for at most 5 epochs after every 200-step episode, two random episodes
     # first, the rollout length growing from 1 to 10 over the first 5 epochs of 1000 steps
-    "cartpole-swingup": MBPOConfig(
-        sac=_sac(hidden=(128, 128), buffer_capacity=50_000),
-        ensemble=CPU_ENSEMBLE,
-        fitting=CPU_FITTING,
-        model_train_freq=200,
-        rollout_batch_size=1000,
-        rollout_schedule=(0, 5, 1, 10),
-        updates_per_step=5,
-        init_steps=400,
-    ),  # fmt: skip
-    "pendulum-swingup": MBPOConfig(
-        sac=_sac(hidden=(128, 128), buffer_capacity=50_000),
-        ensemble=CPU_ENSEMBLE,
-        fitting=CPU_FITTING,
-        model_train_freq=200,
-        rollout_batch_size=1000,
-        rollout_schedule=(0, 5, 1, 10),
-        updates_per_step=5,
-        init_steps=400,
-    ),  # fmt: skip
+    "cartpole-swingup": BUILTIN,
+    "pendulum-swingup": BUILTIN,
 }
 
 __all__ = ["MBPOConfig", "PRESETS"]

@@ -13,10 +13,7 @@ every other flag overrides a field of it.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -29,11 +26,11 @@ from tyro.constructors import ConstructorRegistry
 
 from mbrax.algos.mbpo_config import PRESETS, MBPOConfig
 from mbrax.cli.common import UsageError, _parse, _progress, config_registry, open_run
-from mbrax.cli.sac import eval_points
+from mbrax.cli.sac import SACRecorder, _identity, eval_points, stored_run_args
+from mbrax.cli.sac import _write_metrics as write_metrics
 from mbrax.models.ensemble import ModelConfig
 from mbrax.models.fit import FitConfig
 from mbrax.policies.sac import SACConfig
-from mbrax.runs.runner import RunRecorder
 
 DEFAULT_STEPS = 10_000
 EVAL_EPISODES = 10  # episodes of the deterministic policy at every evaluation
@@ -148,48 +145,21 @@ def _steps(args: MBPOArgs) -> int:
 def _stored_args(run_dir: Path) -> MBPOArgs:
     from mbrax.cli.train import _from_json
 
-    path = run_dir / "config.json"
-    if not path.exists():
-        raise UsageError(f"cannot resume: {path} not found")
-    try:
-        stored = json.loads(path.read_text())
-        if stored.get("algo") != "mbpo":
-            raise UsageError(f"cannot resume {run_dir} with train mbpo: it holds a "
-                             f"'{stored.get('algo')}' run")  # fmt: skip
+    def build(stored):
         run = {k: stored["args"][k] for k in RUN_OPTIONS}
         return MBPOArgs(**run, mbpo=_from_json(MBPOConfig, stored["mbpo"]), out=run_dir)
-    except (AttributeError, KeyError, TypeError, ValueError) as err:
-        raise UsageError(f"cannot resume: {path} is not an mbrax mbpo run config ({err})") from None
 
-
-def _identity(resolved: dict) -> dict:
-    out = json.loads(json.dumps(resolved))
-    out["args"].pop("steps", None)
-    return out
+    return stored_run_args(run_dir, "mbpo", build)
 
 
 def _write_metrics(out: Path, rows: list[dict]) -> None:
-    from mbrax.data.files import write_atomic
-
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=FIELDS, extrasaction="ignore", lineterminator="\r\n")
-    w.writeheader()
-    for row in rows:
-        w.writerow({k: row.get(k, "") for k in FIELDS})
-    write_atomic(out / "metrics.csv", lambda f: f.write(buf.getvalue().encode()))
+    write_metrics(out, rows, FIELDS)
 
 
-class MBPORecorder(RunRecorder):
+class MBPORecorder(SACRecorder):
     """The runner's recorder with MBPO's columns: the metrics first, then the checkpoint."""
 
-    def record(self, row: dict, state, episode: int) -> None:
-        from mbrax.runs.checkpoint import save_tree_checkpoint
-
-        self.rows.append(row)
-        _write_metrics(self.out, self.rows)
-        header = {"config_hash": self.run_hash, "task": self.task, "episode": episode,
-                  "rows": self.rows}  # fmt: skip
-        save_tree_checkpoint(self.out, state, header)
+    fields = FIELDS
 
 
 def make_iterate(mbpo, *, steps: int, every: int, eval_key, recorder: MBPORecorder):

@@ -117,22 +117,33 @@ def eval_points(env_steps: int, steps: int, every: int) -> list[int]:
     return [*range((env_steps // every + 1) * every, steps, every), steps]
 
 
-def _stored_args(run_dir: Path) -> SACArgs:
-    """The arguments of the SAC run saved in ``run_dir``."""
-    from mbrax.cli.train import _from_json
-
+def stored_run_args(run_dir: Path, algo: str, build):
+    """The arguments of the ``train ALGO`` run saved in ``run_dir``: ``build(stored)`` makes
+    them from its config.json; a missing, foreign or broken one is a ``UsageError``."""
     path = run_dir / "config.json"
     if not path.exists():
         raise UsageError(f"cannot resume: {path} not found")
     try:
         stored = json.loads(path.read_text())
-        if stored.get("algo") != "sac":
-            raise UsageError(f"cannot resume {run_dir} with train sac: it holds a "
+        if stored.get("algo") != algo:
+            raise UsageError(f"cannot resume {run_dir} with train {algo}: it holds a "
                              f"'{stored.get('algo')}' run")  # fmt: skip
+        return build(stored)
+    except (AttributeError, KeyError, TypeError, ValueError) as err:
+        raise UsageError(
+            f"cannot resume: {path} is not an mbrax {algo} run config ({err})"
+        ) from None
+
+
+def _stored_args(run_dir: Path) -> SACArgs:
+    """The arguments of the SAC run saved in ``run_dir``."""
+    from mbrax.cli.train import _from_json
+
+    def build(stored):
         run = {k: stored["args"][k] for k in RUN_OPTIONS}
         return SACArgs(**run, sac=_from_json(SACConfig, stored["sac"]), out=run_dir)
-    except (AttributeError, KeyError, TypeError, ValueError) as err:
-        raise UsageError(f"cannot resume: {path} is not an mbrax sac run config ({err})") from None
+
+    return stored_run_args(run_dir, "sac", build)
 
 
 def _identity(resolved: dict) -> dict:
@@ -142,27 +153,30 @@ def _identity(resolved: dict) -> dict:
     return out
 
 
-def _write_metrics(out: Path, rows: list[dict]) -> None:
-    """``metrics.csv`` with exactly ``rows``, written atomically."""
+def _write_metrics(out: Path, rows: list[dict], fields=FIELDS) -> None:
+    """``metrics.csv`` with exactly ``rows`` in the columns ``fields``, written atomically."""
     from mbrax.data.files import write_atomic
 
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=FIELDS, extrasaction="ignore", lineterminator="\r\n")
+    w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore", lineterminator="\r\n")
     w.writeheader()
     for row in rows:
-        w.writerow({k: row.get(k, "") for k in FIELDS})
+        w.writerow({k: row.get(k, "") for k in fields})
     write_atomic(out / "metrics.csv", lambda f: f.write(buf.getvalue().encode()))
 
 
 class SACRecorder(RunRecorder):
-    """The runner's recorder with SAC's columns in ``metrics.csv``: the metrics first, then
-    the checkpoint (a resume rewrites the metrics from the checkpoint's rows)."""
+    """The runner's recorder with fixed columns in ``metrics.csv`` (``fields``: SAC's; MBPO's
+    recorder sets its own): the metrics first, then the checkpoint (a resume rewrites the
+    metrics from the checkpoint's rows)."""
+
+    fields: tuple[str, ...] = FIELDS
 
     def record(self, row: dict, state, episode: int) -> None:
         from mbrax.runs.checkpoint import save_tree_checkpoint
 
         self.rows.append(row)
-        _write_metrics(self.out, self.rows)
+        _write_metrics(self.out, self.rows, self.fields)
         header = {"config_hash": self.run_hash, "task": self.task, "episode": episode,
                   "rows": self.rows}  # fmt: skip
         save_tree_checkpoint(self.out, state, header)

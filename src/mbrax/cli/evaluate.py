@@ -99,8 +99,7 @@ def _recalibrated(model, params, elites, buf, last: int, mode: str):
         return (model, params), f"the model's own ({model.config.recalibrate})"
     if mode == "none" or last < 1:
         return None, None
-    fitted, _ = with_calibration(model, params, None, mode)
-    cal = fit_recalibration(fitted, params, elites, episode_transitions(buf, last - 1))
+    cal = fit_recalibration(model, params, elites, episode_transitions(buf, last - 1), mode)
     return with_calibration(model, params, cal, mode), f"{mode}, fitted on episode {last}"
 
 

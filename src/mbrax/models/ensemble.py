@@ -236,12 +236,14 @@ def _members_batch(model, calibrated, sub, obs, act):
     return jax.vmap(lambda p: jax.vmap(lambda o, a: one(p, o, a)[:2])(obs, act))(sub)
 
 
-def fit_recalibration(model: DynamicsModel, params: EnsembleParams, members, batch) -> Calibration:
-    """The recalibration (``model.config.recalibrate``) of ``params``'s raw predictive, fitted
-    on the held-out transitions ``batch`` (fields ``[T, ...]``), with the member axis."""
+def fit_recalibration(model: DynamicsModel, params: EnsembleParams, members, batch,
+                      mode: str | None = None) -> Calibration:  # fmt: skip
+    """The recalibration ``mode`` (default ``model.config.recalibrate``) of ``params``'s raw
+    predictive, fitted on the held-out transitions ``batch`` (fields ``[T, ...]``), with the
+    member axis."""
     mean, var, _ = predictive(model, params, members, batch.obs, batch.action, calibrated=False)
     cal = calibration.fit_calibration(mean, np.sqrt(np.asarray(var)), batch.next_obs,
-                                      model.config.recalibrate)  # fmt: skip
+                                      mode or model.config.recalibrate)  # fmt: skip
     return calibration.member_axis(cal, model.config.members)
 
 

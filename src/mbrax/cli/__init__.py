@@ -4,6 +4,7 @@
     mbrax train ilqr --task cartpole-swingup --out DIR
     mbrax train sac --task point-mass --steps 20000 --out DIR             (cli/sac.py)
     mbrax train mbpo --task cartpole-swingup --steps 10000 --out DIR      (cli/mbpo.py)
+    mbrax train distill --task cartpole-swingup --teacher oracle --out DIR (cli/distill.py)
     mbrax eval DIR --video;  mbrax diagnose DIR                           (cli/evaluate.py)
     mbrax export DIR --dataset-id ID;  mbrax fit-model --dataset ID ...   (cli/datasets.py)
     mbrax sysid --task cartpole-swingup;  mbrax sysid --data FILE --system cartpole
@@ -21,6 +22,7 @@ import sys
 
 from mbrax.cli.common import UsageError, _parse
 from mbrax.cli.datasets import ExportArgs, FitModelArgs, export_run, fit_model_cmd
+from mbrax.cli.distill import DistillArgs, train_distill
 from mbrax.cli.evaluate import DiagnoseArgs, EvalArgs, diagnose_run, eval_run
 from mbrax.cli.ilqr import ILQRArgs, train_ilqr
 from mbrax.cli.mbpo import MBPOArgs, train_mbpo
@@ -30,7 +32,7 @@ from mbrax.cli.sysid import SysidArgs, sysid_cmd
 from mbrax.cli.train import TrainArgs, train
 from mbrax.runs.runner import RunStopped
 
-ALGOS = ("pets", "ilqr", "pilco", "sac", "mbpo")  # the verbs of `mbrax train`
+ALGOS = ("pets", "ilqr", "pilco", "sac", "mbpo", "distill")  # the verbs of `mbrax train`
 
 
 def list_tasks() -> None:
@@ -97,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
             if algo == "sac":
                 train_sac(_parse(SACArgs, rest[1:], prog="mbrax train sac"))
                 return 0
+            if algo == "distill":
+                train_distill(_parse(DistillArgs, rest[1:], prog="mbrax train distill"))
+                return 0
             if algo == "mbpo":
                 from mbrax.cli.mbpo import parse_args
 
@@ -124,6 +129,7 @@ def entrypoint() -> None:
 __all__ = [
     "ALGOS",
     "DiagnoseArgs",
+    "DistillArgs",
     "EvalArgs",
     "ExportArgs",
     "FitModelArgs",
@@ -142,6 +148,7 @@ __all__ = [
     "main",
     "sysid_cmd",
     "train",
+    "train_distill",
     "train_ilqr",
     "train_mbpo",
     "train_sac",

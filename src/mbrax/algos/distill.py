@@ -41,6 +41,7 @@ from mbrax.policies.imitation import (
     Student,
     fit_student,
     imitation_loss,
+    size_bucket,
     student_actor,
     student_init,
     with_normalizer,
@@ -104,6 +105,12 @@ def ilqr_teacher(task: Task, horizon: int, iterations: int) -> Teacher:
     return Teacher(make, (), "ilqr")
 
 
+def dataset_capacity(cfg: DistillConfig, spec, iterations: int) -> int:
+    """The aggregated dataset's capacity for ``iterations``: their states, padded to a
+    :func:`~mbrax.policies.imitation.size_bucket` (so a fit's view of it never depends on it)."""
+    return size_bucket(iterations * cfg.rollouts * spec.episode_len)
+
+
 def mixture_actor(teacher: acting.Actor, student: Student, beta) -> acting.Actor:
     """DAgger's behaviour policy: the teacher plans at every step (its action is the label);
     the executed action is the teacher's with probability ``beta``, the student's otherwise.
@@ -131,7 +138,8 @@ class DistillState(NamedTuple):
 
 class Distill:
     """DAgger on one pure-JAX task: pure functions of :class:`DistillState`. ``iterations``
-    sizes the aggregated dataset (``iterations x rollouts x episode_len`` states)."""
+    sizes the aggregated dataset (``iterations x rollouts x episode_len`` states, padded:
+    :func:`dataset_capacity`)."""
 
     def __init__(self, task: Task, cfg: DistillConfig, teacher: Teacher | None = None, *,
                  iterations: int = 10):  # fmt: skip
@@ -148,7 +156,7 @@ class Distill:
             else:
                 raise ValueError("teacher pets is built from its run: pass it as teacher=")
         self.teacher = teacher
-        self.capacity = iterations * cfg.rollouts * task.spec.episode_len
+        self.capacity = dataset_capacity(cfg, task.spec, iterations)
         self.tx = optax.adam(cfg.learning_rate)
         self.collect_fn = jax.jit(self._collect)
         self.train_fn = jax.jit(self._train)
@@ -189,15 +197,22 @@ class Distill:
         labels = np.asarray(eps.extras[0]).reshape(valid.shape[0], -1)[valid]
         return buffer_add(data, jax.tree.map(jnp.asarray, trs._replace(action=labels)))
 
-    def _train(self, student, opt, data: ReplayBuffer, key):
-        w = (jnp.arange(data.capacity) < data.size).astype(jnp.float32)
-        before = imitation_loss(student, data.data.obs, data.data.action, w)
-        student = with_normalizer(student, data.data.obs, w)
-        student, opt, _ = fit_student(student, opt, self.tx, data.data.obs, data.data.action, w,
-                                      key, steps=self.cfg.fit_steps,
+    def _train(self, student, opt, obs, actions, size, key):
+        w = (jnp.arange(obs.shape[0]) < size).astype(jnp.float32)
+        before = imitation_loss(student, obs, actions, w)
+        student = with_normalizer(student, obs, w)
+        student, opt, _ = fit_student(student, opt, self.tx, obs, actions, size, key,
+                                      steps=self.cfg.fit_steps,
                                       batch_size=self.cfg.batch_size)  # fmt: skip
-        after = imitation_loss(student, data.data.obs, data.data.action, w)
+        after = imitation_loss(student, obs, actions, w)
         return student, opt, before, after
+
+    def train(self, student: Student, opt, data: ReplayBuffer, key: PRNGKey):
+        """The student fitted on the dataset: ``(student, opt, loss_before, loss_after)``. It
+        sees the first :func:`size_bucket` rows (compiled once per bucket)."""
+        n = int(data.size)
+        view = jax.tree.map(lambda a: a[: size_bucket(n)], data.data)
+        return self.train_fn(student, opt, view.obs, view.action, jnp.int32(n), key)
 
     def iterate(self, state: DistillState) -> tuple[DistillState, dict]:
         """One DAgger iteration as a function of the state: collect with the mixture, label,
@@ -212,7 +227,7 @@ class Distill:
         data = self.aggregate(state.data, eps)
         t1 = time.perf_counter()
         student, opt, before, after = jax.block_until_ready(
-            self.train_fn(state.student, state.opt, data, k_fit)
+            self.train(state.student, state.opt, data, k_fit)
         )
         fit_s = time.perf_counter() - t1
         valid = np.asarray(eps.valid)
@@ -288,5 +303,5 @@ def _call_ms(task: Task, make, params, key, calls: int) -> float:
     return 1e3 * float(np.median(times))
 
 
-__all__ = ["Distill", "DistillConfig", "DistillState", "Teacher", "ilqr_teacher",
-           "mixture_actor", "oracle_teacher"]  # fmt: skip
+__all__ = ["Distill", "DistillConfig", "DistillState", "Teacher", "dataset_capacity",
+           "ilqr_teacher", "mixture_actor", "oracle_teacher"]  # fmt: skip

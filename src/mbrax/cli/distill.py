@@ -183,7 +183,7 @@ def train_distill(args: DistillArgs) -> Path:
     """Run one distillation (or continue one with ``--resume``); returns the run directory."""
     import jax
 
-    from mbrax.algos.distill import Distill
+    from mbrax.algos.distill import Distill, dataset_capacity
     from mbrax.data.buffer import buffer_grow, buffer_init
     from mbrax.data.files import write_atomic
     from mbrax.runs.rundir import plot_learning_curve, to_jsonable
@@ -225,7 +225,7 @@ def train_distill(args: DistillArgs) -> Path:
             raise UsageError(f"cannot resume {out}: the model of its teacher run "
                              f"{cfg.teacher_run} changed since it started")  # fmt: skip
         spec = task.spec  # the dataset holds the iterations the run was started with
-        capacity = started_with * cfg.rollouts * spec.episode_len
+        capacity = dataset_capacity(cfg, spec, started_with)
         like = state._replace(data=buffer_init(capacity, spec.obs_dim, spec.act_dim))
 
     def adopt(restored, header):
@@ -269,7 +269,7 @@ def train_distill(args: DistillArgs) -> Path:
     write_atomic(out / "summary.json", lambda f: f.write(json.dumps(s, indent=2).encode()))
     print(f"done in {time.perf_counter() - t_start:.0f} s; {rows[-1]['labels']} teacher labels, "
           f"student return {s['student_return']:.1f}")  # fmt: skip
-    if "teacher_return" in s:
+    if s.get("teacher_return", 0) > 0:
         print(f"teacher return {s['teacher_return']:.1f}: the student has "
               f"{100 * s['return_ratio']:.0f}% of it")  # fmt: skip
     print(f"per control step: teacher {s['teacher_episode_ms']:.3g} ms, student "

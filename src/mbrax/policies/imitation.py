@@ -9,8 +9,9 @@ student of distilled MPC (DAgger, ``algos.distill``) and the policy of guided po
   under ``stop_gradient``, and :func:`with_normalizer` sets the normaliser from the data.
 * The imitation loss: the weighted mean over the data of the squared error in box units,
   ``sum_i ((a_i - a*_i) / s_i)^2`` (a weight per example: a mask, or GPS's weights).
-* :func:`fit_student`: ``steps`` Adam steps on minibatches drawn from the data in proportion to
-  the weights, one ``lax.scan`` (jit it; shapes are static, so new data never recompiles).
+* :func:`fit_student`: ``steps`` Adam steps on minibatches drawn from the valid rows, one
+  ``lax.scan``; jit it on the data padded to :func:`size_bucket` rows, so it compiles once per
+  bucket and its numbers depend on the data only, not on the capacity of the buffer.
 """
 
 from __future__ import annotations
@@ -67,18 +68,18 @@ def imitation_loss(student: Student, obs: Array, actions: Array, weights: Array)
 
 
 def fit_student(student: Student, opt_state, tx: optax.GradientTransformation, obs: Array,
-                actions: Array, weights: Array, key: PRNGKey, *, steps: int,
+                actions: Array, size: Array, key: PRNGKey, *, steps: int,
                 batch_size: int):  # fmt: skip
-    """``steps`` Adam steps of the imitation loss on minibatches of ``batch_size`` drawn (with
-    replacement) in proportion to ``weights``. Returns ``(student, opt_state, losses[steps])``,
-    each loss that of its minibatch before the step."""
-    p = weights.astype(jnp.float32)
-    p = p / jnp.maximum(jnp.sum(p), 1e-12)
+    """``steps`` Adam steps of the imitation loss on minibatches of ``batch_size`` drawn
+    uniformly (with replacement) from the first ``size`` rows of ``obs[N, D]``,
+    ``actions[N, A]`` (the rest is padding: the draws depend on ``size`` only, not on ``N``).
+    Returns ``(student, opt_state, losses[steps])``, each loss that of its minibatch before
+    the step."""
     ones = jnp.ones((batch_size,), jnp.float32)
 
     def step(carry, k):
         student, opt_state = carry
-        idx = jax.random.choice(k, obs.shape[0], (batch_size,), p=p)
+        idx = jax.random.randint(k, (batch_size,), 0, jnp.maximum(size, 1))
         loss, grads = jax.value_and_grad(imitation_loss)(student, obs[idx], actions[idx], ones)
         updates, opt_state = tx.update(grads, opt_state, student)
         return (optax.apply_updates(student, updates), opt_state), loss
@@ -86,6 +87,13 @@ def fit_student(student: Student, opt_state, tx: optax.GradientTransformation, o
     (student, opt_state), losses = jax.lax.scan(step, (student, opt_state),
                                                 jax.random.split(key, steps))  # fmt: skip
     return student, opt_state, losses
+
+
+def size_bucket(n: int, smallest: int = 256) -> int:
+    """The padded length for ``n`` rows: the next power of two, at least ``smallest``. A fit on
+    the first ``size_bucket(n)`` rows of a fixed-capacity dataset compiles once per bucket and
+    gives the same numbers whatever the capacity."""
+    return max(smallest, 1 << max(int(n) - 1, 0).bit_length())
 
 
 def student_actor(student: Student) -> acting.Actor:
@@ -97,6 +105,7 @@ __all__ = [
     "Student",
     "fit_student",
     "imitation_loss",
+    "size_bucket",
     "student_actor",
     "student_init",
     "with_normalizer",

@@ -2,31 +2,35 @@
 
 from __future__ import annotations
 
-from mbrax.tasks.base import Task, TaskState, make_task, rk4
+from mbrax.tasks.base import Measurement, Task, TaskState, make_task, partially_observed, rk4
 from mbrax.tasks.car import car_obstacles
 from mbrax.tasks.cartpole import cartpole_swingup
 from mbrax.tasks.cartpole_track import cartpole_track, cartpole_track_terminal
 from mbrax.tasks.disturbances import Disturbance, disturbed, parse_disturbance
 from mbrax.tasks.pendulum import pendulum_swingup
 from mbrax.tasks.rally import rally_task
-from mbrax.tasks.registry import BUILTIN_TASKS, OBS_MODES
+from mbrax.tasks.registry import BUILTIN_TASKS, OBS_MODES, observed
 from mbrax.tasks.registry import make as _make
 from mbrax.tasks.wall import wall_task
 
 
 def make(name: str, *, obs: str = "state", disturbance=None, **options) -> Task:
     """:func:`mbrax.tasks.registry.make`, then ``disturbance`` added (``disturbed``): a
-    :class:`Disturbance`, its text form (``parse_disturbance``) or a sequence of either."""
-    task = _make(name, obs=obs, **options)
+    :class:`Disturbance`, its text form (``parse_disturbance``) or a sequence of either. A
+    partially observed task (``obs="positions"``) is measured after the disturbance."""
     if disturbance is None:
-        return task
+        return _make(name, obs=obs, **options)
+    noise = options.pop("obs_noise", 0.0) if obs != "state" else None
+    task = _make(name, obs="state" if noise is not None else obs, **options)
     ds = [disturbance] if isinstance(disturbance, str | Disturbance) else list(disturbance)
-    return disturbed(task, *(parse_disturbance(d) if isinstance(d, str) else d for d in ds))
+    task = disturbed(task, *(parse_disturbance(d) if isinstance(d, str) else d for d in ds))
+    return task if noise is None else observed(task, obs, noise)  # measured last
 
 
 __all__ = [
     "BUILTIN_TASKS",
     "Disturbance",
+    "Measurement",
     "OBS_MODES",
     "Task",
     "TaskState",
@@ -37,7 +41,9 @@ __all__ = [
     "disturbed",
     "make",
     "make_task",
+    "observed",
     "parse_disturbance",
+    "partially_observed",
     "pendulum_swingup",
     "rally_task",
     "rk4",

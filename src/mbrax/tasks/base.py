@@ -19,6 +19,13 @@ class TaskState(NamedTuple):
     t: Array  # int32 step counter
 
 
+class Measurement(NamedTuple):
+    """A measurement function of a task's physical state: ``y = g(x) + noise``."""
+
+    g: Callable[[Array], Array]  # x[S] -> y[M], noise-free
+    angles: tuple[int, ...] = ()  # the components of y that are angles (read in [-pi, pi))
+
+
 class Task(NamedTuple):
     """A pure-JAX task: every function is jit- and vmap-able.
 
@@ -42,6 +49,15 @@ class Task(NamedTuple):
     ``ilqr_cost(x[S], u[A], weights) -> []``, a quadratic cost towards the goal on the physical
     state for iLQR, with ``weights`` a mapping of ``position``, ``angle``, ``velocity`` and
     ``action`` (those that apply; None: no iLQR cost).
+
+    Partial observation: ``angles``, the components of the physical state that are angles;
+    ``positions``, the :class:`Measurement` of the positions and angles only (None: the task
+    has none); ``measurement``, the one in force (set by :func:`partially_observed`, ``obs``
+    of ``tasks.make``): then ``reset`` and ``step`` return ``y = g(x) + obs_noise N(0, I)``, of
+    the measurement's size, instead of the observation ``observe(x)`` (of ``spec.obs_dim``,
+    the size rewards, models and planners work on). ``process_noise`` and ``obs_noise`` are the
+    stds the task draws its noises with (what an estimator assumes); ``prior`` the mean and the
+    std per component of the reset's physical state (tuples: a task is hashable).
     """
 
     spec: TaskSpec
@@ -58,6 +74,12 @@ class Task(NamedTuple):
     barrier: Callable[[Array], Array] | None = None
     pilco_problem: Callable[[float], dict] | None = None
     ilqr_cost: Callable[[Array, Array, Mapping[str, float]], Array] | None = None
+    angles: tuple[int, ...] = ()
+    positions: Measurement | None = None
+    measurement: Measurement | None = None
+    process_noise: float = 0.0
+    obs_noise: float = 0.0
+    prior: tuple[tuple[float, ...], tuple[float, ...]] | None = None
 
 
 def rk4(
@@ -111,6 +133,9 @@ def make_task(
     barrier: Callable[[Array], Array] | None = None,
     pilco_problem: Callable[[float], dict] | None = None,
     ilqr_cost: Callable[[Array, Array, Mapping[str, float]], Array] | None = None,
+    angles: tuple[int, ...] = (),
+    positions: Measurement | None = None,
+    prior: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
 ) -> Task:
     """Assemble a :class:`Task` from its physics.
 
@@ -166,4 +191,34 @@ def make_task(
         barrier=barrier,
         pilco_problem=pilco_problem,
         ilqr_cost=ilqr_cost,
+        angles=tuple(angles),
+        positions=positions,
+        process_noise=float(process_noise),
+        obs_noise=float(obs_noise),
+        prior=prior,
     )
+
+
+def partially_observed(task: Task, measurement: Measurement, obs_noise: float = 0.0) -> Task:
+    """``task`` observed through ``measurement``: ``reset`` and ``step`` return
+    ``g(x) + obs_noise N(0, I)`` instead of their observation (whose own noise is then unused:
+    build ``task`` without). The reward and termination stay those of the true state."""
+    inner_reset, inner_step = task.reset, task.step
+
+    def measure(x, key):
+        y = measurement.g(x)
+        if obs_noise > 0.0:
+            key = jax.random.fold_in(key, 0x9E5)
+            y = y + obs_noise * jax.random.normal(key, y.shape, y.dtype)
+        return y
+
+    def reset(key):
+        state, _ = inner_reset(key)
+        return state, measure(state.x, key)
+
+    def step(state: TaskState, action: Array):
+        state2, _, r, done = inner_step(state, action)
+        return state2, measure(state2.x, state.key), r, done
+
+    return task._replace(reset=reset, step=step, measurement=measurement,
+                         obs_noise=float(obs_noise))  # fmt: skip

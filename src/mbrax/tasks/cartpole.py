@@ -18,7 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mbrax.tasks.base import Task, make_task, rk4
+from mbrax.tasks.base import Measurement, Task, make_task, rk4
 from mbrax.types import TaskSpec
 
 CART_MASS = 0.5
@@ -57,6 +57,14 @@ def cartpole_observe(x):
 def cartpole_state(obs):
     """The physical state [p, v, theta, omega] of an observation (theta in (-pi, pi])."""
     return jnp.stack([obs[0], obs[1], jnp.arctan2(obs[2], obs[3]), obs[4]])
+
+
+def _wrap(a):
+    return jnp.mod(a + jnp.pi, 2.0 * jnp.pi) - jnp.pi
+
+
+# what an encoder pair reads: the cart position and the pole angle in [-pi, pi)
+CARTPOLE_POSITIONS = Measurement(lambda x: jnp.stack([x[0], _wrap(x[2])]), angles=(1,))
 
 
 def cartpole_tip(obs):
@@ -130,4 +138,7 @@ def cartpole_swingup(
         noise_scale=_velocity_noise if heteroskedastic else None,
         pilco_problem=cartpole_pilco_problem,
         ilqr_cost=cartpole_ilqr_cost,
+        angles=(2,),
+        positions=CARTPOLE_POSITIONS,
+        prior=((0.0,) * 4, (init_noise,) * 4),
     )

@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mbrax.tasks.base import Task, make_task, rk4
+from mbrax.tasks.base import Measurement, Task, make_task, rk4
 from mbrax.types import TaskSpec
 
 MASS = 1.0
@@ -38,6 +38,12 @@ def pendulum_observe(x):
 def pendulum_state(obs):
     """The physical state [theta, omega] of an observation (theta in (-pi, pi])."""
     return jnp.stack([jnp.arctan2(obs[0], obs[1]), obs[2]])
+
+
+# what an encoder reads: the angle in [-pi, pi)
+PENDULUM_POSITIONS = Measurement(
+    lambda x: jnp.mod(x[:1] + jnp.pi, 2.0 * jnp.pi) - jnp.pi, angles=(0,)
+)
 
 
 def pendulum_reward(obs, action, next_obs):
@@ -92,4 +98,7 @@ def pendulum_swingup(
         obs_noise=obs_noise,
         noise_scale=_velocity_noise if heteroskedastic else None,
         ilqr_cost=pendulum_ilqr_cost,
+        angles=(0,),
+        positions=PENDULUM_POSITIONS,
+        prior=((0.0,) * 2, (init_noise,) * 2),
     )

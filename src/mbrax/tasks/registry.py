@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from mbrax.tasks.base import Task
+from mbrax.tasks.base import Task, partially_observed
 from mbrax.tasks.car import car_obstacles
 from mbrax.tasks.cartpole import cartpole_swingup
 from mbrax.tasks.cartpole_track import cartpole_track, cartpole_track_terminal
@@ -25,15 +25,17 @@ BUILTIN_TASKS = {
 }
 
 
-# What an agent may observe of a built-in task: the state vector today; positions and pixels
-# join with the tasks and models that need them.
-OBS_MODES = ("state",)
+# What an agent may observe of a built-in task: the state vector, or the measurement of its
+# positions and angles only (the tasks with a ``positions`` field: cartpole-swingup,
+# pendulum-swingup, wall); pixels join with the models that need them.
+OBS_MODES = ("state", "positions")
 
 
 def make(name: str, *, obs: str = "state", **options) -> Task:
     """Build a built-in pure-JAX task by name (see :data:`BUILTIN_TASKS`) observed as ``obs``
     (see :data:`OBS_MODES`). ``options`` go to the task's factory: process_noise, obs_noise,
-    heteroskedastic for every task, dt and episode_len for some."""
+    heteroskedastic for every task, dt and episode_len for some. With ``obs="positions"``,
+    ``obs_noise`` is the std of the measurement noise."""
     if name not in BUILTIN_TASKS:
         raise ValueError(
             f"unknown task '{name}'; built-in tasks: {', '.join(sorted(BUILTIN_TASKS))}"
@@ -41,4 +43,20 @@ def make(name: str, *, obs: str = "state", **options) -> Task:
     if obs not in OBS_MODES:
         raise ValueError(f"unknown observation mode '{obs}'; {name} observes: "
                          f"{', '.join(OBS_MODES)}")  # fmt: skip
-    return BUILTIN_TASKS[name](**options)
+    if obs == "state":
+        return BUILTIN_TASKS[name](**options)
+    noise = options.pop("obs_noise", 0.0)
+    return observed(BUILTIN_TASKS[name](**options), obs, noise)
+
+
+def observed(task: Task, obs: str, obs_noise: float = 0.0) -> Task:
+    """``task`` (built with noise-free observations) observed as ``obs`` with measurement
+    noise of std ``obs_noise``."""
+    if obs == "state":
+        raise ValueError("observed() takes a measurement mode; 'state' is the task itself")
+    measurement = getattr(task, obs, None)
+    if measurement is None:
+        with_it = sorted(n for n, f in BUILTIN_TASKS.items() if getattr(f(), obs) is not None)
+        raise ValueError(f"'{task.spec.name}' has no '{obs}' measurement; tasks with one: "
+                         f"{', '.join(with_it)}")  # fmt: skip
+    return partially_observed(task, measurement, obs_noise)

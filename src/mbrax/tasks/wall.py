@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from mbrax.tasks.barriers import braking_barrier
-from mbrax.tasks.base import Task, make_task
+from mbrax.tasks.base import Measurement, Task, make_task
 from mbrax.types import Array, TaskSpec
 
 GOAL = 0.5
@@ -36,6 +36,9 @@ def wall_reward(obs, action, next_obs):
 def wall_barrier(obs: Array, a_brake: float = WALL_A_BRAKE) -> Array:
     """h[1] for the wall task: the braking distance at ``a_brake`` is kept from the wall."""
     return braking_barrier(obs[0], obs[1], WALL - EPS, a_brake)[None]
+
+
+WALL_POSITIONS = Measurement(lambda x: x[:1])  # the position only
 
 
 def wall_task(
@@ -69,4 +72,6 @@ def wall_task(
         noise_scale=(lambda x: jnp.array([0.0, 1.0]) * jnp.abs(x[1])) if heteroskedastic else None,
         constraints=wall_constraints,
         barrier=wall_barrier,
+        positions=WALL_POSITIONS,
+        prior=((-1.0, 0.0), (init_noise,) * 2),
     )

@@ -49,6 +49,7 @@ from mbrax.data.buffer import (
     episode_transitions,
     valid_mask,
 )
+from mbrax.estimation.acting import build_estimator, estimated_transitions, estimating_actor
 from mbrax.models.base import one_step_error
 from mbrax.models.build import build_model
 from mbrax.models.ensemble import EnsembleParams, fit_recalibration
@@ -119,6 +120,8 @@ class PETS:
                 )
             self.barrier = task_barrier(task)
         self._compiled: dict[str, Callable] = {}
+        self.estimator = build_estimator(task, cfg.estimator,
+                                         particles=cfg.estimator_particles)  # fmt: skip
 
     # -- pieces ------------------------------------------------------------------------------
 
@@ -161,7 +164,12 @@ class PETS:
 
     def actor(self, params, members, random_actions: bool, support=None) -> Actor:
         """The acting policy of an episode: uniform random actions, or MPC through the model
-        (then the safety filter). Its extras are the filter's (active, infeasible) flags."""
+        (then the safety filter). Its extras are the filter's (active, infeasible) flags; with
+        an estimator, it acts on the belief's mean and its extras are (those, the estimate)."""
+        act = self._actor(params, members, random_actions, support)
+        return act if self.estimator is None else estimating_actor(act, self.estimator, self.task)
+
+    def _actor(self, params, members, random_actions: bool, support=None) -> Actor:
         planner, spec, safe = self.planner, self.spec, self.safe
         none = jnp.zeros((), bool)
         if random_actions:
@@ -233,10 +241,13 @@ class PETS:
             run = self._jax_episode_fn(random_actions)
             ep = run(self.params, self.elites, k_ep, jnp.int32(self.episode), self.support())
             trs = self._keep_finite(acting.check_finite, ep.kept(), self.episode)
+            extras = ep.extras
+            if self.estimator is not None:  # the model learns from the estimates
+                extras, trs = extras[0], estimated_transitions(self.task, trs, extras[1].mean)
             if self.task.constraints is not None:  # a task with constraints reports them
                 n = trs.obs.shape[0]
                 if self.safe:
-                    active, infeasible = (np.asarray(a)[:n] for a in ep.extras)
+                    active, infeasible = (np.asarray(a)[:n] for a in extras)
                 else:
                     active = infeasible = np.zeros(n, bool)
                 safety = safety_metrics(self._true_h_min(ep.x[1 : n + 1]), active, infeasible)

@@ -66,6 +66,12 @@ class PETSConfig:
     physics_params: str | None = None
     """model physics: the parameter file `mbrax sysid --out FILE` saved (None: the true
     ones)"""
+    estimator: Literal["none", "ekf", "ukf", "pf"] = "none"
+    """on a partially observed task (--obs positions): the filter of its state from the
+    measurements, through the task's physics; the planner, the safety filter and the model's
+    data take its mean (none: act on the observation)"""
+    estimator_particles: int = 1000
+    """estimator pf: the particles"""
 
     def __post_init__(self):
         if self.model == "learned":  # the name before GPs and physics models could be planned
@@ -92,6 +98,9 @@ class PETSConfig:
             raise ValueError(f"support cost must be >= 0, got {self.support_cost}")
         if self.gp_points <= 0:
             raise ValueError(f"gp points must be positive, got {self.gp_points}")
+        if self.estimator_particles < 1:
+            raise ValueError(f"estimator particles must be positive, got "
+                             f"{self.estimator_particles}")  # fmt: skip
         if self.physics_params is not None and self.model != "physics":
             raise ValueError("physics params are for the physics model (model='physics')")
         if self.model != "ensemble" and (self.ensemble.recalibrate != "none"

@@ -60,9 +60,9 @@ class TrainArgs:
     """built-in task (see `mbrax tasks`) or a Gymnasium id with a registered reward"""
     seed: int = 0
     """the run's random seed: the same seed gives the same run"""
-    obs: Literal["state"] = "state"
-    """what the agent observes: the task's state vector (positions and pixels join with the
-    tasks and models that need them)"""
+    obs: Literal["state", "positions"] = "state"
+    """what the agent observes: the task's state vector, or its positions and angles only
+    (cartpole-swingup, pendulum-swingup, wall; with --obs-noise > 0 and an --estimator)"""
     episodes: int | None = None
     """real episodes, the random seed episodes included (default 15); with --resume, continue
     the run up to this many (more than it was started with extends it)"""
@@ -77,7 +77,8 @@ class TrainArgs:
     process_noise: float = 0.0
     """std of the noise added to the state at every step (built-in tasks)"""
     obs_noise: float = 0.0
-    """std of the noise on the observations (built-in tasks)"""
+    """std of the noise on the observations, or on the measurements with --obs positions
+    (built-in tasks)"""
     heteroskedastic: bool = False
     """process noise on the velocities that grows with the angular speed (built-in tasks)"""
     quiet: bool = False
@@ -100,9 +101,12 @@ def _make_task(args: TrainArgs):
     from mbrax import tasks
 
     if args.task in tasks.BUILTIN_TASKS:
-        return tasks.make(args.task, obs=args.obs, process_noise=args.process_noise,
-                          obs_noise=args.obs_noise,
-                          heteroskedastic=args.heteroskedastic)  # fmt: skip
+        try:
+            return tasks.make(args.task, obs=args.obs, process_noise=args.process_noise,
+                              obs_noise=args.obs_noise,
+                              heteroskedastic=args.heteroskedastic)  # fmt: skip
+        except ValueError as err:  # a task without the measurement asked for
+            raise UsageError(str(err)) from None
     if args.process_noise or args.obs_noise or args.heteroskedastic:
         raise UsageError("--process-noise, --obs-noise and --heteroskedastic apply to built-in "
                          "tasks only")  # fmt: skip

@@ -168,7 +168,9 @@ def test_every_training_command_takes_the_observation_mode():
     verbs = ((TrainArgs, "pets"), (ILQRArgs, "ilqr"), (PILCOArgs, "pilco"), (SACArgs, "sac"))
     for cls, verb in verbs:
         assert _parse(cls, ["--obs", "state"], prog=f"mbrax train {verb}").obs == "state"
-    assert tasks.OBS_MODES == ("state",)
+    assert tasks.OBS_MODES == ("state", "positions")
+    args = _parse(TrainArgs, ["--obs", "positions", "--estimator", "ukf"], prog="mbrax train pets")
+    assert args.obs == "positions" and _pets_config(args).estimator == "ukf"
     with pytest.raises(ValueError, match="unknown observation mode 'pixels'"):
         tasks.make("pendulum-swingup", obs="pixels")
 

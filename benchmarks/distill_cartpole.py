@@ -133,22 +133,25 @@ def report(out: Path, seeds: list[int], teacher: str, command: str, flags, loads
     md = f"""## Distilled MPC on cartpole-swingup (DAgger)
 
 Machine: {machine()}{busy}. Date: {time.strftime("%Y-%m-%d")}. Command: `{command}`.
+
 Teacher: {what}; 160 candidates, 3 iterations, horizon 25. Student: `mbrax train distill
-{" ".join(flags)}`, a tanh-bounded MLP fitted (warm-started Adam, squared error in action units)
-on every state its rollouts visited, labelled by the teacher; the rollouts execute the teacher's
-action with probability beta (1 in the first iteration, halved every iteration). Returns: the
+{" ".join(flags)}`: a tanh-bounded MLP fitted (warm-started Adam, squared error in action
+units) on every state its rollouts visited, labelled by the teacher. The rollouts execute the
+teacher's action with probability beta (1 in the first iteration, halved every iteration), the
+student's otherwise, with Gaussian noise on the executed action (DART). Returns: the
 deterministic student over 10 episodes after each iteration; the teacher alone from the same
 10 start states.
 
 {chr(10).join(lines)}
 
-- Return: student {med("student_return"):.1f} against teacher {med("teacher_return"):.1f} =
-  **{100 * ret_ratio:.1f}%** (target {100 * RETURN_TARGET:.0f}%: {ret_met}{miss}); {per_seed}.
-- Compute per control step (one compiled episode over its steps): teacher
-  {med("teacher_episode_ms"):.3g} ms, student {1e3 * med("student_episode_ms"):.3g} us =
-  **1/{1 / comp_ratio:.0f}** (target 1/100: {met(comp_ratio <= COMPUTE_TARGET)}). One jitted action
-  called from Python: teacher {med("teacher_call_ms"):.3g} ms, student
-  {1e3 * med("student_call_ms"):.3g} us (1/{1 / call_ratio:.0f}; the student's is dispatch).
+- Return after the last iteration: student {med("student_return"):.1f} against teacher \
+{med("teacher_return"):.1f} = **{100 * ret_ratio:.1f}%** (target {100 * RETURN_TARGET:.0f}%: \
+{ret_met}{miss}); {per_seed}.
+- Compute per control step (one compiled episode over its steps, after compile): teacher \
+{med("teacher_episode_ms"):.3g} ms, student {1e3 * med("student_episode_ms"):.3g} us = \
+**1/{1 / comp_ratio:.0f}** (target 1/100: {met(comp_ratio <= COMPUTE_TARGET)}). One jitted \
+action called from Python: teacher {med("teacher_call_ms"):.3g} ms, student \
+{1e3 * med("student_call_ms"):.3g} us (1/{1 / call_ratio:.0f}: the student's is dispatch).
 - Teacher labels (planner calls) in all: {int(first[-1]["labels"])} per seed.
 """
     update_section(f"distill_cartpole_{teacher}", md)
@@ -163,12 +166,13 @@ def cli() -> None:
     ap.add_argument("--rollouts", type=int, default=8)
     ap.add_argument("--hidden", type=int, nargs="+", default=[128, 128])
     ap.add_argument("--fit-steps", type=int, default=2000)
+    ap.add_argument("--noise", type=float, default=0.2, help="action noise of the rollouts")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/distill_cartpole"))
     a = ap.parse_args()
     command = ".venv/bin/python benchmarks/distill_cartpole.py " + " ".join(sys.argv[1:])
     a.out.mkdir(parents=True, exist_ok=True)
     flags = ["--rollouts", str(a.rollouts), "--hidden", *map(str, a.hidden), "--fit-steps",
-             str(a.fit_steps)]  # fmt: skip
+             str(a.fit_steps), "--noise", str(a.noise)]  # fmt: skip
     loads = []
     for sd in a.seeds:
         seed_flags = list(flags)

@@ -30,7 +30,7 @@ def feedback(obs):
 FEEDBACK = Teacher(lambda p: acting.actor(lambda s, k, obs, ts: (feedback(obs), s, ())), (),
                    "feedback")  # fmt: skip
 SMALL = DistillConfig(rollouts=3, hidden=(16, 16), batch_size=64, fit_steps=300,
-                      learning_rate=3e-3)  # fmt: skip
+                      learning_rate=3e-3, noise=0.0)  # fmt: skip
 
 
 def point_mass():

@@ -33,12 +33,13 @@ import numpy as np
 import optax
 
 from mbrax import acting
-from mbrax.algos.distill_config import DistillConfig
+from mbrax.algos.distill_config import ILQR_FINAL_WEIGHT, ILQR_WEIGHTS, DistillConfig
 from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init
 from mbrax.planners import ilqr_mpc
 from mbrax.planners.config import build_planner
 from mbrax.policies.imitation import (
     Student,
+    evaluate_student,
     fit_student,
     imitation_loss,
     size_bucket,
@@ -49,10 +50,6 @@ from mbrax.policies.imitation import (
 from mbrax.rollout import oracle_objective
 from mbrax.tasks.base import Task
 from mbrax.types import Array, PRNGKey, PyTree
-
-# teacher ilqr: the weights of the task's iLQR cost (those of `mbrax train ilqr`'s defaults)
-ILQR_WEIGHTS = {"position": 0.5, "angle": 1.0, "velocity": 0.05, "action": 0.01}
-ILQR_FINAL_WEIGHT = 10.0
 
 
 class Teacher(NamedTuple):
@@ -111,16 +108,20 @@ def dataset_capacity(cfg: DistillConfig, spec, iterations: int) -> int:
     return size_bucket(iterations * cfg.rollouts * spec.episode_len)
 
 
-def mixture_actor(teacher: acting.Actor, student: Student, beta) -> acting.Actor:
+def mixture_actor(teacher: acting.Actor, student: Student, beta, noise=0.0) -> acting.Actor:
     """DAgger's behaviour policy: the teacher plans at every step (its action is the label);
-    the executed action is the teacher's with probability ``beta``, the student's otherwise.
-    Extras: ``(label[A], teacher_acted[])``."""
+    the executed action is the teacher's with probability ``beta``, the student's otherwise,
+    plus Gaussian noise of std ``noise`` box widths / 2, clipped to the box. Extras:
+    ``(label[A], teacher_acted[])``."""
 
     def act(tstate, key, obs, task_state):
-        k_teacher, k_mix = jax.random.split(key)
+        k_teacher, k_mix, k_noise = jax.random.split(key, 3)
         label, tstate, _ = teacher.act(tstate, k_teacher, obs, task_state)
         use = jax.random.uniform(k_mix) < beta
-        return jnp.where(use, label, student(obs)), tstate, (label, use)
+        a = jnp.where(use, label, student(obs))
+        a = a + noise * student.scale * jax.random.normal(k_noise, a.shape, a.dtype)
+        low, high = student.centre - student.scale, student.centre + student.scale
+        return jnp.clip(a, low, high), tstate, (label, use)
 
     return acting.Actor(teacher.init, act)
 
@@ -175,7 +176,7 @@ class Distill:
 
     def _collect(self, tparams, student, beta, key, first_id):
         n = self.cfg.rollouts
-        act = mixture_actor(self.teacher.actor(tparams), student, beta)
+        act = mixture_actor(self.teacher.actor(tparams), student, beta, self.cfg.noise)
         ids = first_id + jnp.arange(n, dtype=jnp.int32)
         run = lambda k, i: acting.episode(self.task, act, k, episode_id=i)  # noqa: E731
         return jax.vmap(run)(jax.random.split(key, n), ids)
@@ -243,22 +244,20 @@ class Distill:
 
     # -- evaluation and compute per control step ----------------------------------------------
 
-    @functools.partial(jax.jit, static_argnames=("self", "episodes", "who"))
-    def _evaluate(self, params, key, episodes: int, who: str):
-        act = student_actor(params) if who == "student" else self.teacher.actor(params)
+    @functools.partial(jax.jit, static_argnames=("self", "episodes"))
+    def _evaluate_teacher(self, params, key, episodes: int):
         keys = jax.random.split(key, episodes)
+        act = self.teacher.actor(params)
         return jax.vmap(lambda k: acting.episode(self.task, act, k))(keys).ret
 
     def evaluate(self, student: Student, key: PRNGKey, episodes: int) -> np.ndarray:
-        """Returns ``[episodes]`` of the student; episode ``i`` starts as
-        ``acting.episode(task, actor, jax.random.split(key, episodes)[i])`` does, so the
-        teacher's evaluation with the same key starts from the same states."""
-        return np.asarray(self._evaluate(student, key, int(episodes), "student"), np.float64)
+        """Returns ``[episodes]`` of the student (``policies.imitation.evaluate_student``)."""
+        return evaluate_student(self.task, student, key, episodes)
 
     def evaluate_teacher(self, key: PRNGKey, episodes: int) -> np.ndarray:
-        """Returns ``[episodes]`` of the teacher alone (the same start states as
-        :meth:`evaluate` with the same key)."""
-        return np.asarray(self._evaluate(self.teacher.params, key, int(episodes), "teacher"),
+        """Returns ``[episodes]`` of the teacher alone, from the same start states as
+        :meth:`evaluate` with the same key."""
+        return np.asarray(self._evaluate_teacher(self.teacher.params, key, int(episodes)),
                           np.float64)  # fmt: skip
 
     def step_ms(self, student: Student, key: PRNGKey, *, calls: int = 50) -> dict:

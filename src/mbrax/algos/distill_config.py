@@ -8,6 +8,9 @@ from typing import Literal
 from mbrax.planners.config import PlannerConfig
 
 TEACHERS = ("oracle", "ilqr", "pets")
+# the weights of the task's iLQR cost for teacher ilqr and GPS (`mbrax train ilqr`'s defaults)
+ILQR_WEIGHTS = {"position": 0.5, "angle": 1.0, "velocity": 0.05, "action": 0.01}
+ILQR_FINAL_WEIGHT = 10.0
 
 
 @dataclass(frozen=True)
@@ -28,6 +31,10 @@ class DistillConfig:
     one executed (the student's otherwise); 1: the first iteration acts with the teacher"""
     beta_decay: float = 0.5
     """the mixture of iteration i (from 0) is beta * beta_decay ** i"""
+    noise: float = 0.2
+    """std of Gaussian noise added to the executed action in the rollouts, in box units (the
+    labels stay the teacher's): the data then covers the states a perturbed student reaches,
+    as DART (Laskey et al. 2017) injects noise into the demonstrations; 0: plain DAgger"""
     hidden: tuple[int, ...] = (64, 64)
     """the student MLP's hidden layer sizes"""
     activation: Literal["tanh", "relu", "silu", "elu"] = "tanh"
@@ -56,6 +63,8 @@ class DistillConfig:
             raise ValueError(f"--teacher-run is for teacher pets, not '{self.teacher}'")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {self.beta}")
+        if not self.noise >= 0.0:
+            raise ValueError(f"noise must be >= 0, got {self.noise}")
         if not 0.0 <= self.beta_decay <= 1.0:
             raise ValueError(f"beta decay must be in [0, 1], got {self.beta_decay}")
         if not self.hidden or any(h <= 0 for h in self.hidden):
@@ -73,4 +82,4 @@ class DistillConfig:
         return float(self.beta * self.beta_decay**iteration)
 
 
-__all__ = ["TEACHERS", "DistillConfig"]
+__all__ = ["ILQR_FINAL_WEIGHT", "ILQR_WEIGHTS", "TEACHERS", "DistillConfig"]

@@ -16,9 +16,12 @@ student of distilled MPC (DAgger, ``algos.distill``) and the policy of guided po
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from mbrax import acting
@@ -101,8 +104,22 @@ def student_actor(student: Student) -> acting.Actor:
     return acting.actor(lambda s, key, obs, task_state: (student(obs), s, ()))
 
 
+@functools.partial(jax.jit, static_argnames=("task", "episodes"))
+def _evaluate(task, student: Student, key: PRNGKey, episodes: int) -> Array:
+    keys = jax.random.split(key, episodes)
+    return jax.vmap(lambda k: acting.episode(task, student_actor(student), k))(keys).ret
+
+
+def evaluate_student(task, student: Student, key: PRNGKey, episodes: int) -> np.ndarray:
+    """Returns ``[episodes]`` of the student on the pure-JAX ``task``: episode ``i`` is
+    ``acting.episode(task, actor, jax.random.split(key, episodes)[i])``, so another actor run
+    with the same key starts from the same states."""
+    return np.asarray(_evaluate(task, student, key, int(episodes)), np.float64)
+
+
 __all__ = [
     "Student",
+    "evaluate_student",
     "fit_student",
     "imitation_loss",
     "size_bucket",

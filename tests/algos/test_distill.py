@@ -111,6 +111,10 @@ def test_the_imitation_loss_falls():
         students.append(state.student)
     assert all(r["loss_after"] < r["loss_before"] for r in rows)
     assert rows[0]["loss_after"] < 0.1 * rows[0]["loss_before"]
+    # the fit moves the network only: the action box stays the task's
+    for s in students[1:]:
+        np.testing.assert_array_equal(s.centre, students[0].centre)
+        np.testing.assert_array_equal(s.scale, students[0].scale)
     d = stored(state)
     w = jnp.ones(d.obs.shape[0])
     losses = [float(imitation_loss(s, d.obs, d.action, w)) for s in students]

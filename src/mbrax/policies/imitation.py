@@ -65,7 +65,7 @@ def with_normalizer(student: Student, obs: Array, weights: Array) -> Student:
 def imitation_loss(student: Student, obs: Array, actions: Array, weights: Array) -> Array:
     """The weighted mean of ``sum_i ((student(obs)_i - actions_i) / s_i)^2`` over ``obs[N, D]``,
     ``actions[N, A]``, ``weights[N]`` (zero where there is no data)."""
-    err = (jax.vmap(student)(obs) - actions) / student.scale
+    err = (jax.vmap(student)(obs) - actions) / jax.lax.stop_gradient(student.scale)
     w = weights.astype(err.dtype)
     return jnp.sum(w * jnp.sum(err**2, axis=-1)) / jnp.maximum(jnp.sum(w), 1e-12)
 

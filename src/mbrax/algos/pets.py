@@ -49,7 +49,7 @@ from mbrax.data.buffer import (
     episode_transitions,
     valid_mask,
 )
-from mbrax.estimation.acting import build_estimator, estimated_transitions, estimating_actor
+from mbrax.estimation import acting as belief
 from mbrax.models.base import one_step_error
 from mbrax.models.build import build_model
 from mbrax.models.ensemble import EnsembleParams, fit_recalibration
@@ -57,8 +57,9 @@ from mbrax.models.fit import FitResult, fit
 from mbrax.planners.config import PlannerConfig, build_planner  # noqa: F401
 from mbrax.rollout import data_support, model_objective, oracle_objective
 from mbrax.safety.barriers import task_barrier
+from mbrax.safety.belief import belief_margin_filter, belief_model_filter
 from mbrax.safety.config import SafetyConfig, safety_metrics  # noqa: F401
-from mbrax.safety.learned import ensemble_cbf_filter, model_filter
+from mbrax.safety.learned import ensemble_cbf_filter, ensemble_next_barrier, model_filter
 from mbrax.tasks.base import Task
 from mbrax.types import Array, PyTree, TaskSpec, Transition
 
@@ -120,7 +121,7 @@ class PETS:
                 )
             self.barrier = task_barrier(task)
         self._compiled: dict[str, Callable] = {}
-        self.estimator = build_estimator(task, cfg.estimator,
+        self.estimator = belief.build_estimator(task, cfg.estimator,
                                          particles=cfg.estimator_particles)  # fmt: skip
 
     # -- pieces ------------------------------------------------------------------------------
@@ -147,19 +148,27 @@ class PETS:
         d = self.buffer.data
         return data_support(d.obs, d.next_obs, valid_mask(self.buffer))
 
-    def _filter(self, params, members, obs, x, u_nom):
-        """The safe action for ``u_nom`` and the filter's info (inside the compiled episode)."""
+    def _filter(self, params, members, obs, x, u_nom, cov=None):
+        """The safe action for ``u_nom`` and the filter's info (inside the compiled episode);
+        with an estimator's covariance ``cov`` the filter on the belief (``x`` its mean)."""
         task, spec, s, barrier = self.task, self.spec, self.cfg.safety, self.barrier
-        kw = dict(low=spec.act_low, high=spec.act_high, gamma=s.gamma, offset=s.offset,
-                  disturbance=s.disturbance)  # fmt: skip
-        if self.cfg.model == "oracle":
-            flt = model_filter(task.dynamics, barrier=lambda z: barrier(task.observe(z)), **kw)
-            z = x
+        kw = dict(low=spec.act_low, high=spec.act_high, gamma=s.gamma, offset=s.offset)
+        on_x, oracle = (lambda z: barrier(task.observe(z))), self.cfg.model == "oracle"
+        if cov is not None and oracle:
+            q, dist = task.process_noise**2 * spec.dt, s.disturbance
+            flt = belief_model_filter(task.dynamics, barrier=on_x, cov=cov, process_cov=q,
+                                      disturbance=dist, confidence=s.confidence, **kw)  # fmt: skip
+        elif cov is not None:
+            nb = ensemble_next_barrier(self.model, params, barrier=barrier, members=members,
+                                       disturbance=s.disturbance)  # fmt: skip
+            flt = belief_margin_filter(lambda z, u: nb(task.observe(z), u), barrier=on_x,
+                                       cov=cov, confidence=s.confidence, **kw)  # fmt: skip
+        elif oracle:
+            flt = model_filter(task.dynamics, barrier=on_x, disturbance=s.disturbance, **kw)
         else:
             flt = ensemble_cbf_filter(self.model, params, barrier=barrier, members=members,
-                                      kappa=s.kappa, **kw)  # fmt: skip
-            z = obs
-        u, _, info = flt.filter(flt.init(), z, u_nom)
+                                      kappa=s.kappa, disturbance=s.disturbance, **kw)  # fmt: skip
+        u, _, info = flt.filter(flt.init(), x if oracle or cov is not None else obs, u_nom)
         return u, info
 
     def actor(self, params, members, random_actions: bool, support=None) -> Actor:
@@ -167,7 +176,8 @@ class PETS:
         (then the safety filter). Its extras are the filter's (active, infeasible) flags; with
         an estimator, it acts on the belief's mean and its extras are (those, the estimate)."""
         act = self._actor(params, members, random_actions, support)
-        return act if self.estimator is None else estimating_actor(act, self.estimator, self.task)
+        est = self.estimator
+        return act if est is None else belief.estimating_actor(act, est, self.task)
 
     def _actor(self, params, members, random_actions: bool, support=None) -> Actor:
         planner, spec, safe = self.planner, self.spec, self.safe
@@ -183,17 +193,20 @@ class PETS:
 
             return actor(act_random)
 
-        def act(pstate, key, obs, task_state):
+        def act(pstate, key, obs, task_state, estimate=None):
             x = None if task_state is None else task_state.x
             objective = self._objective(params, members, obs, x, support)
             seq, pstate, _ = planner.plan(pstate, key, obs, objective)
             action = seq[0]
             if not safe:
                 return action, pstate, ()
-            action, info = self._filter(params, members, obs, x, action)
+            cov = () if estimate is None else (estimate.cov,)
+            action, info = self._filter(params, members, obs, x, action, *cov)
             return action, pstate, (info.active, ~info.feasible)
 
-        return actor(act, lambda key, obs: planner.init())
+        # with an estimator the filter reads the belief (its covariance tightens the barrier)
+        make = belief.BeliefActor if safe and self.estimator is not None else actor
+        return make(act=act, init=lambda key, obs: planner.init())
 
     def _jax_episode_fn(self, random_actions: bool):
         """A compiled ``(params, members, key, episode_id) -> Episode`` of the pure-JAX task."""
@@ -243,7 +256,8 @@ class PETS:
             trs = self._keep_finite(acting.check_finite, ep.kept(), self.episode)
             extras = ep.extras
             if self.estimator is not None:  # the model learns from the estimates
-                extras, trs = extras[0], estimated_transitions(self.task, trs, extras[1].mean)
+                means = extras[1].mean
+                extras, trs = extras[0], belief.estimated_transitions(self.task, trs, means)
             if self.task.constraints is not None:  # a task with constraints reports them
                 n = trs.obs.shape[0]
                 if self.safe:

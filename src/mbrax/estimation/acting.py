@@ -4,13 +4,17 @@
 measurement ``y_t`` (and the action it took last) into the belief, then lets the inner actor act
 on the belief's mean, given to it as the observation ``observe(mean)`` and, for the actors that
 read the true state (the oracle planner, iLQR), as the task state's ``x``. The belief's mean,
-covariance and finite flag are recorded per step (:class:`Estimate`). :func:`task_system` is the
+covariance and finite flag are recorded per step (:class:`Estimate`). An inner actor that needs
+the whole belief (a safety filter that tightens by its covariance) is a :class:`BeliefActor`:
+its ``act`` takes the :class:`Estimate` as a fifth argument; every plain
+:class:`mbrax.acting.Actor` works as it is. :func:`task_system` is the
 system of a partially observed task: its measurement, noises and angles, with the task's own
 physics or any model of the contract.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -39,6 +43,15 @@ class Estimate(NamedTuple):
     mean: Array  # [S]
     cov: Array  # [S, S]
     ok: Array  # bool []
+
+
+class BeliefActor(NamedTuple):
+    """An actor inside :func:`estimating_actor` that reads the belief: ``init(key, obs)`` as an
+    :class:`mbrax.acting.Actor`'s, ``act(actor_state, key, obs, task_state, estimate)`` with the
+    step's :class:`Estimate` (``obs`` and ``task_state.x`` from its mean, as for any actor)."""
+
+    init: Callable
+    act: Callable
 
 
 def task_system(task: Task, model: Model | None = None, Q=None) -> System:
@@ -75,7 +88,8 @@ def task_prior(task: Task) -> tuple[Array, Array]:
     return mean, jnp.diag(std**2)
 
 
-def estimating_actor(inner: Actor, estimator: Estimator, task: Task, params: PyTree = None,
+def estimating_actor(inner: Actor | BeliefActor, estimator: Estimator, task: Task,
+                     params: PyTree = None,
                      prior: tuple[Array, Array] | None = None) -> Actor:  # fmt: skip
     """``inner`` acting on the belief ``estimator`` keeps of ``task``'s state (see the module
     docstring); ``params`` are the estimator's model's (None: the task's physics). Its extras
@@ -98,10 +112,12 @@ def estimating_actor(inner: Actor, estimator: Estimator, task: Task, params: PyT
         b = estimator.correct(b, y, params)
         mean, cov = estimator.moments(b)
         ts = None if task_state is None else task_state._replace(x=mean.astype(task_state.x.dtype))
-        action, inner_state, extras = inner.act(state.inner, key, task.observe(mean), ts)
+        est = Estimate(mean, cov, b.ok)
+        belief = (est,) if isinstance(inner, BeliefActor) else ()
+        action, inner_state, extras = inner.act(state.inner, key, task.observe(mean), ts, *belief)
         u = jnp.clip(action, low, high)
         new = BeliefState(b, inner_state, u, jnp.ones((), bool))
-        return action, new, (extras, Estimate(mean, cov, b.ok))
+        return action, new, (extras, est)
 
     return Actor(init, act)
 
@@ -137,5 +153,5 @@ def estimated_transitions(task: Task, trs, means: Array):
     return kept._replace(obs=obs[:-1], next_obs=obs[1:])
 
 
-__all__ = ["BeliefState", "Estimate", "Q_FLOOR", "build_estimator", "estimated_transitions",
-           "estimating_actor", "task_prior", "task_system"]  # fmt: skip
+__all__ = ["BeliefActor", "BeliefState", "Estimate", "Q_FLOOR", "build_estimator",
+           "estimated_transitions", "estimating_actor", "task_prior", "task_system"]  # fmt: skip

@@ -26,6 +26,10 @@ class SafetyConfig:
     """D, a bound on the disturbance w added to the next state at every step, |w_i| <= D on
     every dimension the filter sees (an infinity norm, in the units of the state): the
     condition is tightened by D |dh_k/dx|_1 at the predicted next state (a robust CBF)"""
+    confidence: float = 0.999
+    """with an estimator: the filter acts on the belief's mean with the barrier tightened by
+    k sqrt(grad_h^T P grad_h), k = Phi^-1(confidence), now and at the predicted belief (the
+    belief's covariance P; mbrax.safety.belief); its k replaces kappa there"""
 
     def __post_init__(self):
         if self.filter not in ("none", "cbf"):
@@ -36,6 +40,8 @@ class SafetyConfig:
             raise ValueError(f"safety margin must be >= 0, got {self.kappa}")
         if not self.disturbance >= 0.0:
             raise ValueError(f"safety disturbance bound must be >= 0, got {self.disturbance}")
+        if not 0.5 <= self.confidence < 1.0:
+            raise ValueError(f"safety confidence must lie in [0.5, 1), got {self.confidence}")
 
 
 def safety_metrics(h_min, active, infeasible) -> dict:

@@ -189,6 +189,42 @@ def _bound(disturbance) -> Array | None:
     return jnp.asarray(disturbance, jnp.float32) if np.any(np.asarray(disturbance)) else None
 
 
+def ensemble_next_barrier(
+    model: DynamicsModel,
+    params: EnsembleParams,
+    *,
+    barrier: Barrier,
+    members: Array | None = None,
+    aleatoric: bool = False,
+    disturbance: float | Array = 0.0,
+) -> Callable[[Array, Array], tuple[Array, Array]]:
+    """``(obs, u) -> (mean[K], std[K])`` of the next barrier values over the ensemble's members
+    (the arguments as in :func:`ensemble_cbf_filter`): what its filter enforces."""
+    if members is None:
+        members = jnp.arange(jax.tree.leaves(params)[0].shape[0])
+    sub = jax.tree.map(lambda x: x[members], params)
+    hfun = lambda o: _vec(barrier(o))
+    disturbance = _bound(disturbance)
+    cal = getattr(params, "cal", None)
+    cal = None if cal is None else jax.tree.map(lambda x: x[0], cal)
+
+    def next_barrier(obs, u):
+        pred = jax.vmap(lambda p: model.predict(p, obs, u))(sub)
+        # a recalibrated ensemble: its temperature on the disagreement too (the variances
+        # come recalibrated from predict)
+        means, var = shrink_members(cal, pred.mean), pred.var  # [E, D]
+        hs = jax.vmap(hfun)(means)  # [E, K]
+        v = jnp.var(hs, axis=0)
+        if aleatoric:
+            jac = jax.vmap(jax.jacfwd(hfun))(means)  # [E, K, D]
+            v = v + jnp.mean(jnp.einsum("ekd,ed->ek", jac**2, var), axis=0)
+        if disturbance is not None:
+            hs = hs - jax.vmap(lambda z: disturbance_margin(hfun, z, disturbance))(means)
+        return jnp.mean(hs, axis=0), jnp.sqrt(v + 1e-12)
+
+    return next_barrier
+
+
 def ensemble_cbf_filter(
     model: DynamicsModel,
     params: EnsembleParams,
@@ -214,28 +250,8 @@ def ensemble_cbf_filter(
         prediction (``mbrax.safety.cbf``, the robust CBF); 0 leaves the filter as it was.
       **kwargs: ``low``, ``high`` (required), ``gamma``, ``kappa``, ... of :func:`margin_filter`.
     """
-    if members is None:
-        members = jnp.arange(jax.tree.leaves(params)[0].shape[0])
-    sub = jax.tree.map(lambda x: x[members], params)
-    hfun = lambda o: _vec(barrier(o))
-    disturbance = _bound(disturbance)
-    cal = getattr(params, "cal", None)
-    cal = None if cal is None else jax.tree.map(lambda x: x[0], cal)
-
-    def next_barrier(obs, u):
-        pred = jax.vmap(lambda p: model.predict(p, obs, u))(sub)
-        # a recalibrated ensemble: its temperature on the disagreement too (the variances
-        # come recalibrated from predict)
-        means, var = shrink_members(cal, pred.mean), pred.var  # [E, D]
-        hs = jax.vmap(hfun)(means)  # [E, K]
-        v = jnp.var(hs, axis=0)
-        if aleatoric:
-            jac = jax.vmap(jax.jacfwd(hfun))(means)  # [E, K, D]
-            v = v + jnp.mean(jnp.einsum("ekd,ed->ek", jac**2, var), axis=0)
-        if disturbance is not None:
-            hs = hs - jax.vmap(lambda z: disturbance_margin(hfun, z, disturbance))(means)
-        return jnp.mean(hs, axis=0), jnp.sqrt(v + 1e-12)
-
+    next_barrier = ensemble_next_barrier(model, params, barrier=barrier, members=members,
+                                         aleatoric=aleatoric, disturbance=disturbance)  # fmt: skip
     return margin_filter(next_barrier, barrier=barrier, **kwargs)
 
 

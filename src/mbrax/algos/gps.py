@@ -67,9 +67,10 @@ class GPSConfig:
     samples: int = 3
     """noisy rollouts per condition and iteration (of the policy, or of the local controller:
     ``sample_from``), every state labelled with the local controller's mean action"""
-    sample_from: Literal["policy", "controller"] = "policy"
+    sample_from: Literal["policy", "controller", "both"] = "policy"
     """the S-step's samples: rollouts of the current policy (MDGPS with on-policy samples: the
-    policy learns where it goes itself) or of the local controller"""
+    policy learns where it goes itself), of the local controller, or the first half of them the
+    controller's and the rest the policy's"""
     noise: float = 0.2
     """std of the local controller's action noise in the samples, in box units"""
     ilqr_iterations: int = 20
@@ -101,9 +102,9 @@ class GPSConfig:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name.replace('_', ' ')} must be positive, got "
                                  f"{getattr(self, name)}")  # fmt: skip
-        if self.sample_from not in ("policy", "controller"):
-            raise ValueError(f"unknown sample_from '{self.sample_from}'; choose policy or "
-                             "controller")  # fmt: skip
+        if self.sample_from not in ("policy", "controller", "both"):
+            raise ValueError(f"unknown sample_from '{self.sample_from}'; choose policy, "
+                             "controller or both")  # fmt: skip
         if self.samples < 0 or not self.noise >= 0:
             raise ValueError(f"samples and noise must be >= 0, got {self.samples}, {self.noise}")
         if not 0 < self.eta <= self.eta_max or not self.eta_factor >= 1:
@@ -214,13 +215,16 @@ class GPS:
         and the trajectory itself: states ``[samples + 1, H, S]`` and the local controller's
         mean action at each (the trajectory's own actions at its states)."""
         std = self.cfg.noise * 0.5 * (self.high - self.low)
-        on_policy = self.cfg.sample_from == "policy"
+        n = self.cfg.samples
+        frm = self.cfg.sample_from
+        n_ctrl = n if frm == "controller" else (n // 2 if frm == "both" else 0)
+        on_policy = jnp.arange(n) >= n_ctrl
 
-        def rollout(k):
+        def rollout(k, policy):
             def step(x, inp):
                 xt, ut, kt, eps = inp
                 mean = jnp.clip(ut - kt @ (x - xt), self.low, self.high)
-                act = student(self.task.observe(x)) if on_policy else mean
+                act = jnp.where(policy, student(self.task.observe(x)), mean)
                 u = jnp.clip(act + std * eps, self.low, self.high)
                 return self.dynamics(x, u), (x, mean)
 
@@ -228,7 +232,7 @@ class GPS:
             _, out = jax.lax.scan(step, xs[0], (xs[:-1], us, gains, eps))
             return out
 
-        states, labels = jax.vmap(rollout)(jax.random.split(key, self.cfg.samples))
+        states, labels = jax.vmap(rollout)(jax.random.split(key, n), on_policy)
         return (jnp.concatenate([xs[None, :-1], states], axis=0),
                 jnp.concatenate([us[None], labels], axis=0))  # fmt: skip
 

@@ -34,6 +34,7 @@ import numpy as np
 import optax
 from jax.scipy.linalg import cho_solve, solve_triangular
 
+from mbrax import linalg
 from mbrax.optim import minimise
 from mbrax.types import Array
 
@@ -127,7 +128,7 @@ def make_gp(
     Yc = Y - y_mean
 
     def one(le, lsf, lsn, y):
-        L = jnp.linalg.cholesky(_masked_gram(le, lsf, lsn, X, mask, jitter))
+        L = linalg.cholesky(_masked_gram(le, lsf, lsn, X, mask, jitter))
         return L, cho_solve((L, True), y)
 
     L, alpha = jax.vmap(one)(log_ell, log_sf, log_sn, Yc.T)
@@ -143,7 +144,7 @@ def _neg_log_marginal_likelihood(
 ) -> Array:
     """-log p(y | X, theta) for one zero-mean GP (y already centred, zero on padding rows)."""
     n = X.shape[0] if mask is None else jnp.sum(mask)
-    L = jnp.linalg.cholesky(
+    L = linalg.cholesky(
         _masked_gram(theta["log_ell"], theta["log_sf"], theta["log_sn"], X, mask, jitter)
     )
     a = solve_triangular(L, y, lower=True)
@@ -215,11 +216,11 @@ def fit_gp(
         if Y.ndim == 1:
             Y = Y[:, None]
         E, D = Y.shape[1], X.shape[1]
-        if mask is not None:
-            mask = jnp.asarray(mask, bool)
+        # no mask is an all-true one: one compiled fit serves the padded and unpadded calls
+        mask = jnp.ones(X.shape[0], bool) if mask is None else jnp.asarray(mask, bool)
         Xm, Ym, y_mean = _masked_data(X, Y, mask, center)
         Yc = Ym - y_mean
-        w = jnp.ones(X.shape[0]) if mask is None else mask.astype(jnp.float64)
+        w = mask.astype(jnp.float64)
         n = jnp.sum(w)
 
         def std(A):

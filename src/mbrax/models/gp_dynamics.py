@@ -18,8 +18,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.linalg import solve_triangular
 
+from mbrax import linalg
 from mbrax.models.base import Prediction, prediction, sample
 from mbrax.models.gp import GPParams, _se_kernel, fit_gp, make_gp
 from mbrax.models.sparse_gp import fit_sparse_gp
@@ -107,8 +107,7 @@ class GPDynamics(NamedTuple):
 def _planning(gp: GPParams) -> GPModelParams:
     """The prediction params, float32, with the member axis of the model contract."""
     with jax.enable_x64(True):
-        eye = jnp.eye(gp.L.shape[-1], dtype=jnp.float64)
-        L_inv = jax.vmap(lambda L: solve_triangular(L, eye, lower=True))(jnp.asarray(gp.L))
+        L_inv = linalg.tril_inverse(jnp.asarray(gp.L))
         p = GPModelParams(gp.log_ell, gp.log_sf, gp.log_sn, gp.X, gp.y_mean, gp.alpha, L_inv)
         return jax.tree.map(lambda a: jnp.asarray(a, jnp.float32)[None], p)
 

@@ -13,16 +13,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.linalg import cho_solve
 
+from mbrax import linalg
 from mbrax.models.gp import GPParams
 from mbrax.types import Array
 
 
 def inverse_gram(params: GPParams) -> Array:
-    """(K_a + sn_a^2 I)^-1 for every output [E, N, N]."""
-    eye = jnp.eye(params.X.shape[0], dtype=params.X.dtype)
-    return jax.vmap(lambda L: cho_solve((L, True), eye))(params.L)
+    """(K_a + sn_a^2 I)^-1 for every output [E, N, N] (from the factors, by products)."""
+    return linalg.cho_inverse(params.L)
 
 
 def _pairs(E: int) -> tuple[np.ndarray, np.ndarray]:
@@ -95,10 +94,12 @@ def moment_match(
     # Mean and input-output covariance.
     def first(ell_inv2, s2, beta):
         ell2 = 1.0 / ell_inv2
-        B = S + jnp.diag(ell2)  # S + L_a
-        iBnu = jnp.linalg.solve(B, nu.T).T  # [N, D]: (S + L_a)^-1 nu_i
+        # (S + L_a)^-1 from its D x D Cholesky factor, then a product with the N inputs (not a
+        # LAPACK solve with N right-hand sides, slow on a busy CPU: mbrax.linalg)
+        LB = linalg.cholesky(S + jnp.diag(ell2))  # S + L_a
+        iBnu = nu @ linalg.cho_inverse(LB)  # [N, D]: (S + L_a)^-1 nu_i
         # |S L^-1 + I| = |S + L| / |L|
-        logdet = jnp.linalg.slogdet(B)[1] - jnp.sum(jnp.log(ell2))
+        logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(LB))) - jnp.sum(jnp.log(ell2))
         q = s2 * jnp.exp(-0.5 * logdet - 0.5 * jnp.sum(nu * iBnu, -1))  # [N]
         bq = beta * q
         return jnp.sum(bq), iBnu.T @ bq  # scalar, [D]

@@ -2,7 +2,9 @@
 alternation brings trajectories and policy into agreement without recompiling."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mbrax import tasks
 from mbrax.algos.gps import GPS, GPSConfig
@@ -13,24 +15,26 @@ TINY = GPSConfig(conditions=2, samples=1, ilqr_iterations=5, init_horizon=8, ini
                  eta_factor=4.0)  # fmt: skip
 
 
+@pytest.fixture(scope="module")
 def gps():
+    """One GPS for the module: its jitted steps compile once."""
     return GPS(tasks.make("pendulum-swingup", episode_len=H), TINY)
 
 
-def test_the_penalty_keeps_the_trajectory_near_the_policy():
+def test_the_penalty_keeps_the_trajectory_near_the_policy(gps):
     """Against the same fresh policy and from the same warm start, a heavier penalty gives
     trajectories whose actions are closer to the policy's at their states."""
-    g = gps()
+    g = gps
     state = g.init(jax.random.PRNGKey(0))
     gaps = []
     for eta in (0.01, 100.0):
-        xs, us, _ = g.c_step(state.student, state.x0, state.us, np.float32(eta))
+        xs, us, _ = g.c_step(state.student, state.x0, state.us, jnp.float32(eta))
         gaps.append(g.disagreement(state.student, xs, us))
     assert gaps[1] < 0.5 * gaps[0], gaps
 
 
-def test_trajectories_and_policy_come_to_agree():
-    g = gps()
+def test_trajectories_and_policy_come_to_agree(gps):
+    g = gps
     state = g.init(jax.random.PRNGKey(1))
     rows = []
     for _ in range(3):

@@ -167,12 +167,14 @@ def cli() -> None:
     ap.add_argument("--hidden", type=int, nargs="+", default=[128, 128])
     ap.add_argument("--fit-steps", type=int, default=2000)
     ap.add_argument("--noise", type=float, default=0.2, help="action noise of the rollouts")
+    ap.add_argument("--learning-rate", type=float, default=3e-4)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/distill_cartpole"))
     a = ap.parse_args()
     command = ".venv/bin/python benchmarks/distill_cartpole.py " + " ".join(sys.argv[1:])
     a.out.mkdir(parents=True, exist_ok=True)
     flags = ["--rollouts", str(a.rollouts), "--hidden", *map(str, a.hidden), "--fit-steps",
-             str(a.fit_steps), "--noise", str(a.noise)]  # fmt: skip
+             str(a.fit_steps), "--noise", str(a.noise), "--learning-rate",
+             str(a.learning_rate)]  # fmt: skip
     loads = []
     for sd in a.seeds:
         seed_flags = list(flags)

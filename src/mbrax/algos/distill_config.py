@@ -39,7 +39,7 @@ class DistillConfig:
     """the student MLP's hidden layer sizes"""
     activation: Literal["tanh", "relu", "silu", "elu"] = "tanh"
     """the student's activation between hidden layers"""
-    learning_rate: float = 1e-3
+    learning_rate: float = 3e-4
     """Adam learning rate of the student"""
     batch_size: int = 256
     """examples per minibatch of the student's fit"""

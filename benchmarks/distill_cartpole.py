@@ -134,13 +134,13 @@ def report(out: Path, seeds: list[int], teacher: str, command: str, flags, loads
 
 Machine: {machine()}{busy}. Date: {time.strftime("%Y-%m-%d")}. Command: `{command}`.
 
-Teacher: {what}; 160 candidates, 3 iterations, horizon 25. Student: `mbrax train distill
-{" ".join(flags)}`: a tanh-bounded MLP fitted (warm-started Adam, squared error in action
-units) on every state its rollouts visited, labelled by the teacher. The rollouts execute the
-teacher's action with probability beta (1 in the first iteration, halved every iteration), the
-student's otherwise, with Gaussian noise on the executed action (DART). Returns: the
-deterministic student over 10 episodes after each iteration; the teacher alone from the same
-10 start states.
+Teacher: {what}; 160 candidates, 3 iterations, horizon 25.
+Student: `mbrax train distill {" ".join(flags)}`: a tanh-bounded MLP fitted (warm-started Adam,
+squared error in action units) on every state its rollouts visited, labelled by the teacher.
+The rollouts execute the teacher's action with probability beta (1 in the first iteration,
+halved every iteration), the student's otherwise, with Gaussian noise on the executed action
+(DART). Returns: the deterministic student over 10 episodes after each iteration; the teacher
+alone from the same 10 start states.
 
 {chr(10).join(lines)}
 

@@ -44,7 +44,7 @@ def main() -> None:
             # the excitation data only); rerun it timed, from the same parameters
             if model == "identified":
                 t0 = time.perf_counter()
-                ret, _, _ = agent._episode_fn(agent.params, agent.key)
+                ret = agent._episode_fn(agent.params, agent.key)[0]
                 row = {"return": float(ret), "plan_ms": 1e3 * (time.perf_counter() - t0) / 200,
                        "errors": agent.param_errors()}  # fmt: skip
             rows.append(row)

@@ -10,6 +10,13 @@ the reference.
 
 One MPC episode is one compiled ``lax.scan``; the identified parameters are an argument of it,
 so re-identification does not recompile.
+
+On a partially observed task (``tasks.make(..., obs="positions")``) with ``estimator`` ekf, ukf
+or pf, iLQR plans from the estimate's mean (``estimation.acting.estimating_actor``), the filter
+running through the model iLQR plans with (the task's physics, or the identified parameters, an
+argument like them). The episodes then join the identification data as their estimated states
+(the filtered means; the last one corrected by the final measurement), not the true ones; the
+excitation run is logged with its states (a bench test before the measured runs).
 """
 
 from __future__ import annotations
@@ -24,9 +31,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mbrax import acting, sysid
+from mbrax import acting, estimation, sysid
 from mbrax.acting import actor
 from mbrax.data import excitation
+from mbrax.estimation import make_estimator
+from mbrax.estimation.acting import build_estimator, estimating_actor, task_system
 from mbrax.models import physics
 from mbrax.models.physics_model import SYSTEM_PARAMS, task_params
 from mbrax.planners import ilqr_mpc
@@ -49,6 +58,8 @@ class ILQRConfig:
     velocity_weight: float = 0.05
     action_weight: float = 0.01
     final_weight: float = 10.0
+    estimator: Literal["none", "ekf", "ukf", "pf"] = "none"  # the filter on a measured task
+    estimator_particles: int = 1000
 
     def __post_init__(self):
         for name in ("episodes", "horizon", "iterations", "excitation_steps", "substeps"):
@@ -56,6 +67,9 @@ class ILQRConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.model not in ("true", "identified"):
             raise ValueError(f"unknown model '{self.model}'; choose true or identified")
+        if self.estimator_particles < 1:
+            raise ValueError(f"estimator particles must be positive, got "
+                             f"{self.estimator_particles}")  # fmt: skip
 
 
 class IdentificationData(NamedTuple):
@@ -82,8 +96,20 @@ def _weights(cfg: ILQRConfig) -> dict[str, float]:
             "velocity": cfg.velocity_weight, "action": cfg.action_weight}  # fmt: skip
 
 
+def _estimator(task: Task, cfg: ILQRConfig, model: Callable):
+    """The filter of a measured task through the planning model (None: the task's state)."""
+    est = build_estimator(task, cfg.estimator, particles=cfg.estimator_particles)
+    if est is None or cfg.model == "true":
+        return est
+    system = task_system(task)  # its measurement and noises, the identified model's step
+    step = lambda p, x, u: (model(p)(x, u), system.step(None, x, u)[1])
+    return make_estimator(cfg.estimator, system._replace(step=step), state_dim=len(task.prior[0]),
+                          particles=cfg.estimator_particles)  # fmt: skip
+
+
 def _episode_fn(task: Task, cfg: ILQRConfig, true: NamedTuple, step_fn: Callable) -> Callable:
-    """One MPC episode as a compiled function of (params, key) -> (return, xs, us)."""
+    """One MPC episode as a compiled function of (params, key) -> (return, xs, us, true xs):
+    xs the states, or with an estimator their estimates."""
     weights = _weights(cfg)
     cost = lambda x, u: task.ilqr_cost(x, u, weights)
     final = lambda x: cfg.final_weight * cost(x, jnp.zeros(task.spec.act_dim))
@@ -93,6 +119,8 @@ def _episode_fn(task: Task, cfg: ILQRConfig, true: NamedTuple, step_fn: Callable
             return physics.to_task_state(true, step_fn(params, physics.from_task_state(true, x), u))
 
         return f
+
+    est = _estimator(task, cfg, model)
 
     @jax.jit
     def episode(params, key):
@@ -106,8 +134,18 @@ def _episode_fn(task: Task, cfg: ILQRConfig, true: NamedTuple, step_fn: Callable
             return u, ms, ()
 
         act = actor(act, lambda k, obs: mpc.init())
-        ep = acting.episode(task, act, key)
-        return ep.ret, ep.x, ep.transitions.action
+        if est is None:
+            ep = acting.episode(task, act, key)
+            return ep.ret, ep.x, ep.transitions.action, ep.x
+        p = None if cfg.model == "true" else params
+        k_ep, k_last = jax.random.split(key)
+        ep = acting.episode(task, estimating_actor(act, est, task, params=p), k_ep)
+        e, us = ep.extras[1], ep.transitions.action
+        # the last state's estimate: the last belief (its moments) corrected by y_T
+        u_last = jnp.clip(us[-1], jnp.asarray(task.spec.act_low), jnp.asarray(task.spec.act_high))
+        b = est.update(est.init(k_last, e.mean[-1], e.cov[-1]), ep.transitions.next_obs[-1],
+                       u_last, p)  # fmt: skip
+        return ep.ret, jnp.concatenate([e.mean, est.moments(b)[0][None]]), us, ep.x
 
     return episode
 
@@ -221,7 +259,7 @@ class ILQRMPC:
             fit_s = time.perf_counter() - t_fit
         key, k_ep = jax.random.split(key)
         t_ep = time.perf_counter()
-        ret, xs, us = self._episode_fn(params, k_ep)
+        ret, xs, us, x_true = self._episode_fn(params, k_ep)
         ret = float(ret)
         ep_s = time.perf_counter() - t_ep
         env_steps += spec.episode_len
@@ -233,6 +271,10 @@ class ILQRMPC:
                "fit_s": fit_s, "fit_epochs": 0, "episode_s": time.perf_counter() - t0}  # fmt: skip
         if cfg.model == "identified":
             row.update({f"error_{k}": v for k, v in self.param_errors(params).items()})
+        if cfg.estimator != "none":  # the estimates' RMSE per state component (angles wrapped)
+            err = np.asarray(estimation.diff(xs, x_true, self.task.angles))
+            row.update({f"estimate_rmse_{i}": float(v)
+                        for i, v in enumerate(np.sqrt(np.mean(err**2, axis=0)))})  # fmt: skip
         return new, row
 
     def run_episode(self) -> dict:

@@ -19,9 +19,18 @@ class ILQRArgs:
     task: str = "cartpole-swingup"
     """cartpole-swingup or pendulum-swingup"""
     seed: int = 0
-    obs: Literal["state"] = "state"
-    """what the agent observes: the task's state vector (positions and pixels join with the
-    tasks and models that need them)"""
+    obs: Literal["state", "positions"] = "state"
+    """what the agent observes: the task's state vector, or positions: a measurement of its
+    positions and angles only (with --obs-noise > 0 and an --estimator)"""
+    obs_noise: float = 0.0
+    """std of the measurement noise with --obs positions"""
+    process_noise: float = 0.0
+    """std of the noise on the dynamics per sqrt(s) (what the estimator assumes too)"""
+    estimator: Literal["none", "ekf", "ukf", "pf"] = "none"
+    """with --obs positions: the filter of the state from the measurements, through the model
+    iLQR plans with; iLQR plans from its mean"""
+    estimator_particles: int = 1000
+    """estimator pf: the particles"""
     episodes: int = 3
     """MPC episodes (the random-step excitation run comes first with --model identified)"""
     out: Path | None = None
@@ -50,8 +59,13 @@ def train_ilqr(args: ILQRArgs) -> Path:
     try:
         cfg = ILQRConfig(episodes=args.episodes, model=args.model, horizon=args.horizon,
                          iterations=args.iterations, excitation_steps=args.excitation_steps,
-                         refit=args.refit)  # fmt: skip
-        agent = ILQRMPC(tasks.make(args.task, obs=args.obs), cfg, seed=args.seed)
+                         refit=args.refit, estimator=args.estimator,
+                         estimator_particles=args.estimator_particles)  # fmt: skip
+        if args.obs_noise < 0 or args.process_noise < 0:
+            raise ValueError("--obs-noise and --process-noise must be >= 0")
+        task = tasks.make(args.task, obs=args.obs, obs_noise=args.obs_noise,
+                          process_noise=args.process_noise)  # fmt: skip
+        agent = ILQRMPC(task, cfg, seed=args.seed)
     except ValueError as err:
         raise UsageError(str(err)) from None
     out = args.out or Path("runs") / f"ilqr-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"

@@ -116,9 +116,10 @@ def _cholesky_sym(A: Array) -> Array:
     L = _blocked_cholesky(A)
     if A.shape[-1] <= _LEAF:
         return L
-    # as LAPACK's: all NaN when A is not positive definite (not only the failed block's rows)
+    # as LAPACK's: a lower triangle of NaN when A is not positive definite (not only the failed
+    # block's rows)
     ok = jnp.all(jnp.isfinite(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
-    return jnp.where(ok[..., None, None], L, jnp.nan)
+    return jnp.where(ok[..., None, None], L, jnp.tril(jnp.full_like(L, jnp.nan)))
 
 
 @_cholesky_sym.defjvp
@@ -132,9 +133,9 @@ def _cholesky_sym_jvp(primals, tangents):
 
 
 def cholesky(A: Array) -> Array:
-    """The lower Cholesky factor of the symmetric part of A [..., n, n] (all NaN where it is not
-    positive definite), as ``jnp.linalg.cholesky`` to rounding, with a derivative through
-    :func:`tril_inverse`, fast in both modes."""
+    """The lower Cholesky factor of the symmetric part of A [..., n, n] (NaN in the lower
+    triangle where it is not positive definite), as ``jnp.linalg.cholesky`` to rounding, with a
+    derivative through :func:`tril_inverse`, fast in both modes."""
     return _cholesky_sym(0.5 * (A + _t(A)))
 
 

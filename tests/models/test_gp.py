@@ -164,3 +164,43 @@ def test_padded_training_set_with_mask_matches_the_unpadded_gp(adam_fit):
     np.testing.assert_allclose(f1.log_ell, f0.log_ell, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(f1.log_sf, f0.log_sf, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(f1.log_sn, f0.log_sn, rtol=1e-6, atol=1e-6)
+
+
+def test_unmasked_and_masked_fits_share_one_program_and_agree():
+    from mbrax.models import gp as gp_mod
+
+    rng = np.random.default_rng(11)
+    X = rng.uniform(-2, 2, (24, 2))
+    Y = np.stack([np.sin(X[:, 0]), X[:, 1] ** 2], 1) + 0.05 * rng.standard_normal((24, 2))
+    f0 = fit_gp(X, Y, method="adam", iterations=15, lr=0.1)
+    compiled = gp_mod._fit._cache_size()
+    f1 = fit_gp(X, Y, method="adam", iterations=15, lr=0.1, mask=np.ones(24, bool))
+    assert gp_mod._fit._cache_size() == compiled  # the unmasked call compiled the masked one
+    for a, b in zip(f0, f1, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_likelihood_gradient_matches_the_lapack_cholesky_autodiff(monkeypatch):
+    # the fast Cholesky derivative (mbrax.linalg) against jax's own (triangular solves): the
+    # gradient of the negative log marginal likelihood agrees to n eps cond(K) (K: the Gram
+    # matrix, at most ~1e3 here), relative to its size
+    from mbrax import linalg
+    from mbrax.models import gp as gp_mod
+
+    rng = np.random.default_rng(12)
+    N = 80  # above the size that mbrax.linalg.cholesky factors in one LAPACK call
+    X = jnp.asarray(rng.uniform(-2, 2, (N, 3)))
+    y = jnp.asarray(np.sin(X[:, 0]) + 0.1 * rng.standard_normal(N))
+    theta = {"log_ell": jnp.zeros(3), "log_sf": jnp.asarray(0.0), "log_sn": jnp.log(0.1)}
+    mask = jnp.arange(N) < N - 5
+
+    def grad(th):
+        g = jax.grad(gp_mod._neg_log_marginal_likelihood)(th, X, y * mask, 1e-9, mask)
+        return np.concatenate([np.ravel(g[k]) for k in sorted(g)])
+
+    fast = grad(theta)
+    K = gp_mod._masked_gram(theta["log_ell"], theta["log_sf"], theta["log_sn"], X, mask, 1e-9)
+    monkeypatch.setattr(linalg, "cholesky", jnp.linalg.cholesky)
+    ref = grad(theta)
+    tol = 100 * N * np.finfo(np.float64).eps * np.linalg.cond(np.asarray(K))
+    assert np.linalg.norm(fast - ref) <= tol * np.linalg.norm(ref)

@@ -3,9 +3,10 @@ approximate mirror descent"), with known dynamics: trajectory optimisation kept 
 and the policy fitted to the optimised trajectories, in alternation until they agree.
 
 The problem: ``M`` start states (conditions, drawn once from ``task.reset``), the task's
-quadratic iLQR cost ``c(x, u)`` over ``H`` steps (the episode length) and ``dynamics(x, u)``
-(the task's true dynamics by default; an identified model or an ensemble's mean: any
-differentiable function in the task's state layout). One iteration (:meth:`GPS.iterate`):
+quadratic iLQR cost ``c(x, u)``, its angles modulo 2 pi (``periodic_ilqr_cost``), over ``H``
+steps (the episode length) and ``dynamics(x, u)`` (the task's true dynamics by default; an
+identified model or an ensemble's mean: any differentiable function in the task's state
+layout). One iteration (:meth:`GPS.iterate`):
 
 1. C-step: for every condition, iLQR (``ilqr_iterations``, warm-started by the condition's last
    trajectory) on ``c(x, u) + eta / 2 |(u - pi(observe(x))) / s|^2``, the quadratic penalty that
@@ -42,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mbrax.algos.distill_config import ILQR_FINAL_WEIGHT, ILQR_WEIGHTS
+from mbrax.algos.distill_config import periodic_ilqr_cost
 from mbrax.planners import ilqr_mpc
 from mbrax.planners.ilqr import ilqr
 from mbrax.planners.lqr import linearize, tvlqr
@@ -142,8 +143,7 @@ class GPS:
         self.horizon, self.act_dim = spec.episode_len, spec.act_dim
         self.low = jnp.asarray(spec.act_low, jnp.float32)
         self.high = jnp.asarray(spec.act_high, jnp.float32)
-        self.cost = lambda x, u: task.ilqr_cost(x, u, ILQR_WEIGHTS)
-        self.final = lambda x: ILQR_FINAL_WEIGHT * self.cost(x, jnp.zeros(spec.act_dim))
+        self.cost, self.final = periodic_ilqr_cost(task)
         self.tx = optax.adam(self.cfg.learning_rate)
         self.c_step = jax.jit(self._c_step)
         self.s_step = jax.jit(self._s_step)

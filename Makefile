@@ -33,12 +33,18 @@ test: $(STAMP) lint
 
 # requires-python admits 3.11 to 3.14: every pinned dependency has a wheel for each, which this
 # resolves from the package index without installing (the tests run on the Python at hand).
+# pip evaluates environment markers on the Python running it, not on --python-version, so each
+# version's dependencies are those whose marker holds on it (dm_control: below 3.13).
 PYTHONS ?= 3.11 3.12 3.13 3.14
 pythons: $(STAMP)
-	@deps=$$($(PY) -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); \
-	  print(' '.join(repr(x) for x in d['project']['dependencies'] + \
-	  d['project']['optional-dependencies']['dev']))"); \
-	for v in $(PYTHONS); do \
+	@for v in $(PYTHONS); do \
+	  deps=$$($(PY) -c "import sys, tomllib; from packaging.requirements import Requirement; \
+	    d = tomllib.load(open('pyproject.toml', 'rb')); v = sys.argv[1]; \
+	    env = {'python_version': v, 'python_full_version': v + '.0'}; \
+	    rs = [Requirement(x) for x in d['project']['dependencies'] + \
+	          d['project']['optional-dependencies']['dev']]; \
+	    print(' '.join(repr(str(r).split(';')[0]) for r in rs \
+	                   if r.marker is None or r.marker.evaluate(env)))" $$v); \
 	  eval $(PY) -m pip install --dry-run --quiet --ignore-installed --target .pythons-$$v \
 	    --python-version $$v --only-binary=:all: -c constraints.txt $$deps >/dev/null \
 	    && echo "Python $$v: every dependency resolves to a wheel" \

@@ -123,12 +123,12 @@ states. Seed {a.seed}.
 
 {chr(10).join(lines)}
 
-- After {len(gps_rows)} iterations ({int(gps_rows[-1]["labels"])} labelled states each): GPS \\
-**{gps_rows[-1]["return"]:.1f}** (best {best_g:.1f}), distillation **{dag[-1]["return"]:.1f}** \\
-(best {best_d:.1f}).
-- Planner calls: distillation {int(dag[-1]["labels"])} iLQR-MPC solves (one per label), \\
-{dag_plan:.0f} s of rollouts with the teacher; GPS {solves} iLQR solves ({mpc} \\
-MPC steps for the first trajectories, then 4 full-horizon solves per iteration), {gps_plan:.0f} s.
+- After {len(gps_rows)} iterations ({int(gps_rows[-1]["labels"])} labelled states each): GPS
+  **{gps_rows[-1]["return"]:.1f}** (best {best_g:.1f}), distillation **{dag[-1]["return"]:.1f}**
+  (best {best_d:.1f}).
+- Planner calls: distillation {int(dag[-1]["labels"])} iLQR-MPC solves (one per label),
+  {dag_plan:.0f} s of rollouts with the teacher; GPS {solves} iLQR solves ({mpc} MPC steps for
+  the first trajectories, then 4 full-horizon solves per iteration), {gps_plan:.0f} s.
 """
     update_section("gps_cartpole", md)
     print(json.dumps({f["name"]: f["value"] for f in figures}))

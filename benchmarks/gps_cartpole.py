@@ -113,13 +113,13 @@ Machine: {machine()}{busy}. Date: {time.strftime("%Y-%m-%d")}. Command: `{comman
 
 GPS (`algos.gps`, mirror descent with known dynamics: the true ones): 4 conditions, first
 trajectories by iLQR-MPC, then per iteration a full-horizon iLQR (20 iterations) per condition
-on the task's iLQR cost plus eta/2 |u - pi(x)|^2 (eta from 1, doubling), 3 noisy rollouts of the
-policy per condition labelled by the TVLQR local controller, and the policy fitted.
-Distillation: `mbrax train distill --teacher ilqr` (iLQR-MPC through the true dynamics, horizon
-40, 5 iterations per step; DART noise 0.2) with {per_iter} rollouts per iteration, so both fit
-their students on the same number of labelled states. Students: 2 x 128 tanh MLPs, 2000 Adam
-steps per iteration; returns of the deterministic policy over 10 episodes, the same start
-states. Seed {a.seed}.
+on the task's iLQR cost (its angle modulo 2 pi) plus eta/2 |u - pi(x)|^2 (eta from 1,
+doubling), 3 noisy rollouts of the policy per condition labelled by the TVLQR local
+controller, and the policy fitted. Distillation: `mbrax train distill --teacher ilqr`
+(iLQR-MPC through the true dynamics on the same cost, horizon 40, 5 iterations per step; DART
+noise 0.2) with {per_iter} rollouts per iteration, so both fit their students on the same
+number of labelled states. Students: 2 x 128 tanh MLPs, 2000 Adam steps per iteration;
+returns of the deterministic policy over 10 episodes, the same start states. Seed {a.seed}.
 
 {chr(10).join(lines)}
 

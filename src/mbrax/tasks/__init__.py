@@ -50,6 +50,8 @@ __all__ = [
     "wall_task",
 ]
 
+from mbrax.tasks.dmc import DMC_TASKS, DMCTask, make_dmc_task  # noqa: E402
+from mbrax.tasks.dmc_rewards import DMC_REWARDS  # noqa: E402
 from mbrax.tasks.gym_bridge import (  # noqa: E402
     GymTask,
     JaxTaskEnv,
@@ -64,11 +66,15 @@ from mbrax.tasks.gym_rewards import (  # noqa: E402
 )
 
 __all__ += [
+    "DMCTask",
+    "DMC_REWARDS",
+    "DMC_TASKS",
     "GYM_REWARDS",
     "GymRewardEntry",
     "GymTask",
     "JaxTaskEnv",
     "get_gym_reward",
+    "make_dmc_task",
     "make_gym_task",
     "register_gym_reward",
     "register_jax_tasks_with_gymnasium",

@@ -13,7 +13,7 @@ makes the built-in tasks available as ``gymnasium.make("mbrax/<name>-v0")``.
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium
 import jax
@@ -25,6 +25,9 @@ from gymnasium.envs.registration import parse_env_id
 from mbrax.tasks.base import Task
 from mbrax.tasks.gym_rewards import get_gym_reward
 from mbrax.types import RewardFn, TaskSpec, TerminationFn
+
+if TYPE_CHECKING:
+    from mbrax.tasks.dmc import DMCTask
 
 # keyword arguments of gymnasium.make that leave the reward alone (others go to the constructor)
 _MAKE_KWARGS = {"max_episode_steps", "disable_env_checker", "render_mode"}
@@ -180,14 +183,21 @@ def make_gym_task(
     terminated: TerminationFn | None = None,
     episode_len: int | None = None,
     **gym_kwargs: Any,
-) -> GymTask:
+) -> GymTask | DMCTask:
     """Wrap the Gymnasium environment ``env_id`` as a :class:`GymTask`.
 
     ``reward`` and ``terminated`` default to the registry's (:func:`get_gym_reward`);
     ``episode_len``, when given, also sets the environment's time limit; ``gym_kwargs`` go to
     ``gymnasium.make``. Raises ValueError for an unknown id, and for an id with no registered
-    reward when none is given.
+    reward when none is given. A DeepMind Control id (``dmc:<domain>-<task>``) builds a
+    :class:`~mbrax.tasks.dmc.DMCTask`, with the same interface (its option: ``action_repeat``).
     """
+    if env_id.startswith("dmc:"):
+        from mbrax.tasks.dmc import make_dmc_task
+
+        if episode_len is not None:
+            raise ValueError(f"{env_id}: the episode length of a DMC task is its own")
+        return make_dmc_task(env_id, reward=reward, terminated=terminated, **gym_kwargs)
     return GymTask(
         env_id, reward=reward, terminated=terminated, episode_len=episode_len, **gym_kwargs
     )

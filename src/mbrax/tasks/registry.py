@@ -6,6 +6,7 @@ from mbrax.tasks.base import Task, partially_observed
 from mbrax.tasks.car import car_obstacles
 from mbrax.tasks.cartpole import cartpole_swingup
 from mbrax.tasks.cartpole_track import cartpole_track, cartpole_track_terminal
+from mbrax.tasks.dmc import is_dmc_id, make_dmc_task
 from mbrax.tasks.pendulum import pendulum_swingup
 from mbrax.tasks.point_mass import point_mass
 from mbrax.tasks.rally import rally_task
@@ -35,7 +36,14 @@ def make(name: str, *, obs: str = "state", **options) -> Task:
     """Build a built-in pure-JAX task by name (see :data:`BUILTIN_TASKS`) observed as ``obs``
     (see :data:`OBS_MODES`). ``options`` go to the task's factory: process_noise, obs_noise,
     heteroskedastic for every task, dt and episode_len for some. With ``obs="positions"``,
-    ``obs_noise`` is the std of the measurement noise."""
+    ``obs_noise`` is the std of the measurement noise. A DeepMind Control id
+    (``dmc:<domain>-<task>``, observed as ``state`` only) builds a
+    :class:`~mbrax.tasks.dmc.DMCTask` (a Python-stepped task like ``GymTask``, not a pure-JAX
+    one) with ``options`` ``action_repeat`` (default 1)."""
+    if is_dmc_id(name):
+        if obs != "state":
+            raise ValueError(f"{name} observes its state only, not '{obs}'")
+        return make_dmc_task(name, **options)
     if name not in BUILTIN_TASKS:
         raise ValueError(
             f"unknown task '{name}'; built-in tasks: {', '.join(sorted(BUILTIN_TASKS))}"

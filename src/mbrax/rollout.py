@@ -29,6 +29,17 @@ Returns are the sum over the horizon of the task's reward on predicted observati
 learned reward head), with rewards after a predicted termination dropped, averaged over
 particles. Violations count the predicted steps where any constraint ``h(obs) < 0``, averaged
 over particles.
+
+Terminal values (``terminal_value``, ``discount``): every particle's return is
+``sum_t gamma^t r_t + gamma^H alive_H V(v_params, s_H)`` (``value_kind='v'``), or with a
+``Q(v_params, s, a)`` (``value_kind='q'``) the last step's reward is replaced by
+``gamma^(H-1) alive_(H-1) Q(s_(H-1), a_(H-1))``, the candidate's own last action; then
+particles are averaged as before. ``alive`` is 1 until a termination is predicted: a particle
+that terminates inside the horizon keeps its rewards up to the termination and gets no
+bootstrap (a terminal state is worth 0). ``discount=1`` without a value is the plain return.
+Closed-loop candidates (``policy``): the candidates are noise sequences ``[N, H, A']`` and the
+action of a particle at step ``t`` is ``policy(pi_params, s_t, noise_t)``, computed on that
+particle's own predicted state.
 """
 
 from __future__ import annotations
@@ -52,6 +63,7 @@ class Rollout(NamedTuple):
     returns: Array  # [N]
     violations: Array  # [N]
     obs: Array | None  # [N, P, H + 1, D] predicted observations, when asked for
+    actions: Array | None = None  # [N, P, H, A] the actions taken, when asked for
 
 
 def _alive_reward(reward, done, alive):
@@ -78,6 +90,12 @@ def propagate(
     support_margin: float = 0.0,
     support_cost: float = 1.0,
     return_obs: bool = False,
+    terminal_value: Callable | None = None,
+    value_params: PyTree = None,
+    value_kind: Literal["v", "q"] = "v",
+    discount: float = 1.0,
+    policy: Callable | None = None,
+    policy_params: PyTree = None,
 ) -> Rollout:
     """Predicted returns of action sequences ``actions[N, H, A]`` from ``obs[D]``.
 
@@ -93,11 +111,15 @@ def propagate(
     widths summed over the dimensions, taken off the return: the model is not trusted where
     it saw no data. A small cost only breaks ties between plans that earn the same (as under
     an alive bonus every plan does that survives the horizon), and pulls the plans back.
+    ``terminal_value``, ``value_params``, ``value_kind``, ``discount``, ``policy`` and
+    ``policy_params``: see the module docstring. With ``return_obs`` the rollout also holds
+    the actions taken, ``Rollout.actions[N, P, H, A]``.
     """
     if method not in METHODS:
         raise ValueError(f"unknown propagation '{method}'; choose one of: {', '.join(METHODS)}")
     if assignment not in ASSIGNMENTS:
         raise ValueError(f"unknown assignment '{assignment}'; choose random or stratified")
+    check_value(value_kind, discount)
     n, h, _ = actions.shape
     if members is None:
         members = jnp.arange(n_members(params))
@@ -169,8 +191,8 @@ def propagate(
         slots = jnp.arange(s).reshape(n, particles // k, k)
         stratified = jnp.moveaxis(slots, 2, 0).reshape(-1)
 
-    def ts_step(o, a_t, key):
-        """One step of every slot: o [S, D], a_t [N, A] -> next obs, reward head, term head."""
+    def ts_step(o, a_s, key):
+        """One step of every slot: o [S, D], a_s [S, A] -> next obs, reward head, term head."""
         k_noise, k_perm = jax.random.split(key)
         if method == "ts1":
             perm = jax.random.permutation(k_perm, s)
@@ -180,29 +202,32 @@ def propagate(
         z = jax.random.normal(k_noise, (particles, o.shape[-1]), o.dtype)
         gather = lambda x: x.reshape(k, m, *x.shape[1:])
         o_g = gather(o[perm])
-        a_g = gather(a_t[perm // particles])
+        a_g = gather(a_s[perm])
         z_g = gather(z[perm % particles])
         outs = groups_step(o_g, a_g, z_g)
         inv = jnp.argsort(perm) if method == "ts1" else fixed_inv
         return jax.tree.map(lambda x: x.reshape(s, *x.shape[2:])[inv], outs)  # slot order
 
     def scan_step(carry, xs):
-        o, alive, ret, viol, key = carry  # o [S, D] (or [N, D] for mean)
+        o, alive, ret, viol, key, disc, _ = carry  # o [S, D] (or [N, D] for mean)
         a_t = xs  # [N, A]
         key, k_step = jax.random.split(key)
+        a_use = a_t if method == "mean" else jnp.repeat(a_t, particles, axis=0)
+        if policy is not None:  # a_t is noise; every row acts on its own state
+            a_use = jax.vmap(policy, (None, 0, 0))(policy_params, o, a_use)
         if method == "mean":
-            outs = jax.vmap(lambda p: jax.vmap(lambda oo, aa: model.predict(p, oo, aa))(o, a_t))(
+            outs = jax.vmap(lambda p: jax.vmap(lambda oo, aa: model.predict(p, oo, aa))(o, a_use))(
                 group_params
             )
             o_next = outs.mean.mean(0)
             rew_head, term_head = outs.reward.mean(0), outs.term_logit.mean(0)
-            a_use = a_t
         else:
-            o_next, rew_head, term_head = ts_step(o, a_t, k_step)
-            a_use = jnp.repeat(a_t, particles, axis=0)
+            o_next, rew_head, term_head = ts_step(o, a_use, k_step)
         r, done, v = jax.vmap(step_terms)(o, a_use, o_next, rew_head, term_head)
         r, alive_next = _alive_reward(r, done, alive)
-        return (o_next, alive_next, ret + r, viol + v * alive, key), o_next
+        last = (o, a_use, alive, ret, disc)  # what a Q at the last step needs
+        carry = (o_next, alive_next, ret + disc * r, viol + v * alive, key, disc * discount, last)
+        return carry, (o_next, a_use)
 
     # the assignment kept for the whole horizon (tsinf, all); ts1 draws one per step
     fixed_perm = fixed_inv = None
@@ -215,8 +240,18 @@ def propagate(
         fixed_inv = jnp.argsort(fixed_perm)
     rows = n if method == "mean" else s
     o0 = jnp.broadcast_to(obs, (rows, obs.shape[-1]))
-    init = (o0, jnp.ones(rows), jnp.zeros(rows), jnp.zeros(rows), key)
-    (_, _, ret, viol, _), traj = jax.lax.scan(scan_step, init, jnp.swapaxes(actions, 0, 1))
+    a0 = jnp.zeros((rows, actions.shape[-1]), actions.dtype)
+    if policy is not None:
+        a0 = jax.vmap(policy, (None, 0, 0))(policy_params, o0, a0)
+    last0 = (o0, a0, jnp.ones(rows), jnp.zeros(rows), jnp.ones(rows))
+    init = (o0, jnp.ones(rows), jnp.zeros(rows), jnp.zeros(rows), key, jnp.ones(rows), last0)
+    (o_h, alive_h, ret, viol, _, disc_h, last), (traj, acts) = jax.lax.scan(
+        scan_step, init, jnp.swapaxes(actions, 0, 1)
+    )
+    if terminal_value is not None:
+        ret = ret + close_return(
+            terminal_value, value_params, value_kind, (o_h, alive_h, ret, disc_h), last
+        )
     p_out = 1 if method == "mean" else particles
     returns = ret.reshape(n, p_out).mean(1)
     violations = viol.reshape(n, p_out).mean(1)
@@ -224,7 +259,29 @@ def propagate(
     if return_obs:
         traj_obs = jnp.concatenate([o0[None], traj], 0)  # [H+1, rows, D]
         traj_obs = jnp.moveaxis(traj_obs.reshape(h + 1, n, p_out, -1), 0, 2)  # [N, P, H+1, D]
-    return Rollout(returns, violations, traj_obs)
+        acts = jnp.moveaxis(acts.reshape(h, n, p_out, -1), 0, 2)  # [N, P, H, A]
+    return Rollout(returns, violations, traj_obs, acts if return_obs else None)
+
+
+def check_value(value_kind: str, discount: float) -> None:
+    if value_kind not in ("v", "q"):
+        raise ValueError(f"unknown terminal value kind '{value_kind}'; choose v or q")
+    if not 0.0 < discount <= 1.0:
+        raise ValueError(f"discount must be in (0, 1], got {discount}")
+
+
+def close_return(value_fn, value_params, value_kind, end, last) -> Array:
+    """What the terminal value adds to each row's return: ``disc_H alive_H V(s_H)`` (``'v'``),
+    or ``disc_(H-1) alive_(H-1) Q(s_(H-1), a_(H-1))`` less the last step's reward (``'q'``).
+    ``end = (obs, alive, ret, disc)`` after the horizon, ``last`` the same before its last step
+    with its action: ``(obs, action, alive, ret, disc)``."""
+    o_h, alive_h, ret_h, disc_h = end
+    if value_kind == "v":
+        v = jax.vmap(value_fn, (None, 0))(value_params, o_h)
+        return disc_h * jnp.where(alive_h > 0, v, 0.0)
+    o, a, alive, ret, disc = last
+    q = jax.vmap(value_fn, (None, 0, 0))(value_params, o, a)
+    return ret - ret_h + disc * jnp.where(alive > 0, q, 0.0)
 
 
 def data_support(obs: Array, next_obs: Array, valid: Array) -> Array:
@@ -246,51 +303,29 @@ def support_box(support: Array, margin: float) -> tuple[Array, Array]:
     return lo - pad, hi + pad
 
 
-def model_objective(
-    model: Model,
-    params: PyTree,
-    obs: Array,
-    *,
-    reward_fn: RewardFn | None,
-    terminated_fn: TerminationFn | None = None,
-    constraints_fn: Callable[[Array], Array] | None = None,
-    method: Method = "tsinf",
-    particles: int = 5,
-    members: Array | None = None,
-    sample: bool | None = None,
-    assignment: Assignment = "random",
-    support: Array | None = None,
-    support_margin: float = 0.0,
-    support_cost: float = 1.0,
-) -> Objective:
+def model_objective(model: Model, params: PyTree, obs: Array, **kwargs) -> Objective:
     """The planner's objective for a learned model: ``objective(key, actions[N, H, A])``.
 
-    Build it inside the jitted call, from ``params`` passed as an argument. The keyword
-    arguments are those of :func:`propagate`.
+    Build it inside the jitted call, from ``params`` (and ``value_params``, ``policy_params``)
+    passed as arguments. The keyword arguments are those of :func:`propagate` (``reward_fn``
+    is required; ``None`` means the learned reward head), ``return_obs`` excepted.
     """
+    if "reward_fn" not in kwargs:
+        raise TypeError("model_objective needs reward_fn (None: the model's reward head)")
 
     def objective(key, actions):
-        r = propagate(
-            model,
-            params,
-            key,
-            obs,
-            actions,
-            reward_fn=reward_fn,
-            terminated_fn=terminated_fn,
-            constraints_fn=constraints_fn,
-            method=method,
-            particles=particles,
-            members=members,
-            sample=sample,
-            assignment=assignment,
-            support=support,
-            support_margin=support_margin,
-            support_cost=support_cost,
-        )
+        r = propagate(model, params, key, obs, actions, **kwargs)
         return r.returns, r.violations
 
     return objective
+
+
+def policy_objective(model, params, obs, policy, policy_params, **kwargs) -> Objective:
+    """The objective of closed-loop candidates: ``objective(key, noise[N, H, A'])``, each
+    noise sequence turned into actions by ``policy(policy_params, obs, noise_t)`` along its
+    own particles' rollout (:func:`propagate`'s other keyword arguments)."""
+    return model_objective(model, params, obs, policy=policy, policy_params=policy_params,
+                           **kwargs)  # fmt: skip
 
 
 def oracle_objective(
@@ -301,17 +336,27 @@ def oracle_objective(
     reward_fn: RewardFn,
     terminated_fn: TerminationFn | None = None,
     constraints_fn: Callable[[Array], Array] | None = None,
+    terminal_value: Callable | None = None,
+    value_params: PyTree = None,
+    value_kind: Literal["v", "q"] = "v",
+    discount: float = 1.0,
+    policy: Callable | None = None,
+    policy_params: PyTree = None,
 ) -> Objective:
     """The objective with the true, noise-free dynamics from the true state ``x[S]``: the
-    oracle every learned model is measured against."""
+    oracle every learned model is measured against. The terminal value and the closed-loop
+    ``policy`` are those of :func:`propagate`, on observations."""
+    check_value(value_kind, discount)
 
     def objective(key, actions):
         del key
 
         def one(seq):
             def step(carry, a):
-                x, alive, ret, viol = carry
+                x, alive, ret, viol, disc, _ = carry
                 o = observe(x)
+                if policy is not None:
+                    a = policy(policy_params, o, a)
                 x2 = dynamics(x, a)
                 o2 = observe(x2)
                 r = reward_fn(o, a, o2)
@@ -322,9 +367,20 @@ def oracle_objective(
                     else 0.0
                 )
                 r, alive2 = _alive_reward(r, done, alive)
-                return (x2, alive2, ret + r, viol + v * alive), None
+                last = (o[None], a[None], alive[None], ret[None], disc[None])
+                return (x2, alive2, ret + disc * r, viol + v * alive, disc * discount, last), None
 
-            (_, _, ret, viol), _ = jax.lax.scan(step, (x, 1.0, 0.0, 0.0), seq)
+            a0 = jnp.zeros_like(seq[0])
+            if policy is not None:
+                a0 = policy(policy_params, observe(x), a0)
+            one_ = jnp.ones(())
+            zero = jnp.zeros(())
+            last0 = (observe(x)[None], a0[None], one_[None], zero[None], one_[None])
+            init = (x, one_, zero, zero, one_, last0)
+            (x_h, alive, ret, viol, disc, last), _ = jax.lax.scan(step, init, seq)
+            if terminal_value is not None:
+                end = (observe(x_h)[None], alive[None], ret[None], disc[None])
+                ret = ret + close_return(terminal_value, value_params, value_kind, end, last)[0]
             return ret, viol
 
         return jax.vmap(one)(actions)

@@ -46,6 +46,11 @@ def list_tasks() -> None:
     print("Gymnasium ids with a registered JAX reward (use as --task):")
     for env_id, entry in sorted(tasks.GYM_REWARDS.items()):
         print(f"  {env_id:26s} {'exact' if entry.exact else 'approximate'} reward")
+    print("DeepMind Control tasks (dm_control; option --action-repeat K, 1000 / K steps):")
+    for task_id, info in sorted(tasks.DMC_TASKS.items()):
+        entry, obs_dim = tasks.DMC_REWARDS[task_id], sum(n for _, n in info.obs)
+        print(f"  {task_id:26s} obs {obs_dim}, {'exact' if entry.exact else 'approximate'} "
+              "reward")  # fmt: skip
 
 
 USAGE = (

@@ -57,7 +57,8 @@ class TrainArgs:
     --members, ...) is the same flag."""
 
     task: str = "cartpole-swingup"
-    """built-in task (see `mbrax tasks`) or a Gymnasium id with a registered reward"""
+    """built-in task (see `mbrax tasks`), a Gymnasium id with a registered reward or a DeepMind
+    Control task (dmc:cartpole-swingup, ...)"""
     seed: int = 0
     """the run's random seed: the same seed gives the same run"""
     obs: Literal["state", "positions"] = "state"
@@ -81,6 +82,8 @@ class TrainArgs:
     (built-in tasks)"""
     heteroskedastic: bool = False
     """process noise on the velocities that grows with the angular speed (built-in tasks)"""
+    action_repeat: int | None = None
+    """control steps per action on a DeepMind Control task (dmc:...; default 1)"""
     quiet: bool = False
     """no progress bar"""
     tensorboard: bool = False
@@ -100,6 +103,8 @@ RUN_OPTIONS = tuple(f.name for f in dataclasses.fields(TrainArgs)
 def _make_task(args: TrainArgs):
     from mbrax import tasks
 
+    if args.action_repeat is not None and not args.task.startswith("dmc:"):
+        raise UsageError("--action-repeat applies to DeepMind Control tasks (dmc:...) only")
     if args.task in tasks.BUILTIN_TASKS:
         try:
             return tasks.make(args.task, obs=args.obs, process_noise=args.process_noise,
@@ -111,9 +116,12 @@ def _make_task(args: TrainArgs):
         raise UsageError("--process-noise, --obs-noise and --heteroskedastic apply to built-in "
                          "tasks only")  # fmt: skip
     if args.pets.model == "oracle":
-        raise UsageError(f"--model oracle needs a pure-JAX task; '{args.task}' is a Gymnasium id")
+        raise UsageError(f"--model oracle needs a pure-JAX task; '{args.task}' is not one")
+    if args.obs != "state" and args.task.startswith("dmc:"):
+        raise UsageError(f"--obs {args.obs} applies to built-in tasks only")
+    options = {} if args.action_repeat is None else {"action_repeat": args.action_repeat}
     try:
-        return tasks.make_gym_task(args.task)
+        return tasks.make_gym_task(args.task, **options)
     except ValueError as err:
         raise UsageError(str(err)) from None
 
@@ -197,6 +205,8 @@ def _identity(resolved: dict) -> dict:
     resumed with more episodes is the same run, extended)."""
     out = json.loads(json.dumps(resolved))
     out["args"].pop("episodes", None)
+    if out["args"].get("action_repeat", 0) is None:  # runs from before the flag existed
+        out["args"].pop("action_repeat")
     out["pets"].pop("episodes", None)
     return out
 

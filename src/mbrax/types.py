@@ -70,6 +70,9 @@ class Planner(NamedTuple):
     ``plan(state, key, obs, objective) -> (actions[H, A], new_state, PlanInfo)``: the returned
     state already holds the previous solution shifted by one step, ready for the next call.
     ``obs`` is passed through for planners that want it; the objective already knows it.
+    The sampling planners take an optional ``extra[M, H, A]`` (keyword) of the caller's own
+    candidates, e.g. a learned policy's actions along a model rollout, ranked with their
+    population in every iteration; without it nothing changes.
     """
 
     init: Callable[[], PyTree]

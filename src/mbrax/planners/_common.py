@@ -136,6 +136,21 @@ def evaluate(
     return scores, returns, violations
 
 
+def with_extra(candidates: Array, extra: Array | None, lo, hi) -> Array:
+    """``candidates[N, H, A]`` followed by the caller's ``extra[M, H, A]`` candidates (e.g. a
+    learned policy's actions along a model rollout), clipped to the bounds; unchanged when
+    ``extra`` is None."""
+    if extra is None:
+        return candidates
+    if extra.ndim != 3 or extra.shape[1:] != candidates.shape[1:]:
+        raise ValueError(
+            f"extra candidates must have shape [M, {candidates.shape[1]}, "
+            f"{candidates.shape[2]}], got {tuple(extra.shape)}"
+        )
+    extra = jnp.clip(jnp.asarray(extra, candidates.dtype), lo, hi)
+    return jnp.concatenate([candidates, extra], axis=0)
+
+
 def reevaluate(objective: Objective, key: PRNGKey, seq: Array) -> tuple[Array, Array]:
     """``(return, violations)`` of one plan ``seq[H, A]`` under its own draw of the model's
     randomness: an unbiased estimate of the returned plan's predicted return, unlike the best

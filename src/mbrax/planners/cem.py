@@ -43,6 +43,7 @@ from mbrax.planners._common import (
     refit_elites,
     shift,
     update_best,
+    with_extra,
 )
 from mbrax.types import Array, Objective, Planner, PRNGKey
 
@@ -89,6 +90,7 @@ def cem(
       ``plan(state, key, obs, objective) -> (actions[H, A], state, PlanInfo)``. ``actions`` is
       the best candidate seen in any iteration (or the final mean); the new state's mean is it
       shifted one step (last action repeated). The std is reset to ``init_std`` on every call.
+      ``plan(..., extra=E[M, H, A])`` adds the caller's candidates to every iteration.
     """
     horizon = check_int("horizon", horizon)
     population = check_int("population", population)
@@ -109,7 +111,7 @@ def cem(
     def init() -> CEMState:
         return CEMState(mean=jnp.broadcast_to(jnp.asarray(mid), (horizon, act_dim)))
 
-    def plan(state: CEMState, key: PRNGKey, obs: Array, objective: Objective):
+    def plan(state: CEMState, key: PRNGKey, obs: Array, objective: Objective, extra=None):
         del obs  # the objective already knows the current observation
         check_plan_state("state.mean", state.mean, horizon, act_dim)
         sample_key, eval_key = jax.random.split(key)
@@ -121,6 +123,7 @@ def cem(
             noise = jax.random.normal(k, (population - 1, horizon, act_dim), jnp.float32)
             samples = jnp.clip(mean + std * noise, lo, hi)
             candidates = jnp.concatenate([jnp.clip(mean, lo, hi)[None], samples], axis=0)
+            candidates = with_extra(candidates, extra, lo, hi)
             scores, returns, violations = evaluate(objective, eval_key, candidates, penalty)
             best = update_best(best, candidates, scores, returns, violations)
             _, mean, std = refit_elites(candidates, scores, elites, mean, std, momentum, std_min)

@@ -41,6 +41,7 @@ from mbrax.planners._common import (
     refit_elites,
     shift,
     update_best,
+    with_extra,
 )
 from mbrax.types import Array, Objective, Planner, PRNGKey
 
@@ -148,7 +149,8 @@ def icem(
       ``plan(state, key, obs, objective) -> (actions[H, A], state, PlanInfo)``. ``actions`` is
       the best candidate seen in any iteration (or the final mean); the new state holds it and
       the kept elites, shifted one step (last action repeated). The std is reset to ``init_std``
-      on every call.
+      on every call. ``plan(..., extra=E[M, H, A])`` adds the caller's candidates (clipped) to
+      every iteration's population.
     """
     horizon = check_int("horizon", horizon)
     population = check_int("population", population)
@@ -179,7 +181,7 @@ def icem(
             elites=jnp.broadcast_to(jnp.asarray(mid), (n_keep, horizon, act_dim)),
         )
 
-    def plan(state: ICEMState, key: PRNGKey, obs: Array, objective: Objective):
+    def plan(state: ICEMState, key: PRNGKey, obs: Array, objective: Objective, extra=None):
         del obs  # the objective already knows the current observation
         check_plan_state("state.mean", state.mean, horizon, act_dim)
         if tuple(state.elites.shape) != (n_keep, horizon, act_dim):
@@ -205,7 +207,7 @@ def icem(
             parts = [kept, jnp.clip(mean + std * noise, lo, hi)]
             if i == iterations - 1:
                 parts.append(jnp.clip(mean, lo, hi)[None])
-            candidates = jnp.concatenate(parts, axis=0)
+            candidates = with_extra(jnp.concatenate(parts, axis=0), extra, lo, hi)
             scores, returns, violations = evaluate(objective, eval_key, candidates, penalty)
             best = update_best(best, candidates, scores, returns, violations)
             elite, mean, std = refit_elites(

@@ -35,6 +35,7 @@ from mbrax.planners._common import (
     evaluate,
     reevaluate,
     shift,
+    with_extra,
 )
 from mbrax.types import Array, Objective, PlanInfo, Planner, PRNGKey
 
@@ -85,7 +86,8 @@ def mppi(
       final mean; the new state holds it shifted one step. ``PlanInfo.best_return`` is the
       return of the top-ranked sample of any iteration, ``violations`` the weight-averaged
       violations of the last iteration's samples, and ``plan_return`` / ``plan_violations`` the
-      returned mean evaluated once with a key of its own.
+      returned mean evaluated once with a key of its own. ``plan(..., extra=E[M, H, A])``
+      weights the caller's candidates with the samples in every iteration.
     """
     horizon = check_int("horizon", horizon)
     population = check_int("population", population)
@@ -102,7 +104,7 @@ def mppi(
     def init() -> MPPIState:
         return MPPIState(mean=jnp.broadcast_to(jnp.asarray(mid), (horizon, act_dim)))
 
-    def plan(state: MPPIState, key: PRNGKey, obs: Array, objective: Objective):
+    def plan(state: MPPIState, key: PRNGKey, obs: Array, objective: Objective, extra=None):
         del obs  # the objective already knows the current observation
         check_plan_state("state.mean", state.mean, horizon, act_dim)
         sample_key, eval_key = jax.random.split(key)
@@ -112,10 +114,10 @@ def mppi(
             noise = jax.random.normal(k, (population, horizon, act_dim), jnp.float32)
             if sample_sharding is not None:
                 noise = lax.with_sharding_constraint(noise, sample_sharding)
-            samples = jnp.clip(mean + sigma * noise, lo, hi)
+            samples = with_extra(jnp.clip(mean + sigma * noise, lo, hi), extra, lo, hi)
             scores, returns, violations = evaluate(objective, eval_key, samples, penalty)
             if control_cost:
-                eps = samples - mean
+                eps = samples - mean  # an extra candidate's eps is its distance to the mean
                 scores = scores - temperature * jnp.einsum("nha,ha->n", eps, mean * inv_var)
             weights = jax.nn.softmax((scores - jnp.max(scores)) / temperature)
             weighted = jnp.einsum("n,nha->ha", weights, samples)

@@ -23,6 +23,7 @@ from mbrax.planners._common import (
     evaluate,
     reevaluate,
     shift,
+    with_extra,
 )
 from mbrax.types import Array, Objective, PlanInfo, Planner, PRNGKey
 
@@ -65,7 +66,9 @@ def random_shooting(
     def init() -> RandomShootingState:
         return RandomShootingState(plan=jnp.broadcast_to(jnp.asarray(mid), (horizon, act_dim)))
 
-    def plan(state: RandomShootingState, key: PRNGKey, obs: Array, objective: Objective):
+    def plan(
+        state: RandomShootingState, key: PRNGKey, obs: Array, objective: Objective, extra=None
+    ):
         del obs  # the objective already knows the current observation
         check_plan_state("state.plan", state.plan, horizon, act_dim)
         sample_key, eval_key = jax.random.split(key)
@@ -73,7 +76,7 @@ def random_shooting(
         samples = jax.random.uniform(
             sample_key, (population - 1, horizon, act_dim), jnp.float32, lo, hi
         )
-        candidates = jnp.concatenate([warm[None], samples], axis=0)
+        candidates = with_extra(jnp.concatenate([warm[None], samples], axis=0), extra, lo, hi)
         scores, returns, violations = evaluate(objective, eval_key, candidates, penalty)
         i = jnp.argmax(scores)
         actions = candidates[i]

@@ -24,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _report import loaded, machine, update_section, write_results  # noqa: E402
 
+from _report import loaded, machine, update_section, write_results  # noqa: E402
 from mbrax import acting  # noqa: E402
 from mbrax.planners import make_planner  # noqa: E402
 from mbrax.policies import networks as nets  # noqa: E402
@@ -55,8 +55,9 @@ def mpc_episode_fn(task, horizon: int, use_value: bool, discount: float):
     def run(critic, key):
         def act(pstate, k, obs, task_state):
             kw = dict(terminal_value=q, value_params=critic, value_kind="q", discount=discount)
+            kw = kw if use_value else {}
             objective = oracle_objective(task.dynamics, task.observe, task_state.x,
-                                         reward_fn=task.reward, **(kw if use_value else {}))  # fmt: skip
+                                         reward_fn=task.reward, **kw)  # fmt: skip
             seq, pstate, _ = planner.plan(pstate, k, obs, objective)
             return seq[0], pstate, ()
 

@@ -151,6 +151,7 @@ def test_train_with_safety_filter_logs_the_safety_metrics(tmp_path, capsys):
         "kappa": 2.0,
         "offset": 1e-3,
         "disturbance": 0.0,
+        "confidence": 0.999,
     }
 
 

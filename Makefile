@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 RUN_DIR ?= runs/pets-cartpole-$(shell date +%Y%m%d-%H%M%S)
 
-.PHONY: run test lint bench bench-peers peers clean pythons
+.PHONY: run test test-learning lint bench bench-peers peers clean pythons
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -25,11 +25,18 @@ lint: $(STAMP)
 # compiles with XLA's backend optimisation off (TEST_XLA_FLAGS): most of the suite's time is
 # compilation, which this cuts by a fifth to a quarter; the numerics pass keeps the full
 # optimisation, so the solvers are also tested on the code users run.
+# The two workers run single-threaded (XLA's Eigen and scipy's OpenBLAS): two threads per worker
+# on two cores only wait for each other. Long learning runs (marker `learning`, listed in
+# tests/conftest.py) are left out; `make test-learning` runs them.
 NUMERICS_ISA ?= AVX
-TEST_XLA_FLAGS ?= --xla_backend_optimization_level=0
+TEST_XLA_FLAGS ?= --xla_backend_optimization_level=0 --xla_cpu_multi_thread_eigen=false
+TEST_ENV := OPENBLAS_NUM_THREADS=1
 test: $(STAMP) lint
-	XLA_FLAGS="$$XLA_FLAGS $(TEST_XLA_FLAGS)" $(VENV)/bin/pytest -n 2 --dist loadfile --durations=15 tests
+	$(TEST_ENV) XLA_FLAGS="$$XLA_FLAGS $(TEST_XLA_FLAGS)" $(VENV)/bin/pytest -n 2 --dist loadfile --durations=15 -m "not learning" tests
 	XLA_FLAGS="$$XLA_FLAGS --xla_cpu_max_isa=$(NUMERICS_ISA)" $(VENV)/bin/pytest -n 2 --dist loadfile -m numerics tests
+
+test-learning: $(STAMP)
+	$(TEST_ENV) XLA_FLAGS="$$XLA_FLAGS $(TEST_XLA_FLAGS)" $(VENV)/bin/pytest -n 2 --dist loadfile -m learning tests
 
 # requires-python admits 3.11 to 3.14: every pinned dependency has a wheel for each, which this
 # resolves from the package index without installing (the tests run on the Python at hand).

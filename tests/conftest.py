@@ -59,6 +59,26 @@ NUMERICS = (
 )
 
 
+# Long learning runs (marker `learning`): tests whose claim is how well a method learns (a return
+# against the oracle's, an error a method must beat), each with a benchmark measuring the same on
+# a larger budget. `make test` leaves them out to stay within its time; `make test-learning` runs
+# them.
+LEARNING = (
+    "algos/test_pets_models.py::test_icem_through_the_identified_cartpole_reaches_95_percent_of_the_oracle",
+    "algos/test_pets_score.py::test_deterministic_ensemble_pets_closes_nine_tenths_of_the_gap_to_the_oracle",
+    "algos/test_dagger_sysid.py::test_dagger_and_one_shot_fit_on_the_same_budget",
+    "algos/test_ilqr_mpc.py::test_identified_model_from_a_few_hundred_random_transitions_swings_up",
+    "models/test_models.py::test_multistep_loss_lowers_the_ten_step_error",
+    "models/test_sparse_gp.py::test_sparse_gp_predicts_well_from_a_fifth_of_the_data",
+)
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "learning: a long learning run, left out of make test (make test-learning)"
+    )
+
+
 def pytest_collection_modifyitems(config, items):
     root = Path(__file__).parent
     for item in items:
@@ -66,6 +86,8 @@ def pytest_collection_modifyitems(config, items):
         name = f"{path}::{item.name.split('[')[0]}"
         if path in NUMERICS or name in NUMERICS:
             item.add_marker(pytest.mark.numerics)
+        if name in LEARNING:
+            item.add_marker(pytest.mark.learning)
 
 
 # A run small enough to train in seconds: the pendulum, one random and one MPC episode.

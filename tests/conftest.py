@@ -1,5 +1,6 @@
 """Fixtures shared across the test files, and the suite's compilation cache."""
 
+import contextlib
 import hashlib
 import os
 import re
@@ -88,6 +89,27 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.numerics)
         if name in LEARNING:
             item.add_marker(pytest.mark.learning)
+
+
+# XLA compilations counted with a jax.monitoring listener on the backend-compile event, which
+# fires once for every executable built (jit cache misses, eager ops seen for the first time).
+COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+
+
+@contextlib.contextmanager
+def count_compiles():
+    """Yields a list that collects one entry per XLA compilation inside the block."""
+    seen: list[float] = []
+
+    def listener(event, duration, **_):
+        if event == COMPILE_EVENT:
+            seen.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield seen
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
 
 
 # A run small enough to train in seconds: the pendulum, one random and one MPC episode.

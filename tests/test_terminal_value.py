@@ -5,8 +5,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tests.planners.test_compile import count_compiles
 
+from conftest import count_compiles
 from mbrax.models.ensemble import ModelConfig, make_model
 from mbrax.planners import make_planner
 from mbrax.planners.lqr import dlqr

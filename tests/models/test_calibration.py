@@ -95,7 +95,7 @@ CFG = PETSConfig(
 )
 
 
-def test_pets_recalibrates_each_fit_on_the_last_episode(tmp_path):
+def test_pets_recalibrates_each_fit_on_the_last_episode_and_keeps_it_after_a_short_one(tmp_path):
     pets = PETS(tasks.make("pendulum-swingup"), CFG, seed=0)
     pets.run_episode()  # random
     pets.run_episode()  # fitted on episode 0, recalibrated on it, planned episode 1
@@ -120,6 +120,17 @@ def test_pets_recalibrates_each_fit_on_the_last_episode(tmp_path):
     out = model.predict(p0, obs, act)
     c0 = jax.tree.map(lambda x: x[0], params.cal)
     np.testing.assert_allclose(out.var, raw.var * c0.scale * c0.spread**2, rtol=1e-5)
+    # an episode too short to recalibrate on keeps the recalibration the model had (the same run,
+    # its last episode cut below MIN_RECALIBRATION transitions)
+    from mbrax.algos.pets import MIN_RECALIBRATION
+
+    short = jax.tree.map(lambda x: np.asarray(x)[: MIN_RECALIBRATION - 1],
+                         episode_transitions(pets.buffer, 2))  # fmt: skip
+    pets.buffer = buffer_init(pets.buffer.capacity, 3, 1)
+    pets.add(short._replace(episode=np.full(MIN_RECALIBRATION - 1, 2, np.int32)))
+    kept = pets._recalibrated(pets.params, pets.elites)
+    for a, b in zip(jax.tree.leaves(kept.cal), jax.tree.leaves(got), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_a_model_without_recalibration_is_unchanged_by_the_option():
@@ -152,20 +163,3 @@ def test_recalibration_and_dropout_are_refused_for_models_other_than_the_ensembl
     for ens in (ModelConfig(recalibrate="isotonic"), ModelConfig(dropout=0.1)):
         with pytest.raises(ValueError, match="options of the ensemble"):
             PETSConfig(model="gp", ensemble=ens)
-
-
-def test_an_episode_too_short_to_recalibrate_on_keeps_the_recalibration_it_had():
-    from mbrax.algos.pets import MIN_RECALIBRATION
-
-    pets = PETS(tasks.make("pendulum-swingup"), CFG, seed=0)
-    pets.run_episode()
-    pets.run_episode()
-    before = pets.params.cal
-    short = jax.tree.map(lambda x: np.asarray(x)[: MIN_RECALIBRATION - 1],
-                         episode_transitions(pets.buffer, 1))  # fmt: skip
-    pets.buffer = buffer_init(pets.buffer.capacity, 3, 1)
-    pets.add(short._replace(episode=np.full(MIN_RECALIBRATION - 1, 1, np.int32)))
-    pets.episode = 2
-    params = pets._recalibrated(pets.params, pets.elites)
-    for a, b in zip(jax.tree.leaves(params.cal), jax.tree.leaves(before), strict=True):
-        np.testing.assert_array_equal(a, b)

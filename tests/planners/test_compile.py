@@ -6,37 +6,18 @@ fires once for every XLA executable built (jit cache misses, eager ops seen for 
 
 from __future__ import annotations
 
-import contextlib
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import count_compiles
 from mbrax.algos.pets import PETS, PETSConfig, PlannerConfig, build_planner
 from mbrax.models.ensemble import ModelConfig, make_model
 from mbrax.models.fit import FitConfig
 from mbrax.rollout import model_objective
 from mbrax.tasks.cartpole import cartpole_swingup
 from mbrax.types import TaskSpec
-
-COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
-
-
-@contextlib.contextmanager
-def count_compiles():
-    """Yields a list that collects one entry per XLA compilation inside the block."""
-    seen: list[float] = []
-
-    def listener(event, duration, **_):
-        if event == COMPILE_EVENT:
-            seen.append(duration)
-
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
-        yield seen
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
 
 
 def test_counter_sees_a_new_compilation():

@@ -71,6 +71,8 @@ LEARNING = (
     "algos/test_ilqr_mpc.py::test_identified_model_from_a_few_hundred_random_transitions_swings_up",
     "models/test_models.py::test_multistep_loss_lowers_the_ten_step_error",
     "models/test_sparse_gp.py::test_sparse_gp_predicts_well_from_a_fifth_of_the_data",
+    "models/test_models.py::test_gaussian_variance_is_calibrated_on_known_heteroskedastic_noise",
+    "estimation/test_ilqr_on_estimate.py::test_ilqr_on_the_ekf_of_the_identified_model_tracks_the_cartpole",
 )
 
 

@@ -86,15 +86,17 @@ def test_cholesky_and_its_derivatives_match_jax(n):
             return lambda A: jnp.sum(W * jnp.tanh(chol(A)))
 
         tol = 100 * n * EPS64 * cond_k
-        g_ref = jax.grad(f(jnp.linalg.cholesky))(Kj)
-        assert rel(jax.grad(f(linalg.cholesky))(Kj), g_ref) < tol
+        # jitted: one compilation per derivative, not one per primitive of an eager trace
+        g_ref = jax.jit(jax.grad(f(jnp.linalg.cholesky)))(Kj)
+        assert rel(jax.jit(jax.grad(f(linalg.cholesky)))(Kj), g_ref) < tol
         dA = jnp.asarray(spd(n, seed=99))
-        t_ref = jax.jvp(jnp.linalg.cholesky, (Kj,), (dA,))[1]
-        assert rel(jax.jvp(linalg.cholesky, (Kj,), (dA,))[1], t_ref) < tol
+        t_ref = jax.jit(lambda a, da: jax.jvp(jnp.linalg.cholesky, (a,), (da,))[1])(Kj, dA)
+        t = jax.jit(lambda a, da: jax.jvp(linalg.cholesky, (a,), (da,))[1])(Kj, dA)
+        assert rel(t, t_ref) < tol
         # under vmap too
         Ks = jnp.stack([Kj, 2.0 * Kj])
-        gs = jax.vmap(jax.grad(f(linalg.cholesky)))(Ks)
-        assert rel(gs[1], jax.grad(f(jnp.linalg.cholesky))(2.0 * Kj)) < tol
+        gs = jax.jit(jax.vmap(jax.grad(f(linalg.cholesky))))(Ks)
+        assert rel(gs[1], jax.jit(jax.grad(f(jnp.linalg.cholesky)))(2.0 * Kj)) < tol
 
 
 @pytest.mark.parametrize("n", [10, 130])
@@ -114,7 +116,7 @@ def test_float32():
     eps = float(np.finfo(np.float32).eps)
     L = np.linalg.cholesky(K)
     Kj, Lj = jnp.asarray(K, jnp.float32), jnp.asarray(L, jnp.float32)
-    Li = linalg.tril_inverse(Lj)
+    Li = jax.jit(linalg.tril_inverse)(Lj)
     assert Li.dtype == jnp.float32
     assert rel(Li, np.linalg.inv(L)) < 10 * n * eps * np.linalg.cond(L)
-    assert rel(linalg.cholesky(Kj), L) < 10 * n * eps * np.linalg.cond(K)
+    assert rel(jax.jit(linalg.cholesky)(Kj), L) < 10 * n * eps * np.linalg.cond(K)

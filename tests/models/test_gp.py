@@ -195,7 +195,11 @@ def test_likelihood_gradient_matches_the_lapack_cholesky_autodiff(monkeypatch):
     mask = jnp.arange(N) < N - 5
 
     def grad(th):
-        g = jax.grad(gp_mod._neg_log_marginal_likelihood)(th, X, y * mask, 1e-9, mask)
+        # jitted (one compilation, not one per primitive); traced anew on each call, so the
+        # Cholesky monkeypatched in below is the one traced
+        g = jax.jit(jax.grad(gp_mod._neg_log_marginal_likelihood), static_argnums=3)(
+            th, X, y * mask, 1e-9, mask
+        )
         return np.concatenate([np.ravel(g[k]) for k in sorted(g)])
 
     fast = grad(theta)

@@ -105,6 +105,7 @@ def _masked_data(X, Y, mask, center):
     return X, Y, y_mean
 
 
+@partial(jax.jit, static_argnames=("center", "jitter"))  # one program, not one per primitive
 def make_gp(
     log_ell: Array,
     log_sf: Array,

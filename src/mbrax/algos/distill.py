@@ -33,7 +33,7 @@ import numpy as np
 import optax
 
 from mbrax import acting
-from mbrax.algos.distill_config import DistillConfig, periodic_ilqr_cost
+from mbrax.algos.distill_config import DistillConfig
 from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init
 from mbrax.planners import ilqr_mpc
 from mbrax.planners.config import build_planner
@@ -48,7 +48,7 @@ from mbrax.policies.imitation import (
     with_normalizer,
 )
 from mbrax.rollout import oracle_objective
-from mbrax.tasks.base import Task
+from mbrax.tasks.base import Task, ilqr_costs
 from mbrax.types import Array, PRNGKey, PyTree
 
 
@@ -81,12 +81,12 @@ def oracle_teacher(task: Task, planner_cfg) -> Teacher:
 
 def ilqr_teacher(task: Task, horizon: int, iterations: int) -> Teacher:
     """iLQR-MPC through the task's true dynamics on its quadratic iLQR cost, its angles modulo
-    2 pi (``distill_config.periodic_ilqr_cost``), from the true state."""
+    2 pi (``tasks.base.ilqr_costs``), from the true state."""
     if getattr(task, "ilqr_cost", None) is None:
         raise ValueError(f"teacher ilqr needs a task with an iLQR cost (cartpole-swingup, "
                          f"pendulum-swingup); '{task.spec.name}' has none")  # fmt: skip
     spec = task.spec
-    cost, final = periodic_ilqr_cost(task)
+    cost, final = ilqr_costs(task, periodic=True)
     mpc = ilqr_mpc(dynamics=task.dynamics, cost=cost, final_cost=final, horizon=horizon,
                    act_dim=spec.act_dim, low=spec.act_low, high=spec.act_high,
                    iterations=iterations)  # fmt: skip

@@ -5,34 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-import jax.numpy as jnp
-
 from mbrax.planners.config import PlannerConfig
 
 TEACHERS = ("oracle", "ilqr", "pets")
-# the weights of the task's iLQR cost for teacher ilqr and GPS (`mbrax train ilqr`'s defaults)
-ILQR_WEIGHTS = {"position": 0.5, "angle": 1.0, "velocity": 0.05, "action": 0.01}
-ILQR_FINAL_WEIGHT = 10.0
-
-
-def periodic_ilqr_cost(task):
-    """``(cost(x, u), final_cost(x))``: the task's iLQR cost (``ILQR_WEIGHTS``) on the state
-    with its angles (``task.angles``) taken modulo 2 pi. The cost measures the angle from
-    upright (pi) unwrapped, so a pole that went once round would be told to unwind; modulo
-    2 pi it is periodic and continuous (a kink at the bottom, where both ways up cost the
-    same), so a teacher labels the states after a full turn as it labels the others."""
-    idx = jnp.asarray(tuple(getattr(task, "angles", ())), jnp.int32)
-
-    def wrap(x):
-        return x if idx.size == 0 else x.at[idx].set(jnp.mod(x[idx], 2.0 * jnp.pi))
-
-    def cost(x, u):
-        return task.ilqr_cost(wrap(x), u, ILQR_WEIGHTS)
-
-    def final(x):
-        return ILQR_FINAL_WEIGHT * cost(x, jnp.zeros(task.spec.act_dim))
-
-    return cost, final
 
 
 @dataclass(frozen=True)
@@ -104,5 +79,4 @@ class DistillConfig:
         return float(self.beta * self.beta_decay**iteration)
 
 
-__all__ = ["ILQR_FINAL_WEIGHT", "ILQR_WEIGHTS", "TEACHERS", "DistillConfig",
-           "periodic_ilqr_cost"]  # fmt: skip
+__all__ = ["TEACHERS", "DistillConfig"]

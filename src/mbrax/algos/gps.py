@@ -3,7 +3,7 @@ approximate mirror descent"), with known dynamics: trajectory optimisation kept 
 and the policy fitted to the optimised trajectories, in alternation until they agree.
 
 The problem: ``M`` start states (conditions, drawn once from ``task.reset``), the task's
-quadratic iLQR cost ``c(x, u)``, its angles modulo 2 pi (``periodic_ilqr_cost``), over ``H``
+quadratic iLQR cost ``c(x, u)``, its angles modulo 2 pi (``tasks.base.ilqr_costs``), over ``H``
 steps (the episode length) and ``dynamics(x, u)`` (the task's true dynamics by default; an
 identified model or an ensemble's mean: any differentiable function in the task's state
 layout). One iteration (:meth:`GPS.iterate`):
@@ -43,7 +43,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mbrax.algos.distill_config import periodic_ilqr_cost
 from mbrax.planners import ilqr_mpc
 from mbrax.planners.ilqr import ilqr
 from mbrax.planners.lqr import linearize, tvlqr
@@ -55,7 +54,7 @@ from mbrax.policies.imitation import (
     student_init,
     with_normalizer,
 )
-from mbrax.tasks.base import Task
+from mbrax.tasks.base import Task, ilqr_costs
 from mbrax.types import Array, PRNGKey
 
 
@@ -143,7 +142,7 @@ class GPS:
         self.horizon, self.act_dim = spec.episode_len, spec.act_dim
         self.low = jnp.asarray(spec.act_low, jnp.float32)
         self.high = jnp.asarray(spec.act_high, jnp.float32)
-        self.cost, self.final = periodic_ilqr_cost(task)
+        self.cost, self.final = ilqr_costs(task, periodic=True)
         self.tx = optax.adam(self.cfg.learning_rate)
         self.c_step = jax.jit(self._c_step)
         self.s_step = jax.jit(self._s_step)

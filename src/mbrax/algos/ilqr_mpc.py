@@ -39,7 +39,7 @@ from mbrax.estimation.acting import build_estimator, estimating_actor, task_syst
 from mbrax.models import physics
 from mbrax.models.physics_model import SYSTEM_PARAMS, task_params
 from mbrax.planners import ilqr_mpc
-from mbrax.tasks.base import Task
+from mbrax.tasks.base import ILQR_FINAL_WEIGHT, ILQR_WEIGHTS, Task, ilqr_costs
 from mbrax.types import Array
 
 
@@ -53,11 +53,11 @@ class ILQRConfig:
     refit: bool = True  # identify again on all data after every episode (data aggregation)
     guess_scale: float = 1.4  # initial guess of every free parameter: truth times this
     substeps: int = 2  # RK4 substeps of the identified model
-    position_weight: float = 0.5
-    angle_weight: float = 1.0
-    velocity_weight: float = 0.05
-    action_weight: float = 0.01
-    final_weight: float = 10.0
+    position_weight: float = ILQR_WEIGHTS["position"]
+    angle_weight: float = ILQR_WEIGHTS["angle"]
+    velocity_weight: float = ILQR_WEIGHTS["velocity"]
+    action_weight: float = ILQR_WEIGHTS["action"]
+    final_weight: float = ILQR_FINAL_WEIGHT
     estimator: Literal["none", "ekf", "ukf", "pf"] = "none"  # the filter on a measured task
     estimator_particles: int = 1000
 
@@ -110,9 +110,7 @@ def _estimator(task: Task, cfg: ILQRConfig, model: Callable):
 def _episode_fn(task: Task, cfg: ILQRConfig, true: NamedTuple, step_fn: Callable) -> Callable:
     """One MPC episode as a compiled function of (params, key) -> (return, xs, us, true xs):
     xs the states, or with an estimator their estimates."""
-    weights = _weights(cfg)
-    cost = lambda x, u: task.ilqr_cost(x, u, weights)
-    final = lambda x: cfg.final_weight * cost(x, jnp.zeros(task.spec.act_dim))
+    cost, final = ilqr_costs(task, _weights(cfg), cfg.final_weight)
 
     def model(params):
         def f(x, u):  # the task's state layout in and out

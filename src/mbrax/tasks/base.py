@@ -222,3 +222,31 @@ def partially_observed(task: Task, measurement: Measurement, obs_noise: float = 
 
     return task._replace(reset=reset, step=step, measurement=measurement,
                          obs_noise=float(obs_noise))  # fmt: skip
+
+
+# The weights of a task's iLQR cost (``Task.ilqr_cost``) by default, and of its final cost.
+ILQR_WEIGHTS = {"position": 0.5, "angle": 1.0, "velocity": 0.05, "action": 0.01}
+ILQR_FINAL_WEIGHT = 10.0
+
+
+def ilqr_costs(
+    task: Task, weights: Mapping[str, float] = ILQR_WEIGHTS,
+    final_weight: float = ILQR_FINAL_WEIGHT, *, periodic: bool = False,
+) -> tuple[Callable[[Array, Array], Array], Callable[[Array], Array]]:  # fmt: skip
+    """``(cost(x, u), final_cost(x))`` of iLQR on the task's quadratic cost, the final one
+    ``final_weight`` times the cost at zero action. ``periodic``: the state's angles
+    (``task.angles``) taken modulo 2 pi first. The cost measures the angle from upright (pi)
+    unwrapped, so a pole that went once round would be told to unwind; modulo 2 pi it is
+    periodic and continuous (a kink at the bottom, where both ways up cost the same)."""
+    idx = jnp.asarray(tuple(getattr(task, "angles", ())) if periodic else (), jnp.int32)
+
+    def wrap(x):
+        return x if idx.size == 0 else x.at[idx].set(jnp.mod(x[idx], 2.0 * jnp.pi))
+
+    def cost(x, u):
+        return task.ilqr_cost(wrap(x), u, weights)
+
+    def final(x):
+        return final_weight * cost(x, jnp.zeros(task.spec.act_dim))
+
+    return cost, final

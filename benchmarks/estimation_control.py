@@ -7,7 +7,10 @@
    UKF and PF (500 particles) against the same controller on the full state, seeds 0..N-1; and
    the full-state controller under a process noise of 0.01 per sqrt(s) (a perturbation of the
    same size as the estimate's error), to separate the estimator from the controller's own
-   sensitivity. Return lost = 1 - mean return / full-state mean return (target <= 5%).
+   sensitivity. Return lost = 1 - mean return / full-state mean return (target <= 5%). iLQR
+   warm-starts each solve with the previous plan under its TVLQR feedback (the default of
+   ``planners.ilqr_mpc``; the open-loop replay of the shifted plan lost 60% under that process
+   noise), and the particle filter roughens its resampled copies (``PF_ROUGHENING``).
 2. PETS on cartpole-swingup planning through the oracle (the task's simulator, from the state
    it is given: the true one, or the EKF's mean): a learned model is too slow for this budget.
 3. The wall from its position only (noise 0.01, process noise 0.01): PETS (oracle model, CEM)

@@ -77,7 +77,7 @@ def main() -> None:
     cost = make_cost(args.cost, task, wp=args.wp, wth=args.wth, wv=args.wv, r=args.r)
     final = lambda x: args.final_weight * cost(x, jnp.zeros(1))
     mpc = ilqr_mpc(dynamics=task.dynamics, cost=cost, final_cost=final, horizon=args.horizon,
-                   act_dim=1, low=task.spec.act_low, high=task.spec.act_high,
+                   act_dim=1, state_dim=4, low=task.spec.act_low, high=task.spec.act_high,
                    iterations=args.iterations)  # fmt: skip
 
     @jax.jit

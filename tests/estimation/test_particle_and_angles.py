@@ -49,6 +49,21 @@ def test_systematic_resampling_keeps_each_particle_about_n_w_times():
         assert counts[4] == 0
 
 
+def test_roughening_spreads_copies_by_the_range_over_n_to_the_one_over_s():
+    """Four distinct particles copied 1024 times each: the jitter's std per component is
+    ``factor * range_j * N^(-1/S)`` (within the 5% a 4096-sample std allows at 3 sigma), its
+    mean zero, and factor 0 is no jitter."""
+    base = jnp.array([[0.0, 0.0], [1.0, 0.1], [2.0, -0.1], [3.0, 0.05]])
+    x = jnp.repeat(base, 1024, axis=0)
+    n = x.shape[0]
+    out = jax.jit(pf.roughen, static_argnums=2)(jax.random.PRNGKey(0), x, 0.2)
+    sigma = 0.2 * np.array([3.0, 0.2]) * n ** (-1.0 / 2)
+    jitter = np.asarray(out - x)
+    np.testing.assert_allclose(jitter.std(axis=0), sigma, rtol=0.05)
+    assert np.all(np.abs(jitter.mean(axis=0)) < 3 * sigma / np.sqrt(n))
+    np.testing.assert_array_equal(np.asarray(pf.roughen(jax.random.PRNGKey(0), x, 0.0)), x)
+
+
 def test_particle_mean_converges_to_the_kalman_mean():
     p = LinearProblem(T=12, seed=3)
     H, Q, R = _f32(p.H, p.Q, p.R)

@@ -218,23 +218,28 @@ def cartpole_final(x):
 
 
 def test_mpc_balances_cartpole():
-    """(d) Receding-horizon iLQR inside lax.scan balances the cart-pole from theta = pi - 0.2."""
+    """(d) Receding-horizon iLQR inside lax.scan balances the cart-pole from theta = pi - 0.2,
+    with every state perturbed (std 1e-3): the feedback warm start keeps the guess near the
+    plan, where the open-loop replay of an upright plan would fall."""
     task = tasks.make("cartpole-swingup")
     horizon = 30
     mpc = ilqr_mpc(dynamics=task.dynamics, cost=cartpole_cost, final_cost=cartpole_final,
-                   horizon=horizon, act_dim=1, low=[-1.0], high=[1.0], iterations=3)  # fmt: skip
+                   horizon=horizon, act_dim=1, state_dim=4, low=[-1.0], high=[1.0],
+                   iterations=3)  # fmt: skip
 
     @jax.jit
-    def episode(x0):
-        def body(carry, _):
+    def episode(x0, key):
+        def body(carry, k):
             x, s = carry
             u, s, info = mpc.step(s, x)
-            return (task.dynamics(x, u), s), (x, u, info.iterations)
+            x_next = task.dynamics(x, u) + 1e-3 * jax.random.normal(k, x.shape)
+            return (x_next, s), (x, u, info.iterations)
 
-        (x, _), (xs, us, its) = jax.lax.scan(body, (x0, mpc.init()), None, length=100)
+        keys = jax.random.split(key, 100)
+        (x, _), (xs, us, its) = jax.lax.scan(body, (x0, mpc.init()), keys)
         return x, xs, us, its
 
-    x, xs, us, its = episode(jnp.array([0.0, 0.0, jnp.pi - 0.2, 0.0]))
+    x, xs, us, its = episode(jnp.array([0.0, 0.0, jnp.pi - 0.2, 0.0]), jax.random.PRNGKey(0))
     assert abs(float(x[2]) - np.pi) < 0.05, x
     assert float(jnp.max(jnp.abs(xs[50:, 2] - jnp.pi))) < 0.05  # balanced, no full turn
     assert float(jnp.max(jnp.abs(us))) <= 1.0
@@ -243,7 +248,8 @@ def test_mpc_balances_cartpole():
 
 def test_mpc_warm_start_is_the_shifted_solution():
     mpc = ilqr_mpc(dynamics=lq_dynamics, cost=lq_cost, final_cost=lq_final, horizon=H,
-                   act_dim=A_DIM, low=-BOUND, high=BOUND, iterations=50)  # fmt: skip
+                   act_dim=A_DIM, low=-BOUND, high=BOUND, iterations=50,
+                   warm_start="open")  # fmt: skip
     s0 = mpc.init()
     assert s0.us.shape == (H, A_DIM) and float(jnp.max(jnp.abs(s0.us))) == 0.0
     u, s1, info = jax.jit(mpc.step)(s0, X0_LQ)
@@ -254,6 +260,30 @@ def test_mpc_warm_start_is_the_shifted_solution():
     assert 1e-6 <= float(s1.reg) <= 1.0  # the regularisation carried over, within its range
     with pytest.raises(ValueError, match="us"):
         mpc.init(jnp.zeros((H + 1, A_DIM)))
+
+
+def test_mpc_feedback_warm_start_is_the_shorter_optimal_plan():
+    """On an LQ problem the previous plan run under its TVLQR gains from a perturbed state is the
+    optimal plan of one step less from that state (time-invariant LQ: the gain ``t + 1`` steps
+    in equals the shorter problem's at ``t``), however far the state moved."""
+    mpc = ilqr_mpc(dynamics=lq_dynamics, cost=lq_cost, final_cost=lq_final, horizon=H,
+                   act_dim=A_DIM, state_dim=S, iterations=5)  # fmt: skip
+    u, s1, _ = jax.jit(mpc.step)(mpc.init(), X0_LQ)
+    x1 = lq_dynamics(X0_LQ, u) + jnp.array([0.3, -0.2, 0.4])
+    guess = jax.jit(mpc.warm_start)(s1, x1)
+    Ks, _ = tvlqr(jnp.broadcast_to(A_LQ, (H - 1, S, S)), jnp.broadcast_to(B_LQ, (H - 1, S, A_DIM)),
+                  Q_LQ, R_LQ, QF_LQ)  # fmt: skip
+
+    def step(x, K):
+        return lq_dynamics(x, -K @ x), -K @ x
+
+    _, best = jax.lax.scan(step, x1, Ks)
+    scale = float(jnp.max(jnp.abs(best)))
+    np.testing.assert_allclose(guess[: H - 1], best, atol=1e-4 * scale)
+    # the open-loop replay is not: the perturbation is not corrected
+    assert float(jnp.max(jnp.abs(s1.us[: H - 1] - best))) > 0.1 * scale
+    with pytest.raises(ValueError, match="state_dim"):
+        ilqr_mpc(dynamics=lq_dynamics, cost=lq_cost, horizon=H, act_dim=A_DIM)
 
 
 def test_learned_model_as_dynamics():

@@ -88,8 +88,8 @@ def ilqr_teacher(task: Task, horizon: int, iterations: int) -> Teacher:
     spec = task.spec
     cost, final = ilqr_costs(task, periodic=True)
     mpc = ilqr_mpc(dynamics=task.dynamics, cost=cost, final_cost=final, horizon=horizon,
-                   act_dim=spec.act_dim, low=spec.act_low, high=spec.act_high,
-                   iterations=iterations)  # fmt: skip
+                   act_dim=spec.act_dim, state_dim=len(task.prior[0]), low=spec.act_low,
+                   high=spec.act_high, iterations=iterations)  # fmt: skip
 
     def make(params):
         def act(ms, key, obs, task_state):

@@ -163,7 +163,8 @@ class GPS:
     @functools.partial(jax.jit, static_argnums=0)
     def _mpc_init(self, x0, key):
         mpc = ilqr_mpc(dynamics=self.dynamics, cost=self.cost, final_cost=self.final,
-                       horizon=self.cfg.init_horizon, act_dim=self.act_dim, low=self.low,
+                       horizon=self.cfg.init_horizon, act_dim=self.act_dim,
+                       state_dim=x0.shape[-1], low=self.low,
                        high=self.high, iterations=self.cfg.init_iterations)  # fmt: skip
 
         def one(x, k):

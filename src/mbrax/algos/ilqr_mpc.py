@@ -124,8 +124,9 @@ def _episode_fn(task: Task, cfg: ILQRConfig, true: NamedTuple, step_fn: Callable
     def episode(params, key):
         dynamics = task.dynamics if cfg.model == "true" else model(params)
         mpc = ilqr_mpc(dynamics=dynamics, cost=cost, final_cost=final, horizon=cfg.horizon,
-                       act_dim=task.spec.act_dim, low=task.spec.act_low,
-                       high=task.spec.act_high, iterations=cfg.iterations)  # fmt: skip
+                       act_dim=task.spec.act_dim, state_dim=len(task.prior[0]),
+                       low=task.spec.act_low, high=task.spec.act_high,
+                       iterations=cfg.iterations)  # fmt: skip
 
         def act(ms, k, obs, ts):  # iLQR plans from the true state
             u, ms, _ = mpc.step(ms, ts.x)

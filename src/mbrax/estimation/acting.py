@@ -30,6 +30,10 @@ from mbrax.types import Array, PyTree
 # added to the process noise variance per step when a task has none: float32 integration
 # error and a particle filter's diversity both want a floor
 Q_FLOOR = 1e-8
+# the particle filter's roughening of resampled copies on a task (estimation.particle.roughen):
+# over the floor alone the cart-pole's cloud collapsed onto wrong velocities (angle RMSE 1.3 rad
+# under iLQR-MPC, benchmarks/estimation_control.py); 0.1 gives the EKF's RMSE
+PF_ROUGHENING = 0.1
 
 
 class BeliefState(NamedTuple):
@@ -122,9 +126,12 @@ def estimating_actor(inner: Actor | BeliefActor, estimator: Estimator, task: Tas
     return Actor(init, act)
 
 
-def build_estimator(task, kind: str, *, particles: int = 1000) -> Estimator | None:
+def build_estimator(
+    task, kind: str, *, particles: int = 1000, roughening: float = PF_ROUGHENING
+) -> Estimator | None:
     """The estimator ``kind`` of a partially observed pure-JAX task through its own physics
-    (None for ``kind='none'``); ValueError, naming the fix, where the two do not go together."""
+    (None for ``kind='none'``); ValueError, naming the fix, where the two do not go together.
+    ``roughening``: the particle filter's (:data:`PF_ROUGHENING`)."""
     from mbrax.estimation.estimator import make_estimator
 
     measured = getattr(task, "measurement", None) is not None
@@ -137,7 +144,9 @@ def build_estimator(task, kind: str, *, particles: int = 1000) -> Estimator | No
         raise ValueError(f"the estimator {kind} needs a partially observed pure-JAX task "
                          "(obs 'positions', with obs_noise > 0)")  # fmt: skip
     system = task_system(task)
-    return make_estimator(kind, system, state_dim=len(task.prior[0]), particles=particles)
+    return make_estimator(
+        kind, system, state_dim=len(task.prior[0]), particles=particles, roughening=roughening
+    )
 
 
 def estimated_transitions(task: Task, trs, means: Array):
@@ -153,5 +162,5 @@ def estimated_transitions(task: Task, trs, means: Array):
     return kept._replace(obs=obs[:-1], next_obs=obs[1:])
 
 
-__all__ = ["BeliefActor", "BeliefState", "Estimate", "Q_FLOOR", "build_estimator",
+__all__ = ["BeliefActor", "BeliefState", "Estimate", "PF_ROUGHENING", "Q_FLOOR", "build_estimator",
            "estimated_transitions", "estimating_actor", "task_prior", "task_system"]  # fmt: skip

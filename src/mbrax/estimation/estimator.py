@@ -32,8 +32,10 @@ class Estimator(NamedTuple):
 
 def make_estimator(kind: str, system: System, *, state_dim: int, particles: int = 1000,
                    resample_below: float = 0.5, alpha: float = 1.0, beta: float = 2.0,
-                   kappa: float = 0.0) -> Estimator:  # fmt: skip
-    """The estimator ``kind`` (see :data:`ESTIMATORS`) of ``system``."""
+                   kappa: float = 0.0, roughening: float = 0.0) -> Estimator:  # fmt: skip
+    """The estimator ``kind`` (see :data:`ESTIMATORS`) of ``system``; ``roughening`` the
+    particle filter's jitter of resampled copies (:func:`mbrax.estimation.particle.roughen`;
+    0 for none)."""
     if kind == "ekf":
         return Estimator(
             init=lambda key, mean, cov: g.gaussian(mean, cov),
@@ -56,10 +58,12 @@ def make_estimator(kind: str, system: System, *, state_dim: int, particles: int 
             raise ValueError(f"the particle filter needs at least 1 particle; got {particles}")
         return Estimator(
             init=lambda key, mean, cov: pf.particles(key, mean, cov, particles),
-            predict=lambda b, u, params: pf.pf_predict(system, b, u, params, resample_below),
+            predict=lambda b, u, params: pf.pf_predict(
+                system, b, u, params, resample_below, roughening
+            ),  # fmt: skip
             correct=lambda b, y, params=None: pf.pf_correct(system, b, y),
             update=lambda b, y, u, params: pf.pf_update(
-                system, b, y, u, params, resample_below
+                system, b, y, u, params, resample_below, roughening
             ),  # fmt: skip
             moments=lambda b: pf.moments(b, system.angles),
         )

@@ -55,13 +55,27 @@ def moments(b: Particles, angles: tuple[int, ...] = ()) -> tuple[Array, Array]:
     return mean, weighted_cov(b.x, mean, w, angles)
 
 
+def roughen(key: PRNGKey, x: Array, factor: float) -> Array:
+    """Resampled particles ``x[N, S]`` jittered by ``N(0, σ_j²)`` per component, ``σ_j = factor
+    · E_j · N^(-1/S)`` with ``E_j`` the particles' range in component ``j`` (roughening, Gordon,
+    Salmond & Smith 1993, sec. 4): copies of one particle spread again, so a filter whose
+    process noise is small (a near-deterministic model) does not collapse onto a few wrong
+    states. The jitter shrinks as the cloud narrows and as ``N`` grows."""
+    n, s = x.shape
+    sigma = factor * (jnp.max(x, axis=0) - jnp.min(x, axis=0)) * n ** (-1.0 / s)
+    return x + sigma * jax.random.normal(key, x.shape, x.dtype)
+
+
 def pf_predict(system: System, b: Particles, u: Array, params: PyTree,
-               resample_below: float = 0.5) -> Particles:  # fmt: skip
+               resample_below: float = 0.5, roughening: float = 0.0) -> Particles:  # fmt: skip
     n, s = b.x.shape
     k_res, k_noise, k_next = jax.random.split(b.key, 3)
     idx = systematic_resample(k_res, b.logw)
     again = effective_size(b.logw) < resample_below * n
-    x = jnp.where(again, b.x[idx], b.x)
+    x = b.x[idx]
+    if roughening > 0.0:
+        x = roughen(jax.random.fold_in(k_res, 1), x, roughening)
+    x = jnp.where(again, x, b.x)
     logw = jnp.where(again, jnp.full_like(b.logw, -jnp.log(n)), b.logw)
     mean, Q = jax.vmap(lambda z: system.step(params, z, u))(x)
     L = jnp.linalg.cholesky(Q + 1e-12 * jnp.eye(s, dtype=Q.dtype))
@@ -81,10 +95,12 @@ def pf_correct(system: System, b: Particles, y: Array) -> Particles:
 
 
 def pf_update(system: System, b: Particles, y: Array, u_prev: Array, params: PyTree,
-              resample_below: float = 0.5) -> Particles:  # fmt: skip
-    """One particle filter step: resample if degenerate, propagate with noise, weight."""
-    return pf_correct(system, pf_predict(system, b, u_prev, params, resample_below), y)
+              resample_below: float = 0.5, roughening: float = 0.0) -> Particles:  # fmt: skip
+    """One particle filter step: resample if degenerate (and roughen the copies), propagate
+    with noise, weight."""
+    pred = pf_predict(system, b, u_prev, params, resample_below, roughening)
+    return pf_correct(system, pred, y)
 
 
 __all__ = ["Particles", "effective_size", "moments", "particles", "pf_correct", "pf_predict",
-           "pf_update", "systematic_resample"]  # fmt: skip
+           "pf_update", "roughen", "systematic_resample"]  # fmt: skip

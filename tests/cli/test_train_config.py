@@ -171,6 +171,10 @@ def test_every_training_command_takes_the_observation_mode():
     assert tasks.OBS_MODES == ("state", "positions", "pixels")
     args = _parse(TrainArgs, ["--obs", "positions", "--estimator", "ukf"], prog="mbrax train pets")
     assert args.obs == "positions" and _pets_config(args).estimator == "ukf"
+    assert _pets_config(args).estimates == "smoothed"  # the default: RTS-smoothed states
+    args = _parse(TrainArgs, ["--obs", "positions", "--estimator", "ekf", "--estimates",
+                              "filtered"], prog="mbrax train pets")  # fmt: skip
+    assert _pets_config(args).estimates == "filtered"
     with pytest.raises(ValueError, match="unknown observation mode 'depth'"):
         tasks.make("pendulum-swingup", obs="depth")
 

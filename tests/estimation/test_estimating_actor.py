@@ -31,6 +31,15 @@ def test_the_inner_actor_sees_the_belief_and_the_belief_tracks_the_wall():
     trs = estimated_transitions(task, ep.kept(), estimate.mean)
     assert trs.obs.shape == (39, 2)
     np.testing.assert_allclose(trs.next_obs[:-1], trs.obs[1:])
+    # the RTS-smoothed states: every transition kept; each state also conditioned on the
+    # measurements after it, so the unmeasured velocity is closer to the truth than filtered
+    smooth = estimated_transitions(task, ep.kept(), estimate.mean, smoothed=True)
+    assert smooth.obs.shape == (40, 2) and smooth.next_obs.shape == (40, 2)
+    np.testing.assert_allclose(smooth.next_obs[:-1], smooth.obs[1:])
+    np.testing.assert_array_equal(smooth.action, np.asarray(ep.transitions.action))
+    err_s = np.asarray(np.concatenate([smooth.obs, smooth.next_obs[-1:]]) - ep.x)
+    rmse = lambda e: np.sqrt(np.mean(e[10:, 1] ** 2))
+    assert rmse(err_s) < rmse(err), (rmse(err_s), rmse(err))
 
 
 def test_an_estimator_needs_a_measured_task_with_noise():

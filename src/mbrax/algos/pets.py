@@ -258,8 +258,8 @@ class PETS:
             trs = self._keep_finite(acting.check_finite, ep.kept(), self.episode)
             extras = ep.extras
             if self.estimator is not None:  # the model learns from the estimates
-                means = extras[1].mean
-                extras, trs = extras[0], belief.estimated_transitions(self.task, trs, means)
+                smooth, means = self.cfg.estimates == "smoothed", extras[1].mean
+                extras, trs = extras[0], belief.estimated_transitions(self.task, trs, means, smooth)
             if self.task.constraints is not None:  # a task with constraints reports them
                 n = trs.obs.shape[0]
                 if self.safe:

@@ -75,6 +75,9 @@ class PETSConfig:
     data take its mean (none: act on the observation)"""
     estimator_particles: int = 1000
     """estimator pf: the particles"""
+    estimates: Literal["smoothed", "filtered"] = "smoothed"
+    """with an estimator, the states the model learns from: each episode's RTS-smoothed
+    states (every measurement of the episode behind each) or the filter's means as it acted"""
 
     def __post_init__(self):
         if self.model == "learned":  # the name before GPs and physics models could be planned
@@ -104,6 +107,8 @@ class PETSConfig:
         if self.estimator_particles < 1:
             raise ValueError(f"estimator particles must be positive, got "
                              f"{self.estimator_particles}")  # fmt: skip
+        if self.estimates not in ("smoothed", "filtered"):
+            raise ValueError(f"unknown estimates '{self.estimates}'; choose smoothed or filtered")
         if self.physics_params is not None and self.model != "physics":
             raise ValueError("physics params are for the physics model (model='physics')")
         if self.model != "ensemble" and (self.ensemble.recalibrate != "none"

@@ -14,6 +14,7 @@ physics or any model of the contract.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -22,6 +23,7 @@ import jax.numpy as jnp
 
 from mbrax.acting import Actor
 from mbrax.estimation.estimator import Estimator
+from mbrax.estimation.gaussian import gaussian, rts_smooth
 from mbrax.estimation.system import System, from_function, from_model
 from mbrax.models.base import Model
 from mbrax.tasks.base import Task
@@ -149,18 +151,55 @@ def build_estimator(
     )
 
 
-def estimated_transitions(task: Task, trs, means: Array):
-    """The transitions of an episode (numpy, ``T`` kept) with the observations an estimator
-    gave, ``observe(mean_t)`` and ``observe(mean_{t+1})``, in place of the measurements: ``T -
-    1`` of them (the last has no estimate after it). What a model learns from when only
-    measurements are logged (filtered; the RTS smoother is the offline alternative)."""
+def estimated_transitions(task: Task, trs, means: Array, smoothed: bool = False):
+    """The transitions of an episode (numpy) with the observations of its estimated states in
+    place of the measurements: what a model learns from when only measurements are logged.
+
+    Filtered (``smoothed`` False): ``observe(mean_t)`` and ``observe(mean_{t+1})`` of the
+    estimator's means, ``T - 1`` transitions (the last has no estimate after it). Smoothed:
+    the RTS smoother's means of all ``T + 1`` states (:func:`smoothed_states`), every
+    transition kept; each state then draws on the measurements after it too (on cartpole-swingup
+    from positions, about half the filtered RMSE). A smoother that diverged falls back to the
+    filtered means, with a warning."""
     import numpy as np
 
     n = trs.obs.shape[0]
+    if smoothed and n:
+        states, ok = smoothed_states(task, trs)
+        if ok:
+            obs = np.asarray(jax.vmap(task.observe)(states))
+            kept = jax.tree.map(np.asarray, trs)
+            return kept._replace(obs=obs[:-1], next_obs=obs[1:])
+        warnings.warn("the RTS smoother diverged on this episode; the model learns from the "
+                      "filtered estimates", RuntimeWarning, stacklevel=2)  # fmt: skip
     obs = np.asarray(jax.vmap(task.observe)(jnp.asarray(means[:n])))
     kept = jax.tree.map(lambda a: np.asarray(a)[: max(n - 1, 0)], trs)
     return kept._replace(obs=obs[:-1], next_obs=obs[1:])
 
 
+_SMOOTHERS: dict[int, tuple[Task, Callable]] = {}  # one compiled smoother per task
+
+
+def smoothed_states(task: Task, trs) -> tuple[Array, bool]:
+    """The RTS smoother's means ``[T + 1, S]`` of an episode's states from its measurements
+    (``trs.obs``, then the last ``next_obs``) and its actions (clipped to the bounds, as
+    applied), through the task's physics from its prior; and whether every step stayed
+    finite."""
+    entry = _SMOOTHERS.get(id(task))
+    if entry is None or entry[0] is not task:
+        system, (mean0, cov0) = task_system(task), task_prior(task)
+        low, high = (jnp.asarray(b, jnp.float32) for b in (task.spec.act_low, task.spec.act_high))
+
+        def run(ys, us):
+            r = rts_smooth(system, gaussian(mean0, cov0), ys, jnp.clip(us, low, high), None)
+            return r.mean, r.ok
+
+        entry = _SMOOTHERS[id(task)] = (task, jax.jit(run))
+    ys = jnp.concatenate([jnp.asarray(trs.obs), jnp.asarray(trs.next_obs)[-1:]])
+    means, ok = entry[1](ys, jnp.asarray(trs.action))
+    return means, bool(ok)
+
+
 __all__ = ["BeliefActor", "BeliefState", "Estimate", "PF_ROUGHENING", "Q_FLOOR", "build_estimator",
-           "estimated_transitions", "estimating_actor", "task_prior", "task_system"]  # fmt: skip
+           "estimated_transitions", "estimating_actor", "smoothed_states", "task_prior",
+           "task_system"]  # fmt: skip

@@ -36,6 +36,7 @@ import numpy as np
 
 from mbrax import acting
 from mbrax.acting import Actor, NonFiniteObservation, actor, uniform_actor  # noqa: F401
+from mbrax.algos import pets_act
 from mbrax.algos.pets_config import (  # noqa: F401
     DEFAULT_ENSEMBLE,
     DEFAULT_FITTING,
@@ -57,9 +58,7 @@ from mbrax.models.fit import FitResult, fit
 from mbrax.planners.config import PlannerConfig, build_planner  # noqa: F401
 from mbrax.rollout import data_support, model_objective, oracle_objective
 from mbrax.safety.barriers import task_barrier
-from mbrax.safety.belief import belief_margin_filter, belief_model_filter
 from mbrax.safety.config import SafetyConfig, safety_metrics  # noqa: F401
-from mbrax.safety.learned import ensemble_cbf_filter, ensemble_next_barrier, model_filter
 from mbrax.tasks.base import Task
 from mbrax.types import Array, PyTree, TaskSpec, Transition
 
@@ -76,6 +75,7 @@ class PETSState(NamedTuple):
     buffer: ReplayBuffer
     key: Array  # the run's PRNG key
     episode: Array  # int32: episodes done
+    policy: PyTree = None  # the planner's policy (pets_act.PolicyPrior), None without one
 
 
 class EpisodeResult(NamedTuple):
@@ -83,7 +83,7 @@ class EpisodeResult(NamedTuple):
     ret: float
     plan_ms: float  # mean wall time per step of the episode (planning dominates it)
     wall_s: float
-    safety: dict | None = None  # the safety metrics of the episode (tasks with constraints)
+    safety: dict | None = None  # safety metrics (constraints), the share of policy plans
 
 
 class PETS:
@@ -99,15 +99,16 @@ class PETS:
         self.spec: TaskSpec = task.spec
         self.is_jax = isinstance(task, Task)
         spec = self.spec
-        self.planner = build_planner(cfg.planner, spec)
+        self.planner = build_planner(pets_act.planner_config(cfg), spec)
         key, k_init = jax.random.split(jax.random.PRNGKey(seed))
+        policy = pets_act.policy_init(jax.random.fold_in(k_init, 1), spec, cfg)
         self.model, params = build_model(task, cfg.model, cfg.ensemble, k_init,
                                          gp_points=cfg.gp_points,
                                          physics_params=cfg.physics_params)  # fmt: skip
         capacity = cfg.episodes * spec.episode_len + cfg.seed_steps
         buffer = buffer_init(capacity, spec.obs_dim, spec.act_dim)
         self.state = PETSState(params, jnp.arange(cfg.members_used, dtype=jnp.int32), buffer,
-                               key, jnp.zeros((), jnp.int32))  # fmt: skip
+                               key, jnp.zeros((), jnp.int32), policy)  # fmt: skip
         self.last_fit: FitResult | None = None
         self.frames: list | None = None  # set to a list to record Gymnasium render() frames
         constraints = getattr(task, "constraints", None)
@@ -149,38 +150,21 @@ class PETS:
         d = self.buffer.data
         return data_support(d.obs, d.next_obs, valid_mask(self.buffer))
 
-    def _filter(self, params, members, obs, x, u_nom, cov=None):
-        """The safe action for ``u_nom`` and the filter's info (inside the compiled episode);
-        with an estimator's covariance ``cov`` the filter on the belief (``x`` its mean)."""
-        task, spec, s, barrier = self.task, self.spec, self.cfg.safety, self.barrier
-        kw = dict(low=spec.act_low, high=spec.act_high, gamma=s.gamma, offset=s.offset)
-        on_x, oracle = (lambda z: barrier(task.observe(z))), self.cfg.model == "oracle"
-        if cov is not None and oracle:
-            q, dist = task.process_noise**2 * spec.dt, s.disturbance
-            flt = belief_model_filter(task.dynamics, barrier=on_x, cov=cov, process_cov=q,
-                                      disturbance=dist, confidence=s.confidence, **kw)  # fmt: skip
-        elif cov is not None:
-            nb = ensemble_next_barrier(self.model, params, barrier=barrier, members=members,
-                                       disturbance=s.disturbance)  # fmt: skip
-            flt = belief_margin_filter(lambda z, u: nb(task.observe(z), u), barrier=on_x,
-                                       cov=cov, confidence=s.confidence, **kw)  # fmt: skip
-        elif oracle:
-            flt = model_filter(task.dynamics, barrier=on_x, disturbance=s.disturbance, **kw)
-        else:
-            flt = ensemble_cbf_filter(self.model, params, barrier=barrier, members=members,
-                                      kappa=s.kappa, disturbance=s.disturbance, **kw)  # fmt: skip
-        u, _, info = flt.filter(flt.init(), x if oracle or cov is not None else obs, u_nom)
-        return u, info
+    def _filter(self, params, members, obs, x, u_nom, cov=None):  # see pets_act.safe_action
+        return pets_act.safe_action(self, params, members, obs, x, u_nom, cov)
 
-    def actor(self, params, members, random_actions: bool, support=None, bonus=None) -> Actor:
+    def actor(self, params, members, random_actions: bool, support=None, bonus=None,
+              policy=None) -> Actor:  # fmt: skip
         """The acting policy of an episode: uniform random actions, or MPC through the model
-        (then the safety filter). Its extras are the filter's (active, infeasible) flags; with
-        an estimator, it acts on the belief's mean and its extras are (those, the estimate)."""
-        act = self._actor(params, members, random_actions, support, bonus)
+        (then the safety filter). Its extras are the filter's (active, infeasible) flags, then
+        with a ``policy`` whether the plan was its; with an estimator, it acts on the belief's
+        mean and its extras are (those, the estimate)."""
+        act = self._actor(params, members, random_actions, support, bonus, policy)
         est = self.estimator
         return act if est is None else belief.estimating_actor(act, est, self.task)
 
-    def _actor(self, params, members, random_actions: bool, support=None, bonus=None) -> Actor:
+    def _actor(self, params, members, random_actions: bool, support=None, bonus=None,
+               policy=None) -> Actor:  # fmt: skip
         planner, spec, safe = self.planner, self.spec, self.safe
         none = jnp.zeros((), bool)
         if random_actions:
@@ -197,13 +181,18 @@ class PETS:
         def act(pstate, key, obs, task_state, estimate=None):
             x = None if task_state is None else task_state.x
             objective = self._objective(params, members, obs, x, support, bonus)
-            seq, pstate, _ = planner.plan(pstate, key, obs, objective)
+            extra = None if policy is None else pets_act.candidates(self, params, members, key,
+                                                                     obs, x, policy)  # fmt: skip
+            seq, pstate, _ = planner.plan(pstate, key, obs, objective, **(
+                {} if policy is None else {"extra": extra}))  # fmt: skip
             action = seq[0]
+            chosen = () if policy is None else (
+                pets_act.from_policy(seq, extra, spec.act_low, spec.act_high),)  # fmt: skip
             if not safe:
-                return action, pstate, ()
+                return action, pstate, chosen
             cov = () if estimate is None else (estimate.cov,)
             action, info = self._filter(params, members, obs, x, action, *cov)
-            return action, pstate, (info.active, ~info.feasible)
+            return action, pstate, (info.active, ~info.feasible, *chosen)
 
         # with an estimator the filter reads the belief (its covariance tightens the barrier)
         make = belief.BeliefActor if safe and self.estimator is not None else actor
@@ -215,9 +204,9 @@ class PETS:
         if name not in self._compiled:
 
             @jax.jit
-            def run(params, members, key, episode_id, support):
+            def run(params, members, key, episode_id, support, policy=None):
                 bonus = self.cfg.bonus_weight(episode_id)  # traced: a decay does not recompile
-                act = self.actor(params, members, random_actions, support, bonus)
+                act = self.actor(params, members, random_actions, support, bonus, policy)
                 return acting.episode(self.task, act, key, episode_id=episode_id)
 
             self._compiled[name] = run
@@ -227,8 +216,8 @@ class PETS:
         if "plan" not in self._compiled:
 
             @jax.jit
-            def act(params, members, pstate, key, obs, support, bonus):
-                act = self.actor(params, members, False, support, bonus)
+            def act(params, members, pstate, key, obs, support, bonus, policy):
+                act = self.actor(params, members, False, support, bonus, policy)
                 a, pstate, _ = act.act(pstate, key, obs, None)
                 return a, pstate
 
@@ -254,7 +243,8 @@ class PETS:
         safety = None
         if self.is_jax:
             run = self._jax_episode_fn(random_actions)
-            ep = run(self.params, self.elites, k_ep, jnp.int32(self.episode), self.support())
+            ep = run(self.params, self.elites, k_ep, jnp.int32(self.episode), self.support(),
+                     None if random_actions else self.state.policy)  # fmt: skip
             trs = self._keep_finite(acting.check_finite, ep.kept(), self.episode)
             extras = ep.extras
             if self.estimator is not None:  # the model learns from the estimates
@@ -263,10 +253,13 @@ class PETS:
             if self.task.constraints is not None:  # a task with constraints reports them
                 n = trs.obs.shape[0]
                 if self.safe:
-                    active, infeasible = (np.asarray(a)[:n] for a in extras)
+                    active, infeasible = (np.asarray(a)[:n] for a in extras[:2])
                 else:
                     active = infeasible = np.zeros(n, bool)
                 safety = safety_metrics(self._true_h_min(ep.x[1 : n + 1]), active, infeasible)
+            if self.state.policy is not None and not random_actions:  # the plans it gave
+                chosen = np.asarray(extras[-1])[: trs.obs.shape[0]]
+                safety = {**(safety or {}), "policy_plans": float(np.mean(chosen))}
         else:
             trs = self._keep_finite(self._gym_episode, k_ep, random_actions)
         return trs, safety
@@ -297,7 +290,7 @@ class PETS:
             plan, support = self._gym_act_fn(), self.support()
             bonus = self.cfg.bonus_weight(self.episode)
             act = lambda s, k, obs: plan(self.params, self.elites, s, k, jnp.asarray(obs),
-                                         support, bonus)  # fmt: skip
+                                         support, bonus, self.state.policy)  # fmt: skip
             state = self.planner.init()
         on_step = None
         if self.frames is not None:
@@ -382,6 +375,11 @@ class PETS:
             res = self.fit_model()
             fit_s, loss, epochs = time.perf_counter() - t_fit, res.elite_mse, res.epochs
             diverged = res.diverged
+        if self.state.policy is not None and not random_actions:  # it imitates what was planned
+            self.key, k_pol = jax.random.split(self.key)
+            first = self.cfg.seed_episodes if learned else 0
+            self._set(policy=pets_act.fit_policy(self.state.policy, self.buffer, k_pol,
+                                                 self.cfg.policy_steps, first))  # fmt: skip
         ep = self.collect(random_actions)
         self.add(ep.transitions)
         self.episode += 1

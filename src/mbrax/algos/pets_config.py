@@ -75,6 +75,15 @@ class PETSConfig:
     data take its mean (none: act on the observation)"""
     estimator_particles: int = 1000
     """estimator pf: the particles"""
+    policy_share: float = 0.0
+    """MPC with a policy: this share of the planner's population follows a policy that imitates
+    the executed actions (algos.pets_act), closed loop through the model; 0: none"""
+    policy_noise: float = 0.2
+    """the std of the noise on the policy's actions, in half-widths of the action box"""
+    policy_steps: int = 500
+    """Adam steps of the policy's behaviour cloning after every model fit"""
+    policy_hidden: tuple[int, ...] = (64, 64)
+    """the policy's hidden layers"""
     estimates: Literal["smoothed", "filtered"] = "smoothed"
     """with an estimator, the states the model learns from: each episode's RTS-smoothed
     states (every measurement of the episode behind each) or the filter's means as it acted"""
@@ -107,6 +116,13 @@ class PETSConfig:
         if self.estimator_particles < 1:
             raise ValueError(f"estimator particles must be positive, got "
                              f"{self.estimator_particles}")  # fmt: skip
+        if not 0.0 <= self.policy_share < 1.0:
+            raise ValueError(f"policy share must be in [0, 1), got {self.policy_share}")
+        if self.policy_share and self.planner.name == "random":
+            raise ValueError("a policy's candidates need a sampling planner (cem, icem, mppi)")
+        if self.policy_noise < 0 or self.policy_steps < 1:
+            raise ValueError(f"policy noise must be >= 0 and policy steps positive, got "
+                             f"{self.policy_noise} and {self.policy_steps}")  # fmt: skip
         if self.estimates not in ("smoothed", "filtered"):
             raise ValueError(f"unknown estimates '{self.estimates}'; choose smoothed or filtered")
         if self.physics_params is not None and self.model != "physics":

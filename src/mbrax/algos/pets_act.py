@@ -120,6 +120,21 @@ def from_policy(seq: Array, extra: Array, low, high) -> Array:
     return jnp.any(jnp.all(jnp.abs(extra - seq[None]) <= 1e-6, axis=(1, 2)))
 
 
+def evaluate_many(pets, keys: Array):
+    """``len(keys)`` MPC episodes of a pure-JAX task with the current model, in one compiled
+    program (the episode vmapped over the keys): an ``acting.Episode`` with a leading ``[B]``
+    axis on every field. Nothing is learned or added to the buffer."""
+    if not pets.is_jax:
+        raise ValueError(f"evaluate_many needs a pure-JAX task; '{pets.spec.name}' is not one")
+    run = pets._compiled.get("episodes_vmapped")
+    if run is None:
+        axes = (None, None, 0, None, None, None)
+        run = pets._compiled["episodes_vmapped"] = jax.jit(jax.vmap(pets._jax_episode_fn(False),
+                                                                    in_axes=axes))  # fmt: skip
+    return run(pets.params, pets.elites, keys, jnp.int32(pets.episode), pets.support(),
+               pets.state.policy)  # fmt: skip
+
+
 def safe_action(pets, params, members, obs, x, u_nom, cov=None):
     """The safe action for ``u_nom`` and the filter's info (inside the compiled episode);
     with an estimator's covariance ``cov`` the filter on the belief (``x`` its mean)."""
@@ -144,5 +159,6 @@ def safe_action(pets, params, members, obs, x, u_nom, cov=None):
     return u, info
 
 
-__all__ = ["PolicyPrior", "candidates", "fit_policy", "from_policy", "planner_config",
+__all__ = ["PolicyPrior", "candidates", "evaluate_many", "fit_policy", "from_policy",
+           "planner_config",
            "policy_count", "policy_fn", "policy_init", "safe_action"]  # fmt: skip

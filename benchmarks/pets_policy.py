@@ -7,7 +7,9 @@ one random seed episode). With `--share s`, `round(s * 160)` of the candidates o
 iteration follow a student that imitates the actions PETS executed (behaviour cloning after
 every model fit, `PETSConfig.policy_share`), closed loop through the ensemble's mean with
 noise std 0.2 (half-widths of the action box), and the sampled population shrinks by as many:
-both runs evaluate the same number of candidates. Per episode: the return, and with the policy
+both runs evaluate the same number of candidates in the first iteration (iCEM's later ones,
+whose sampled populations decay, evaluate the policy's candidates again, about 15% more in
+all). Per episode: the return, and with the policy
 the share of executed plans that were one of its candidates. Both runs of a seed start from the
 same seed (the same seed episode). Resumable per (variant, seed) cell: each finished cell is
 kept in benchmarks/out/pets_policy.json and skipped on the next run.

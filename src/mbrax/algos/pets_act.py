@@ -10,9 +10,9 @@ round(policy_share * population)`` candidates follow the student under Gaussian 
 true dynamics for the oracle), and their actions join the sampled candidates
 (``plan(..., extra=...)``); the sampled population shrinks by ``M``, so the planner evaluates
 as many candidates as without the policy in its first iteration (iCEM evaluates the extra
-candidates again in each later one, on top of its decayed population). Whether the executed plan is one of the policy's
-candidates is recorded per step (with ``execute='best'`` the plan is the best candidate
-evaluated, a policy candidate or a sampled one).
+candidates again in each later one, on top of its decayed population). Whether the executed
+plan is one of the policy's candidates is recorded per step (with ``execute='best'`` the plan
+is the best candidate evaluated, a policy candidate or a sampled one).
 """
 
 from __future__ import annotations

@@ -22,10 +22,11 @@ lint: $(STAMP)
 
 # The tests, then those marked `numerics` again on code generated for AVX only (no AVX2, FMA or
 # AVX-512): what they assert must hold on any x86-64 CPU, not only on this one. The first pass
-# compiles with XLA's backend optimisation off and LLVM's expensive passes skipped
-# (TEST_XLA_FLAGS): most of the suite's time is compilation, which the first cuts by a fifth to
-# a quarter and the second by another 8%; the numerics pass keeps the full optimisation, so the
-# solvers are also tested on the code users run.
+# compiles with XLA's backend optimisation off (TEST_XLA_FLAGS): most of the suite's time is
+# compilation, which this cuts by a fifth to a quarter; the numerics pass keeps the full
+# optimisation, so the solvers are also tested on the code users run. (Skipping LLVM's expensive
+# passes as well, --xla_llvm_disable_expensive_passes, cost more in slower code than it saved:
+# the whole pass took 1170 s of CPU against 1017 s, the float64 QP tests the most.)
 # The two workers run single-threaded (XLA's Eigen and scipy's OpenBLAS): two threads per worker
 # on two cores only wait for each other. Long learning runs (marker `learning`, listed in
 # tests/conftest.py) are left out; `make test-learning` runs them.
@@ -34,8 +35,7 @@ NUMERICS_ISA ?= AVX
 # them keeps the second pass from importing every test module
 NUMERICS_FILES := tests/safety/test_cbf.py tests/planners/test_lqr.py tests/planners/test_ilqr.py \
 	tests/test_optim.py tests/test_numerics_isa.py
-TEST_XLA_FLAGS ?= --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true \
-	--xla_cpu_multi_thread_eigen=false
+TEST_XLA_FLAGS ?= --xla_backend_optimization_level=0 --xla_cpu_multi_thread_eigen=false
 TEST_ENV := OPENBLAS_NUM_THREADS=1
 test: $(STAMP) lint
 	$(TEST_ENV) XLA_FLAGS="$$XLA_FLAGS $(TEST_XLA_FLAGS)" $(VENV)/bin/pytest -n 2 --dist loadfile --durations=15 -m "not learning" tests

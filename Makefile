@@ -25,8 +25,8 @@ lint: $(STAMP)
 # compiles with XLA's backend optimisation off (TEST_XLA_FLAGS): most of the suite's time is
 # compilation, which this cuts by a fifth to a quarter; the numerics pass keeps the full
 # optimisation, so the solvers are also tested on the code users run. (Skipping LLVM's expensive
-# passes as well, --xla_llvm_disable_expensive_passes, cost more in slower code than it saved:
-# the whole pass took 1170 s of CPU against 1017 s, the float64 QP tests the most.)
+# passes as well, --xla_llvm_disable_expensive_passes, saved nothing on the whole pass: most
+# tests took the same CPU, and a float64 QP test 16.6 s against 9.4 s.)
 # The two workers run single-threaded (XLA's Eigen and scipy's OpenBLAS): two threads per worker
 # on two cores only wait for each other. Long learning runs (marker `learning`, listed in
 # tests/conftest.py) are left out; `make test-learning` runs them.

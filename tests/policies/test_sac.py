@@ -62,7 +62,8 @@ def trained():
 
 
 def test_sac_approaches_the_clipped_lqr_return_in_3k_steps(trained):
-    task, _, state, (m1, m2), _ = trained
+    task, _, state, (m1, m2), (first, second) = trained
+    assert first == second == 1  # the second chunk did not recompile
     assert int(m2["env_steps"]) == 3000
     # updates follow every step from the one that completes the warm-up on
     assert int(m2["updates"]) == LEARN.updates_per_env_step * ((3000 - 500) // 4 + 1)
@@ -77,9 +78,19 @@ def test_sac_approaches_the_clipped_lqr_return_in_3k_steps(trained):
     assert ratio >= 0.85, (sac_ret, lqr_ret)
 
 
-def test_train_chunk_does_not_recompile(trained):
-    _, _, _, _, (first, second) = trained
-    assert first == second == 1
+def test_train_chunk_does_not_recompile():
+    """Two calls of the compiled loop on a small config (the learning run above checks the
+    same at its own size): one compilation."""
+    cfg = SACConfig(hidden=(16, 16), batch_size=32, buffer_capacity=256, warmup_steps=10,
+                    n_envs=2, chunk_steps=20)  # fmt: skip
+    sac = SAC(tasks.make("point-mass"), cfg)
+    key = jax.random.PRNGKey(0)
+    state, envs = sac.init(key), sac.envs_init(jax.random.fold_in(key, 1))
+    state, envs, _ = sac.train_chunk(state, envs)
+    first = sac.train_chunk._cache_size()
+    state, envs, m = sac.train_chunk(state, envs)
+    assert int(m["env_steps"]) == 80
+    assert first == sac.train_chunk._cache_size() == 1
 
 
 def test_terminated_transitions_are_not_bootstrapped():

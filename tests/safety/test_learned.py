@@ -131,7 +131,7 @@ def test_a_qp_that_did_not_converge_is_reported_infeasible():
     def run(iterations):
         flt = model_filter(task.dynamics, barrier=wall_barrier, low=-1.0, high=1.0, gamma=GAMMA,
                            iterations=iterations)  # fmt: skip
-        return jax.vmap(lambda o, u: flt.filter(flt.init(), o, u)[2])(obs, u_nom)
+        return jax.jit(jax.vmap(lambda o, u: flt.filter(flt.init(), o, u)[2]))(obs, u_nom)
 
     full, short = run(30), run(1)
     # far away the clipped nominal action (delta 0.5) is returned; near the wall it is not

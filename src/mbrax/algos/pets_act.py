@@ -26,7 +26,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mbrax.policies.imitation import Student, fit_student, size_bucket, student_init
+from mbrax.policies.imitation import (
+    Student,
+    fit_student,
+    size_bucket,
+    student_init,
+    with_normalizer,
+)
 from mbrax.policy_rollout import oracle_policy_candidates, policy_candidates
 from mbrax.safety.belief import belief_margin_filter, belief_model_filter
 from mbrax.safety.learned import ensemble_cbf_filter, ensemble_next_barrier, model_filter
@@ -70,8 +76,6 @@ def policy_init(key, spec: TaskSpec, cfg) -> PolicyPrior | None:
 
 @functools.partial(jax.jit, static_argnames=("steps",))
 def _fit(prior: PolicyPrior, obs, actions, size, key, steps: int) -> PolicyPrior:
-    from mbrax.policies.imitation import with_normalizer
-
     weights = (jnp.arange(obs.shape[0]) < size).astype(jnp.float32)
     student = with_normalizer(prior.student, obs, weights)
     student, opt_state, _ = fit_student(student, prior.opt_state, optax.adam(POLICY_LR), obs,

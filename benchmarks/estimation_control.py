@@ -30,6 +30,7 @@ import numpy as np
 
 from _report import machine, update_section, write_results
 from mbrax import tasks
+from mbrax.algos import pets_act
 from mbrax.algos.ilqr_mpc import ILQRMPC, ILQRConfig
 from mbrax.algos.pets import PETS, PETSConfig
 from mbrax.planners.config import PlannerConfig
@@ -74,10 +75,9 @@ def wall_violations(confidence: float, episodes: int) -> dict:
     cfg = PETSConfig(episodes=1, model="oracle", estimator="ekf", planner=WALL_PLANNER,
                      safety=SafetyConfig(filter="cbf", confidence=confidence))  # fmt: skip
     pets = PETS(task, cfg, seed=0)
-    run = jax.jit(jax.vmap(pets._jax_episode_fn(False), in_axes=(None, None, 0, None, None)))
     keys = jax.random.split(jax.random.PRNGKey(1), episodes)
     t0 = time.perf_counter()
-    ep = jax.block_until_ready(run(pets.params, pets.elites, keys, jnp.int32(0), None))
+    ep = jax.block_until_ready(pets_act.evaluate_many(pets, keys))
     h = jax.vmap(jax.vmap(lambda x: task.constraints(task.observe(x))))(ep.x[:, 1:])
     h = np.asarray(jnp.min(h, axis=-1))
     (active, infeasible), e = ep.extras

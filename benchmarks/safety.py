@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from _report import machine, update_section, write_results
+from mbrax.algos import pets_act
 from mbrax.algos.pets import PETS, PETSConfig, PlannerConfig, SafetyConfig
 from mbrax.models import FitConfig, ModelConfig
 from mbrax.tasks.cartpole_track import cartpole_track
@@ -79,10 +80,9 @@ def evaluate(name: str, trained: PETS, variant: str, n: int, kappa: float, gamma
                      safety=SafetyConfig(filter=filt, kappa=kappa, gamma=gamma))  # fmt: skip
     ev = PETS(task, cfg, seed=seed)
     ev.set_model(trained.params, trained.elites)
-    run = jax.jit(jax.vmap(ev._jax_episode_fn(False), in_axes=(None, None, 0, None)))
     keys = jax.random.split(jax.random.PRNGKey(seed), n)
     t0 = time.perf_counter()
-    ep = jax.block_until_ready(run(ev.params, ev.elites, keys, jnp.int32(0)))
+    ep = jax.block_until_ready(pets_act.evaluate_many(ev, keys))
     wall = time.perf_counter() - t0
     trs = ep.transitions  # no built-in task with constraints terminates: every step is valid
     h = jax.vmap(jax.vmap(lambda x: task.constraints(task.observe(x))))(ep.x[:, 1:])

@@ -25,7 +25,14 @@ TerminationFn = Callable[[Array], Array]
 
 
 class TaskSpec(NamedTuple):
-    """Static facts of a task. Bounds are tuples so the spec is hashable (a static jit arg)."""
+    """Static facts of a task. Bounds are tuples so the spec is hashable (a static jit arg).
+
+    ``num_actions``: None for a continuous action space; for a discrete one, the number of
+    actions ``n``. A discrete action is its index carried as a float32 ``action[1]`` (``act_dim``
+    1, ``act_low`` 0, ``act_high`` ``n - 1``) through ``Task.step``, ``acting.episode`` and
+    ``Transition.action``: the task rounds it to the nearest index (after clipping to the
+    bounds), so buffers and the acting loop stay as they are.
+    """
 
     name: str
     obs_dim: int
@@ -34,6 +41,23 @@ class TaskSpec(NamedTuple):
     act_high: tuple[float, ...]
     episode_len: int
     dt: float
+    num_actions: int | None = None
+
+
+_spec_asdict = TaskSpec._asdict
+
+
+def _asdict_without_none(self: TaskSpec) -> dict:
+    """``TaskSpec._asdict``, leaving out ``num_actions`` when it is None: a continuous task's
+    dict (what run configs store, and their identity hashes) stays what it was before the field
+    existed, so runs saved before it still resume."""
+    out = _spec_asdict(self)
+    if out["num_actions"] is None:
+        del out["num_actions"]
+    return out
+
+
+TaskSpec._asdict = _asdict_without_none
 
 
 class Transition(NamedTuple):

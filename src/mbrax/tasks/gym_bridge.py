@@ -1,9 +1,11 @@
 """The bridge between mbrax tasks and Gymnasium, both ways.
 
 :class:`GymTask` (built by :func:`make_gym_task`) lets mbrax's algorithms act in any Gymnasium
-environment with a 1-D Box observation and action space: the environment is stepped in Python
-and the planner is given the environment's reward as pure JAX functions, from
-:data:`mbrax.tasks.gym_rewards.GYM_REWARDS` or passed in.
+environment with a 1-D Box observation space and a 1-D Box or a ``Discrete`` action space: the
+environment is stepped in Python and the planner is given the environment's reward as pure JAX
+functions, from :data:`mbrax.tasks.gym_rewards.GYM_REWARDS` or passed in. A ``Discrete(n)``
+action space is mbrax's discrete action (``TaskSpec.num_actions = n``: the index as a float
+``action[1]`` in ``[0, n - 1]``, rounded to an int when the environment is stepped).
 
 :class:`JaxTaskEnv` goes the other way: it wraps a pure-JAX :class:`~mbrax.tasks.base.Task` as a
 ``gymnasium.Env`` so that other tools can use it, and :func:`register_jax_tasks_with_gymnasium`
@@ -48,6 +50,15 @@ def _is_lookup_error(error: Exception, env_id: str) -> bool:
     except gymnasium.error.Error:
         return True  # malformed id
     return False
+
+
+def _discrete(space: Any, name: str) -> int | None:
+    """The number of actions of a ``Discrete`` space starting at 0, None for a Box."""
+    if not isinstance(space, spaces.Discrete):
+        return None
+    if int(space.start) != 0:
+        raise ValueError(f"{name}: a Discrete action space must start at 0, got {space}")
+    return int(space.n)
 
 
 def _flat_box(space: Any, what: str, name: str) -> spaces.Box:
@@ -114,8 +125,8 @@ class GymTask:
                 stacklevel=2,
             )
         self.env = env
-        self._low = np.asarray(env.action_space.low, np.float64)
-        self._high = np.asarray(env.action_space.high, np.float64)
+        self._low = np.asarray(self.spec.act_low, np.float64)
+        self._high = np.asarray(self.spec.act_high, np.float64)
         self._dtype = env.action_space.dtype
         self._t = 0
 
@@ -124,7 +135,12 @@ class GymTask:
         env_spec = getattr(env, "spec", None)
         name = env_spec.id if env_spec is not None else type(env.unwrapped).__name__
         obs_space = _flat_box(env.observation_space, "observation", name)
-        act_space = _flat_box(env.action_space, "action", name)
+        n_actions = _discrete(env.action_space, name)
+        if n_actions is None:
+            act_space = _flat_box(env.action_space, "action", name)
+            low, high = act_space.low, act_space.high
+        else:
+            low, high = np.zeros(1), np.full(1, n_actions - 1.0)
         if reward is None or terminated is None:
             try:
                 entry = get_gym_reward(name)
@@ -146,11 +162,12 @@ class GymTask:
         spec = TaskSpec(
             name=name,
             obs_dim=int(obs_space.shape[0]),
-            act_dim=int(act_space.shape[0]),
-            act_low=tuple(float(v) for v in act_space.low),
-            act_high=tuple(float(v) for v in act_space.high),
+            act_dim=int(np.shape(low)[0]),
+            act_low=tuple(float(v) for v in low),
+            act_high=tuple(float(v) for v in high),
             episode_len=int(episode_len),
             dt=dt,
+            num_actions=n_actions,
         )
         return spec, reward, terminated
 
@@ -161,10 +178,15 @@ class GymTask:
         return np.asarray(obs, np.float32)
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool]:
-        """Apply ``action``, clipped to the bounds: returns (obs, reward, terminated, truncated)."""
+        """Apply ``action``, clipped to the bounds (a discrete one rounded to its index): returns
+        (obs, reward, terminated, truncated)."""
         a = np.asarray(action, np.float64).reshape(self.spec.act_dim)
         a = np.clip(a, self._low, self._high)
-        obs, reward, terminated, truncated, _ = self.env.step(a.astype(self._dtype))
+        if self.spec.num_actions is not None:
+            a = int(np.rint(a[0]))
+        else:
+            a = a.astype(self._dtype)
+        obs, reward, terminated, truncated, _ = self.env.step(a)
         self._t += 1
         truncated = bool(truncated) or self._t >= self.spec.episode_len
         return np.asarray(obs, np.float32), float(reward), bool(terminated), truncated
@@ -207,9 +229,11 @@ class JaxTaskEnv(gymnasium.Env):
     """A pure-JAX :class:`~mbrax.tasks.base.Task` as a Gymnasium environment (numpy outputs).
 
     Spaces are float32 Boxes: unbounded observations of size ``spec.obs_dim`` and actions within
-    the spec's bounds. ``reset`` draws the task's JAX key from the environment's seeded
-    generator, so seeded resets are reproducible. Episodes are truncated after
-    ``spec.episode_len`` steps. The task's reset and step are jitted once per instance.
+    the spec's bounds; a discrete task (``spec.num_actions = n``) takes ``Discrete(n)`` actions
+    (an int, passed to the task as its index ``action[1]``). ``reset`` draws the task's JAX key
+    from the environment's seeded generator, so seeded resets are reproducible. Episodes are
+    truncated after ``spec.episode_len`` steps. The task's reset and step are jitted once per
+    instance.
     """
 
     metadata = {"render_modes": []}
@@ -221,9 +245,12 @@ class JaxTaskEnv(gymnasium.Env):
         self.task = task
         spec = task.spec
         self.observation_space = spaces.Box(-np.inf, np.inf, (spec.obs_dim,), np.float32)
-        self.action_space = spaces.Box(
-            np.asarray(spec.act_low, np.float32), np.asarray(spec.act_high, np.float32)
-        )
+        if spec.num_actions is not None:
+            self.action_space = spaces.Discrete(spec.num_actions)
+        else:
+            self.action_space = spaces.Box(
+                np.asarray(spec.act_low, np.float32), np.asarray(spec.act_high, np.float32)
+            )
         self._reset = jax.jit(task.reset)
         self._step = jax.jit(task.step)
         self._state = None

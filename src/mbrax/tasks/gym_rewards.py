@@ -239,6 +239,20 @@ def mountain_car_continuous_v0_reward(obs, action, next_obs) -> Array:
     return 100.0 * goal - 0.1 * _f32(action)[0] ** 2
 
 
+_CARTPOLE_X, _CARTPOLE_THETA = 2.4, 12 * 2 * math.pi / 360
+
+
+def cartpole_v1_reward(obs, action, next_obs) -> Array:
+    """CartPole-v1 (discrete actions): 1 for every step, the terminating one included."""
+    del obs, action, next_obs
+    return _f32(1.0)
+
+
+def cartpole_v1_terminated(next_obs) -> Array:
+    """The cart beyond 2.4 from the centre or the pole beyond 12 degrees from upright."""
+    return (jnp.abs(next_obs[0]) > _CARTPOLE_X) | (jnp.abs(next_obs[2]) > _CARTPOLE_THETA)
+
+
 _MEAN_VELOCITY = (
     "x displacement over the frame estimated by (obs[{i}] + next_obs[{i}]) / 2 * dt; measured "
     "on 5 x 1,000 random transitions: mean abs error {mean} (per seed {lo}-{hi}), max abs "
@@ -246,6 +260,13 @@ _MEAN_VELOCITY = (
 )
 
 GYM_REWARDS: dict[str, GymRewardEntry] = {
+    "CartPole-v1": GymRewardEntry(
+        cartpole_v1_reward,
+        cartpole_v1_terminated,
+        True,
+        1e-4,
+        "1 per step; terminated with the cart beyond 2.4 or the pole beyond 12 degrees",
+    ),  # fmt: skip
     "Pendulum-v1": GymRewardEntry(
         pendulum_v1_reward,
         _never,

@@ -6,6 +6,7 @@ from mbrax.tasks.base import Measurement, Task, partially_observed
 from mbrax.tasks.car import car_obstacles
 from mbrax.tasks.cartpole import cartpole_swingup, cartpole_swingup_sparse
 from mbrax.tasks.cartpole_track import cartpole_track, cartpole_track_terminal
+from mbrax.tasks.discrete import cartpole_swingup_discrete
 from mbrax.tasks.dmc import is_dmc_id, make_dmc_task
 from mbrax.tasks.pendulum import pendulum_swingup
 from mbrax.tasks.point_mass import point_mass
@@ -14,9 +15,12 @@ from mbrax.tasks.wall import wall_task
 
 # name -> factory(**options) -> Task. Options every factory takes: process_noise, obs_noise and
 # heteroskedastic (process noise on the velocities, proportional to the angular speed).
+# cartpole-swingup-discrete has discrete actions (``spec.num_actions`` force levels, option
+# ``levels``; ``tasks.discrete``).
 BUILTIN_TASKS = {
     "car-obstacles": car_obstacles,
     "cartpole-swingup": cartpole_swingup,
+    "cartpole-swingup-discrete": cartpole_swingup_discrete,
     "cartpole-swingup-sparse": cartpole_swingup_sparse,
     "cartpole-track": cartpole_track,
     "cartpole-track-terminal": cartpole_track_terminal,

@@ -6,6 +6,9 @@
     mbrax train mbpo --task cartpole-swingup --steps 10000 --out DIR      (cli/mbpo.py)
     mbrax train distill --task cartpole-swingup --teacher oracle --out DIR (cli/distill.py)
     mbrax train mpq --task cartpole-swingup --horizon 8 --steps 10000 --out DIR (cli/mpq.py)
+    mbrax train muzero --task cartpole-swingup-discrete --steps 50000 --out DIR (cli/muzero.py)
+    mbrax train planet --task cartpole-swingup --obs pixels --steps 12000 --out DIR
+                                                                          (cli/planet.py)
     mbrax eval DIR --video;  mbrax diagnose DIR                           (cli/evaluate.py)
     mbrax export DIR --dataset-id ID;  mbrax fit-model --dataset ID ...   (cli/datasets.py)
     mbrax sysid --task cartpole-swingup;  mbrax sysid --data FILE --system cartpole
@@ -28,13 +31,16 @@ from mbrax.cli.evaluate import DiagnoseArgs, EvalArgs, diagnose_run, eval_run
 from mbrax.cli.ilqr import ILQRArgs, train_ilqr
 from mbrax.cli.mbpo import MBPOArgs, train_mbpo
 from mbrax.cli.mpq import MPQArgs, train_mpq
+from mbrax.cli.muzero import MuZeroArgs, train_muzero
 from mbrax.cli.pilco import PILCOArgs, train_pilco
+from mbrax.cli.planet import PlaNetArgs, train_planet
 from mbrax.cli.sac import SACArgs, train_sac
 from mbrax.cli.sysid import SysidArgs, sysid_cmd
 from mbrax.cli.train import TrainArgs, train
 from mbrax.runs.runner import RunStopped
 
-ALGOS = ("pets", "ilqr", "pilco", "sac", "mbpo", "distill", "mpq")  # the verbs of `mbrax train`
+# the verbs of `mbrax train`
+ALGOS = ("pets", "ilqr", "pilco", "sac", "mbpo", "distill", "mpq", "planet", "muzero")
 
 
 def list_tasks() -> None:
@@ -111,6 +117,12 @@ def main(argv: list[str] | None = None) -> int:
                 return 0
             if algo == "mpq":
                 train_mpq(_parse(MPQArgs, rest[1:], prog="mbrax train mpq"))
+                return 0
+            if algo == "muzero":
+                train_muzero(_parse(MuZeroArgs, rest[1:], prog="mbrax train muzero"))
+                return 0
+            if algo == "planet":
+                train_planet(_parse(PlaNetArgs, rest[1:], prog="mbrax train planet"))
                 return 0
             if algo == "mbpo":
                 from mbrax.cli.mbpo import parse_args

@@ -7,7 +7,9 @@ Written for one example, as Equinox layers are (callers batch with ``vmap``). Fr
 2) down to 4 x 4, doubling the channels from ``depth`` (PlaNet's and Dreamer's encoder at a
 CPU's width). The decoder mirrors it with resize-convolutions (nearest upsampling by 2, then a
 3 x 3 convolution: no checkerboard) and returns the mean of a unit-variance Gaussian over the
-preprocessed pixels. Vectors go through MLPs (ELU), unscaled.
+preprocessed pixels. Vectors go through MLPs (ELU) in symlog space (DreamerV3): the encoder
+reads ``symlog(x) = sign(x) log(1 + |x|)`` and the decoder predicts it, so components of any
+scale (a cart's position, a pole's angular velocity) weigh alike and none dominates the loss.
 """
 
 from __future__ import annotations
@@ -26,6 +28,25 @@ from mbrax.types import Array, PRNGKey
 def preprocess(obs: Array) -> Array:
     """Frames ``[H, W, C]`` (uint8 or float in [0, 255]) to floats in [-0.5, 0.5]."""
     return obs.astype(jnp.float32) / 255.0 - 0.5
+
+
+def symlog(x: Array) -> Array:
+    """``sign(x) log(1 + |x|)``: the identity near 0, logarithmic far from it."""
+    return jnp.sign(x) * jnp.log1p(jnp.abs(x))
+
+
+def symexp(x: Array) -> Array:
+    """The inverse of :func:`symlog`."""
+    return jnp.sign(x) * jnp.expm1(jnp.abs(x))
+
+
+class VectorEncoder(eqx.Module):
+    """``x[D] -> embed[hidden]``: an MLP on ``symlog(x)``."""
+
+    mlp: MLP
+
+    def __call__(self, x: Array) -> Array:
+        return self.mlp(symlog(x.astype(jnp.float32)))
 
 
 def _stages(size: int) -> int:
@@ -102,17 +123,18 @@ def obs_networks(key: PRNGKey, obs_shape: tuple[int, ...], feat: int, hidden: in
     if len(obs_shape) != 1:
         raise ValueError(f"observations are frames (H, W, C) or vectors (D,), got {obs_shape}")
     (d,) = obs_shape
-    enc: MLP = mlp(k_enc, (d, hidden, hidden, hidden), "elu")
-    dec: MLP = mlp(k_dec, (feat, hidden, hidden, d), "elu")
+    enc = VectorEncoder(mlp(k_enc, (d, hidden, hidden, hidden), "elu"))
+    dec: MLP = mlp(k_dec, (feat, hidden, hidden, d), "elu")  # predicts symlog(x)
     return enc, dec, hidden
 
 
 def obs_target(obs_shape: tuple[int, ...], obs: Array) -> Array:
-    """What the decoder predicts of ``obs``: the preprocessed frame, or the vector itself."""
-    return preprocess(obs) if len(obs_shape) == 3 else obs.astype(jnp.float32)
+    """What the decoder predicts of ``obs``: the preprocessed frame, or the vector's symlog."""
+    return preprocess(obs) if len(obs_shape) == 3 else symlog(obs.astype(jnp.float32))
 
 
 __all__ = [
+    "VectorEncoder",
     "ConvDecoder",
     "ConvEncoder",
     "conv_decoder",
@@ -120,5 +142,7 @@ __all__ = [
     "conv_encoder",
     "obs_networks",
     "obs_target",
+    "symexp",
+    "symlog",
     "preprocess",
 ]

@@ -3,7 +3,8 @@ update, and the model contract over its state.
 
 The ELBO of a chunk (PlaNet eq. 3; DreamerV2's KL balancing, free bits), per step ``t``:
 
-    recon_t = -log p(o_t | s_t)        unit-variance Gaussian (frames in [-0.5, 0.5])
+    recon_t = -log p(o_t | s_t)        unit-variance Gaussian (frames in [-0.5, 0.5], vectors
+                                       in symlog space)
     reward_t = -log p(r_(t-1) | s_t)   unit-variance Gaussian
     cont_t = -log p(c_t | s_t)         Bernoulli, c_t = 1 - is_terminal_t
     kl_t = KL(q(z_t | h_t, e_t) || p(z_t | h_t))
@@ -36,7 +37,7 @@ from jax.flatten_util import ravel_pytree
 
 from mbrax.data.sequence import Chunk
 from mbrax.models.base import Prediction
-from mbrax.models.latent.networks import obs_networks, obs_target
+from mbrax.models.latent.networks import obs_networks, obs_target, symexp
 from mbrax.models.latent.rssm import (
     RSSM,
     RSSMConfig,
@@ -221,8 +222,10 @@ def imagine(wm: WorldModel, start: Array, actions: Array, key: PRNGKey | None = 
 
 
 def decode(wm: WorldModel, s: Array) -> Array:
-    """The decoder's mean observation of a state ``s[D]`` (frames in [-0.5, 0.5])."""
-    return wm.decoder(s)
+    """The decoder's mean observation of a state ``s[D]``: a frame in [-0.5, 0.5], or the
+    vector (its predicted symlog mapped back)."""
+    out = wm.decoder(s)
+    return out if len(wm.cfg.obs_shape) == 3 else symexp(out)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,181 @@
+"""`mbrax train planet`: PlaNet on a built-in pure-JAX task, in a resumable run directory.
+
+    mbrax train planet --task cartpole-swingup --obs pixels --steps 20000 --out DIR
+    mbrax train planet --resume DIR [--steps N]
+
+One iteration of the runner is one episode (:meth:`mbrax.algos.planet.PlaNet.iterate`: the
+world-model updates, then one planning episode stored whole); ``--steps`` is the run's env
+(control) steps, a multiple of the task's episode length. The checkpoint after each episode
+holds the whole :class:`~mbrax.algos.planet.PlaNetState` (the world model, its optimiser's
+state, the sequence replay, the key), so a resumed run continues with the numbers an
+uninterrupted one gives; ``--resume DIR --steps N`` extends a finished run. Every field of
+PlaNetConfig is a flag (--action-repeat, --train-steps, --planner.population, ...);
+``--horizon`` is ``--planner.horizon``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated, ClassVar
+
+import tyro
+from tyro.constructors import ConstructorRegistry
+
+from mbrax.algos.planet_config import PlaNetConfig
+from mbrax.cli.common import UsageError, _progress, config_registry, open_run, print_stepped_summary
+from mbrax.planners.config import PlannerConfig
+
+DEFAULT_STEPS = 12_000
+
+
+@dataclass(frozen=True)
+class PlaNetArgs:
+    """Train with PlaNet: a recurrent state-space world model learned from the observations
+    (frames, measurements or states), and CEM planning in its latent space on its learned
+    reward."""
+
+    task: str = "cartpole-swingup"
+    """built-in task (see `mbrax tasks`)"""
+    obs: str = "pixels"
+    """what the agent observes: pixels (64x64 frames), positions or state"""
+    seed: int = 0
+    """the run's random seed: the same seed gives the same run"""
+    steps: int | None = None
+    """env (control) steps in all (default 12000), a multiple of the task's episode length;
+    with --resume, continue the run up to this many"""
+    out: Path | None = None
+    """run directory (default: runs/planet-<task>-<time>)"""
+    resume: Path | None = None
+    """continue the run saved in this directory (its own config is used; other flags but
+    --steps and --quiet are ignored)"""
+    quiet: bool = False
+    """no progress bar"""
+    planet: Annotated[PlaNetConfig, tyro.conf.arg(name="")] = field(default_factory=PlaNetConfig)
+
+    registry: ClassVar[ConstructorRegistry]  # how tyro parses it (set below)
+
+
+PlaNetArgs.registry = config_registry({PlaNetArgs: {}, PlaNetConfig: {"episodes": None},
+                                       PlannerConfig: {"horizon": ("--horizon",)}})  # fmt: skip
+
+RUN_OPTIONS = ("task", "obs", "seed", "steps")  # what config.json keeps of the run's options
+
+
+def _make_task(name: str, obs: str):
+    from mbrax import tasks
+
+    if name not in tasks.BUILTIN_TASKS:
+        names = ", ".join(sorted(tasks.BUILTIN_TASKS))
+        raise UsageError(f"train planet supports the built-in tasks: {names}; got '{name}'")
+    try:
+        return tasks.make(name, obs=obs)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _config(args: PlaNetArgs, episode_len: int) -> tuple[int, PlaNetConfig]:
+    """The run's env steps and its checked config (episodes from the steps)."""
+    steps = DEFAULT_STEPS if args.steps is None else args.steps
+    if steps <= 0 or steps % episode_len:
+        raise UsageError(f"--steps must be a positive multiple of the episode length "
+                         f"({episode_len} on {args.task}), got {steps}")  # fmt: skip
+    episodes = steps // episode_len
+    if args.planet.seed_episodes >= episodes:
+        raise UsageError(f"--steps {steps} leaves no planning episode after the "
+                         f"{args.planet.seed_episodes} seed episodes")  # fmt: skip
+    try:
+        return steps, dataclasses.replace(args.planet, episodes=episodes)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _stored_args(run_dir: Path) -> PlaNetArgs:
+    from mbrax.cli.sac import stored_run_args
+    from mbrax.cli.train import _from_json
+
+    def build(stored):
+        run = {k: stored["args"][k] for k in RUN_OPTIONS}
+        return PlaNetArgs(**run, planet=_from_json(PlaNetConfig, stored["planet"]), out=run_dir)
+
+    return stored_run_args(run_dir, "planet", build)
+
+
+def _identity(resolved: dict) -> dict:
+    """What makes two runs the same run: the resolved config without its length."""
+    out = json.loads(json.dumps(resolved))
+    out["args"].pop("steps", None)
+    out["planet"].pop("episodes", None)
+    return out
+
+
+def train_planet(args: PlaNetArgs) -> Path:
+    """Run one PlaNet experiment (or continue one with ``--resume``); returns the run
+    directory."""
+    from mbrax.algos.planet import PlaNet
+    from mbrax.runs.rundir import plot_learning_curve, rewrite_metrics, to_jsonable
+    from mbrax.runs.runner import RunRecorder, run_iterations
+
+    resume_dir, quiet, started_with = args.resume, args.quiet, None
+    if resume_dir is not None:
+        extend_to = args.steps
+        args = _stored_args(resume_dir)
+        started_with = args.planet.episodes  # what its replay holds room for
+        if extend_to is not None:
+            args = dataclasses.replace(args, steps=extend_to)
+    task = _make_task(args.task, args.obs)
+    steps, cfg = _config(args, task.spec.episode_len)
+    out = args.out or Path("runs") / f"planet-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
+    try:
+        agent = PlaNet(task, cfg, seed=args.seed)
+    except (ValueError, TypeError) as err:
+        raise UsageError(str(err)) from None
+    run_args = {"task": args.task, "obs": args.obs, "seed": args.seed, "steps": steps}
+    resolved = {"algo": "planet", "task": args.task, "task_spec": to_jsonable(agent.spec._asdict()),
+                "seed": args.seed, "args": run_args, "planet": to_jsonable(cfg)}  # fmt: skip
+    like = None
+    if resume_dir is not None:  # the checkpoint's replay has the room of its own length
+        like = agent.with_capacity(agent.state, agent.capacity(started_with))
+
+    def adopt(restored, header):
+        if header["episode"] > cfg.episodes:
+            raise UsageError(f"cannot resume {out} to {steps} env steps: it has "
+                             f"{header['episode'] * task.spec.episode_len} already")  # fmt: skip
+        return agent.with_capacity(restored, agent.capacity(cfg.episodes))
+
+    run_hash, restored, rows = open_run(out, resolved, _identity, resume_like=like, adopt=adopt,
+                                        write_rows=rewrite_metrics)  # fmt: skip
+    if restored is not None:
+        agent.state = restored
+    recorder = RunRecorder(out, run_hash, args.task, rows)
+    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
+    progress = _progress(quiet, unit="env steps", loss_name="-ELBO")
+    done = int(agent.state.episode)
+    with progress:
+        bar = progress.add_task(f"planet on {args.task} ({args.obs})", total=steps,
+                                completed=done * task.spec.episode_len, ret="-",
+                                loss="-")  # fmt: skip
+
+        def on_row(row: dict) -> None:
+            loss = row["nelbo"]
+            progress.update(bar, completed=row["env_steps"], ret=f"{row['return']:.1f}",
+                            loss="-" if loss != loss else f"{loss:.3f}")  # fmt: skip
+
+        try:
+            agent.state = run_iterations(agent.iterate, agent.state, done=done,
+                                         total=cfg.episodes, recorder=recorder, on_row=on_row,
+                                         wall=lambda: time.perf_counter() - t_start)  # fmt: skip
+        finally:
+            recorder.close()
+    rows = recorder.rows
+    plot_learning_curve(out, f"planet ({args.obs}, action repeat {cfg.action_repeat}) on "
+                             f"{args.task}, seed {args.seed}")  # fmt: skip
+    print_stepped_summary(out, rows, time.perf_counter() - t_start)
+    return out
+
+
+__all__ = ["PlaNetArgs", "train_planet"]

@@ -1,0 +1,143 @@
+"""PlaNet: action repeat on a task, the loop on a tiny world model, its CLI and resume."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import count_compiles, metrics_rows
+from mbrax import tasks
+from mbrax.algos.planet import PlaNet, PlaNetConfig
+from mbrax.cli import main
+from mbrax.planners.config import PlannerConfig
+from mbrax.tasks.repeat import action_repeat
+
+
+def test_action_repeat_is_k_inner_steps_with_their_rewards_summed():
+    inner = tasks.make("cartpole-swingup")
+    task = action_repeat(inner, 3)
+    assert task.spec.episode_len == math.ceil(inner.spec.episode_len / 3)
+    assert task.spec.dt == pytest.approx(3 * inner.spec.dt)
+    state, _ = task.reset(jax.random.PRNGKey(0))
+    a = jnp.array([0.7])
+    st, obs, r, done = jax.jit(task.step)(state, a)
+    ref, total = state, 0.0
+    for _ in range(3):
+        ref, ref_obs, ri, _ = inner.step(ref, a)
+        total += float(ri)
+    np.testing.assert_allclose(st.x, ref.x, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(obs, ref_obs, rtol=1e-5, atol=1e-6)
+    assert float(r) == pytest.approx(total, rel=1e-5) and not bool(done)
+    assert int(st.t) == 1  # the counter counts repeated steps: the time limit stays in place
+    np.testing.assert_allclose(task.dynamics(state.x, a), ref.x, rtol=1e-5, atol=1e-6)
+    assert action_repeat(inner, 1) is inner
+    with pytest.raises(ValueError, match="positive integer"):
+        action_repeat(inner, 0)
+
+
+def test_after_a_termination_the_repeated_step_stops_where_it_ended():
+    inner = tasks.make("cartpole-track-terminal")
+    state, _ = inner.reset(jax.random.PRNGKey(0))
+    a = jnp.array([1.0])
+    n, st = 0, state  # inner steps of full push until the cart leaves the track
+    while True:
+        st, _, _, done = inner.step(st, a)
+        n += 1
+        if bool(done):
+            break
+        assert n < inner.spec.episode_len
+    k = n + 2  # the termination falls inside one repeated step, two steps before its end
+    st_k, _, r_k, done_k = jax.jit(action_repeat(inner, k).step)(state, a)
+    assert bool(done_k)
+    np.testing.assert_allclose(st_k.x, st.x, rtol=1e-5, atol=1e-6)  # not stepped past it
+    ref, total = state, 0.0
+    for _ in range(n):
+        ref, _, ri, _ = inner.step(ref, a)
+        total += float(ri)
+    assert float(r_k) == pytest.approx(total, rel=1e-5, abs=1e-6)
+
+
+TINY = PlaNetConfig(
+    deter=16, stoch=4, hidden=16, episodes=3, seed_episodes=1, train_steps=2, batch=4,
+    length=5, action_repeat=2,
+    planner=PlannerConfig(name="cem", horizon=3, population=8, elites=2, iterations=1,
+                          momentum=0.0, execute="mean"),
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def run():
+    agent = PlaNet(tasks.make("cartpole-swingup", episode_len=20), TINY, seed=0)
+    rows = []
+    for _ in range(2):
+        agent.state, row = agent.iterate(agent.state)
+        rows.append(row)
+    with count_compiles() as compiled:
+        agent.state, row = agent.iterate(agent.state)
+    rows.append(row)
+    return agent, rows, compiled
+
+
+def test_the_loop_stores_whole_episodes_and_trains_after_the_seed_ones(run):
+    agent, rows, _ = run
+    assert agent.spec.episode_len == 10  # 20 control steps, action repeat 2
+    assert [r["env_steps"] for r in rows] == [20, 40, 60]
+    assert int(agent.state.buffer.size) == 3 * 11  # T + 1 steps an episode
+    assert int(agent.state.updates) == 2 * TINY.train_steps
+    assert math.isnan(rows[0]["nelbo"]) and math.isnan(rows[0]["plan_ms"])
+    for r in rows[1:]:
+        assert np.isfinite([r["nelbo"], r["recon"], r["kl"], r["predicted_return"]]).all()
+        assert r["kl"] >= 0.0
+    first = agent.state.buffer.steps
+    assert bool(first.is_first[0]) and bool(first.is_first[11]) and bool(first.is_first[22])
+    np.testing.assert_array_equal(np.asarray(first.action[0]), 0.0)  # o_0 has no action
+
+
+def test_a_new_world_model_compiles_nothing(run):
+    _, _, compiled = run
+    assert compiled == []
+
+
+def test_planned_actions_stay_within_the_bounds_with_the_exploration_noise(run):
+    agent, _, _ = run
+    acts = np.asarray(agent.state.buffer.steps.action[11:33])
+    assert np.all(acts >= -1.0) and np.all(acts <= 1.0)
+    assert np.unique(np.round(acts, 6)).size > 5  # planned and noisy, not one constant
+
+
+def test_pixels_observe_frames_stored_as_uint8():
+    agent = PlaNet(tasks.make("cartpole-swingup", obs="pixels"), TINY, seed=0)
+    assert agent.pixels and agent.rssm.obs_shape == (64, 64, 3)
+    assert agent.state.buffer.steps.obs.dtype == jnp.uint8
+    with pytest.raises(ValueError, match="pure-JAX"):
+        PlaNet(tasks.make_gym_task("Pendulum-v1"), TINY)
+
+
+CLI = ["train", "planet", "--task", "cartpole-swingup", "--obs", "state", "--deter", "8",
+       "--stoch", "2", "--hidden", "8", "--seed-episodes", "1", "--train-steps", "1",
+       "--batch", "2", "--length", "4", "--action-repeat", "8", "--horizon", "2",
+       "--planner.population", "4", "--planner.elites", "2", "--planner.iterations", "1",
+       "--quiet"]  # fmt: skip
+
+
+def test_cli_bad_input_is_one_line_and_status_2(tmp_path, capsys):
+    assert main([*CLI, "--steps", "300", "--out", str(tmp_path / "a")]) == 2
+    assert main([*CLI, "--steps", "200", "--out", str(tmp_path / "b")]) == 2
+    assert main([*CLI, "--obs", "sonar", "--steps", "400", "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and "multiple" in err[0] and "seed episodes" in err[1]
+    assert "observation mode" in err[2]
+    assert not any((tmp_path / n).exists() for n in "abc")
+
+
+def test_cli_tiny_run_and_its_resume(tmp_path):
+    out = tmp_path / "run"
+    assert main([*CLI, "--steps", "400", "--out", str(out)]) == 0
+    assert main(["train", "planet", "--resume", str(out), "--steps", "600", "--quiet"]) == 0
+    rows = metrics_rows(out)
+    assert [r["env_steps"] for r in rows] == ["200", "400", "600"]
+    assert rows[0]["nelbo"] == "nan" and rows[2]["nelbo"] != "nan"
+    assert [r["updates"] for r in rows] == ["0", "1", "2"]
+    assert (out / "checkpoint.npz").exists()

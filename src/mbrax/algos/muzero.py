@@ -1,0 +1,369 @@
+"""MuZero (Schrittwieser et al., Nature 2020, "Mastering Atari, Go, chess and shogi by planning
+with a learned model") on a pure-JAX task with discrete actions.
+
+Three networks (Equinox MLPs, :class:`MuZeroNets`): the representation ``h(obs) -> s``, the
+dynamics ``g(s, a) -> (s', r)`` (``a`` one-hot) and the prediction ``f(s) -> (policy logits,
+value)``; latents are min-max normalised to ``[0, 1]``. Rewards are learned in units of ``u``,
+the standard deviation of the rewards in the replay (``MuZeroState.unit``, set before every
+round of updates), values in units of ``u / (1 - gamma)``: the targets are then of order 1
+whatever the task's reward scale (the swing-up's reward moves by a few thousandths while the
+pole hangs), so the value and reward losses are not drowned by the policy's. Every step of an
+episode runs the tree search of :mod:`mbrax.algos.muzero_search` (``mctx``: Gumbel MuZero or
+PUCT) through ``f`` at the root and ``g``, ``f`` inside, and acts with its action; the episode
+is one compiled ``lax.scan`` (``acting.episode``) whose extras are the search's policy target and
+root value.
+
+The replay (:class:`EpisodeReplay`) holds whole real episodes: observations, action indices,
+rewards, the search's policy targets and root values. An update samples ``batch`` states, and
+from each unrolls ``g`` ``K = unroll`` steps along the actions taken; the loss is, at every
+unrolled step ``k``, the cross-entropy of ``f``'s policy to the search's target, the squared
+error of ``f``'s value to the n-step return ``sum_i gamma^i r_{t+k+i} + gamma^n v_{t+k+n}``
+(``v`` the search's root value there, or the networks' own value with ``bootstrap='network'``;
+0 after a termination), and for ``k >= 1`` the squared error of ``g``'s reward; past the end of
+an episode an absorbing state (value and reward 0) after a termination, and nothing after the
+time limit. The gradient into the dynamics is halved at every step (MuZero's). ``updates``
+AdamW steps after every episode are one jitted ``lax.scan``.
+
+Everything that changes is :class:`MuZeroState`, one pytree value (checkpointed by key path);
+the networks and keys are arguments of the compiled functions, so nothing recompiles.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import mctx
+import numpy as np
+import optax
+
+from mbrax import acting
+from mbrax.algos.muzero_config import MuZeroConfig
+from mbrax.algos.muzero_search import as_action, search
+from mbrax.models.nn import MLP, mlp
+from mbrax.tasks.base import Task
+from mbrax.types import Array, PRNGKey
+
+
+class MuZeroNets(eqx.Module):
+    """The representation, dynamics and prediction networks."""
+
+    represent: MLP  # obs[D] -> s[L]
+    dynamics: MLP  # [s, one_hot(a)][L + N] -> [s', r][L + 1]
+    predict: MLP  # s[L] -> [logits, value][N + 1]
+
+
+def init_nets(key: PRNGKey, obs_dim: int, num_actions: int, cfg: MuZeroConfig) -> MuZeroNets:
+    k1, k2, k3 = jax.random.split(key, 3)
+    hid, lat = tuple(cfg.hidden), cfg.latent
+    return MuZeroNets(mlp(k1, (obs_dim, *hid, lat), "elu"),
+                      mlp(k2, (lat + num_actions, *hid, lat + 1), "elu"),
+                      mlp(k3, (lat, *hid, num_actions + 1), "elu"))  # fmt: skip
+
+
+def _minmax(s: Array) -> Array:
+    lo, hi = jnp.min(s), jnp.max(s)
+    return (s - lo) / jnp.maximum(hi - lo, 1e-5)
+
+
+def represent(nets: MuZeroNets, obs: Array) -> Array:
+    return _minmax(nets.represent(obs.astype(jnp.float32)))
+
+
+def transition(nets: MuZeroNets, s: Array, a: Array) -> tuple[Array, Array]:
+    """``(s', r)`` of the latent ``s[L]`` under the action index ``a`` (``r`` in units of
+    ``unit``)."""
+    n = nets.dynamics.layers[0].in_features - s.shape[-1]
+    out = nets.dynamics(jnp.concatenate([s, jax.nn.one_hot(a, n)]))
+    return _minmax(out[:-1]), out[-1]
+
+
+def prediction(nets: MuZeroNets, s: Array) -> tuple[Array, Array]:
+    """``(logits[N], value)``, the value in units of ``unit / (1 - gamma)``."""
+    out = nets.predict(s)
+    return out[:-1], out[-1]
+
+
+class EpisodeReplay(NamedTuple):
+    """Whole real episodes in a ring of ``C`` (time axis ``T = episode_len``)."""
+
+    obs: Array  # [C, T + 1, D]: before every step, and after the last
+    action: Array  # [C, T] int32
+    reward: Array  # [C, T]
+    policy: Array  # [C, T, N]: the search's policy target
+    value: Array  # [C, T]: the search's root value
+    length: Array  # [C] int32: valid steps (through the terminal one)
+    terminal: Array  # [C] bool: the episode ended by a termination
+    count: Array  # int32 []: episodes added
+
+
+def replay_init(capacity: int, t: int, obs_dim: int, n: int) -> EpisodeReplay:
+    z = lambda *shape: jnp.zeros(shape, jnp.float32)
+    return EpisodeReplay(z(capacity, t + 1, obs_dim), jnp.zeros((capacity, t), jnp.int32),
+                         z(capacity, t), z(capacity, t, n), z(capacity, t),
+                         jnp.zeros(capacity, jnp.int32), jnp.zeros(capacity, bool),
+                         jnp.zeros((), jnp.int32))  # fmt: skip
+
+
+def replay_grow(rep: EpisodeReplay, capacity: int) -> EpisodeReplay:
+    """``rep`` in a larger ring, oldest episode first (nothing lost when it had not wrapped)."""
+    old, n = rep.length.shape[0], int(min(int(rep.count), rep.length.shape[0]))
+    order = (int(rep.count) - n + np.arange(n)) % old
+    new = replay_init(capacity, rep.action.shape[1], rep.obs.shape[2], rep.policy.shape[2])
+    fields = [getattr(new, f).at[:n].set(getattr(rep, f)[order]) for f in rep._fields[:-1]]
+    return EpisodeReplay(*fields, count=jnp.asarray(n, jnp.int32))
+
+
+def replay_add(rep: EpisodeReplay, ep: acting.Episode) -> EpisodeReplay:
+    """Add one episode of :meth:`MuZero.episode_fn` (jit-able)."""
+    i = rep.count % rep.length.shape[0]
+    trs, (policy, value) = ep.transitions, ep.extras
+    obs = jnp.concatenate([trs.obs, trs.next_obs[-1:]], axis=0)
+    length = jnp.sum(ep.valid).astype(jnp.int32)
+    terminal = jnp.any(trs.terminated & ep.valid)
+    act = jnp.round(trs.action[:, 0]).astype(jnp.int32)
+    put = lambda a, x: a.at[i].set(x)
+    return EpisodeReplay(put(rep.obs, obs), put(rep.action, act), put(rep.reward, trs.reward),
+                         put(rep.policy, policy), put(rep.value, value),
+                         put(rep.length, length), put(rep.terminal, terminal),
+                         rep.count + 1)  # fmt: skip
+
+
+_replay_add = jax.jit(replay_add)
+
+
+def reward_unit(rep: EpisodeReplay) -> Array:
+    """The standard deviation of the rewards of the replay's valid steps (at least 1e-4)."""
+    stored = jnp.arange(rep.length.shape[0]) < rep.count
+    mask = (jnp.arange(rep.reward.shape[1])[None] < rep.length[:, None]) & stored[:, None]
+    n = jnp.maximum(jnp.sum(mask), 1)
+    mean = jnp.sum(rep.reward * mask) / n
+    var = jnp.sum(((rep.reward - mean) * mask) ** 2) / n
+    return jnp.maximum(jnp.sqrt(var), 1e-4)
+
+
+class MuZeroState(NamedTuple):
+    """Everything a MuZero run carries from one episode to the next."""
+
+    nets: MuZeroNets
+    opt: optax.OptState
+    replay: EpisodeReplay
+    key: PRNGKey
+    episode: Array  # int32 []: episodes done
+    env_steps: Array  # int32 []: real steps done
+    updates: Array  # int32 []: gradient steps done
+    unit: Array  # float32 []: the unit of rewards (values: unit / (1 - gamma))
+
+
+def _scale_gradient(x: Array, scale: float) -> Array:
+    return x * scale + jax.lax.stop_gradient(x) * (1.0 - scale)
+
+
+class MuZero:
+    """A MuZero run on one pure-JAX discrete-action task; :meth:`iterate` is the loop."""
+
+    def __init__(self, task: Task, cfg: MuZeroConfig | None = None, *, seed: int = 0):
+        if not isinstance(task, Task):
+            raise ValueError(f"MuZero runs on the built-in pure-JAX tasks; '{task.spec.name}' is "
+                             "a Gymnasium task")  # fmt: skip
+        if task.spec.num_actions is None:
+            raise ValueError(f"MuZero needs a discrete-action task; '{task.spec.name}' is "
+                             "continuous (try cartpole-swingup-discrete)")  # fmt: skip
+        cfg = MuZeroConfig() if cfg is None else cfg
+        self.task, self.cfg, self.spec = task, cfg, task.spec
+        self.n = task.spec.num_actions
+        self.value_scale = 1.0 / (1.0 - cfg.discount)
+        self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
+                              optax.adamw(cfg.lr, weight_decay=cfg.weight_decay))  # fmt: skip
+        key, k_nets = jax.random.split(jax.random.PRNGKey(seed))
+        nets = init_nets(k_nets, self.spec.obs_dim, self.n, cfg)
+        self.state = MuZeroState(
+            nets=nets, opt=self.tx.init(nets),
+            replay=replay_init(cfg.episodes, self.spec.episode_len, self.spec.obs_dim, self.n),
+            key=key, episode=jnp.zeros((), jnp.int32), env_steps=jnp.zeros((), jnp.int32),
+            updates=jnp.zeros((), jnp.int32), unit=jnp.ones((), jnp.float32),
+        )  # fmt: skip
+        self._compiled: dict[str, Callable] = {}
+        self.train = jax.jit(self._train)
+
+    # -- the search over the learned model ----------------------------------------------------
+
+    def root(self, nets: MuZeroNets, unit: Array, obs: Array) -> mctx.RootFnOutput:
+        """The root of a search at ``obs[B, D]``."""
+        s = jax.vmap(represent, (None, 0))(nets, obs)
+        logits, v = jax.vmap(prediction, (None, 0))(nets, s)
+        return mctx.RootFnOutput(prior_logits=logits, value=v * unit * self.value_scale,
+                                 embedding=s)  # fmt: skip
+
+    def recurrent_fn(self, params: tuple, key, action: Array, s: Array):
+        """mctx's ``recurrent_fn`` over the learned model; ``params = (nets, unit)``."""
+        del key
+        nets, unit = params
+        s2, r = jax.vmap(transition, (None, 0, 0))(nets, s, action)
+        logits, v = jax.vmap(prediction, (None, 0))(nets, s2)
+        disc = jnp.full(r.shape, self.cfg.discount, jnp.float32)
+        out = mctx.RecurrentFnOutput(reward=r * unit, discount=disc, prior_logits=logits,
+                                     value=v * unit * self.value_scale)  # fmt: skip
+        return out, s2
+
+    def plan(self, nets: MuZeroNets, unit: Array, key: PRNGKey, obs: Array, explore) -> tuple:
+        """One search at ``obs[B, D]``: ``(action[B], policy target[B, N], root value[B])``."""
+        cfg = self.cfg
+        return search(cfg.search, (nets, unit), key, self.root(nets, unit, obs),
+                      self.recurrent_fn, simulations=cfg.simulations, explore=explore,
+                      max_depth=cfg.max_depth)  # fmt: skip
+
+    def actor(self, nets: MuZeroNets, unit: Array, explore) -> acting.Actor:
+        """The search as an actor; its extras are ``(policy target[N], root value)``."""
+
+        def act(state, key, obs, task_state):
+            a, policy, value = self.plan(nets, unit, key, obs[None], explore)
+            return as_action(a[0]), state, (policy[0], value[0])
+
+        return acting.actor(act)
+
+    def episode_fn(self) -> Callable:
+        """A compiled ``(nets, unit, key, episode_id, explore) -> Episode``."""
+        if "episode" not in self._compiled:
+
+            @jax.jit
+            def run(nets, unit, key, episode_id, explore):
+                return acting.episode(self.task, self.actor(nets, unit, explore), key,
+                                      episode_id=episode_id)  # fmt: skip
+
+            self._compiled["episode"] = run
+        return self._compiled["episode"]
+
+    # -- learning -----------------------------------------------------------------------------
+
+    def targets(self, nets: MuZeroNets, unit: Array, rep: EpisodeReplay, e: Array, t: Array):
+        """The unroll's targets from step ``t`` of episode ``e``: actions[K], values[K + 1],
+        policies[K + 1, N], rewards[K] (values and rewards in the units of ``unit``) and their
+        masks."""
+        cfg = self.cfg
+        k_, n, g, T = cfg.unroll, cfg.td_steps, cfg.discount, rep.action.shape[1]
+        length, term = rep.length[e], rep.terminal[e]
+        j = t + jnp.arange(k_ + 1)
+        i = j[:, None] + jnp.arange(n)[None]
+        rew = jnp.where(i < length, rep.reward[e, jnp.clip(i, 0, T - 1)], 0.0)
+        partial = jnp.sum(rew * g ** jnp.arange(n), axis=-1)
+        m = jnp.clip(length - j, 0, n)
+        b = j + m
+        obs_b = rep.obs[e, jnp.clip(b, 0, T)]
+        v_net = jax.vmap(lambda o: prediction(nets, represent(nets, o))[1])(obs_b)
+        v_unit = unit * self.value_scale
+        v_net = jax.lax.stop_gradient(v_net) * v_unit
+        inside = v_net if cfg.bootstrap == "network" else rep.value[e, jnp.clip(b, 0, T - 1)]
+        boot = jnp.where(b < length, inside, jnp.where(term, 0.0, v_net))
+        z = (partial + g**m * boot) / v_unit
+        v_mask = (j < length) | term
+        policy = rep.policy[e, jnp.clip(j, 0, T - 1)]
+        p_mask = j < length
+        jr = j[1:] - 1
+        r_target = jnp.where(jr < length, rep.reward[e, jnp.clip(jr, 0, T - 1)], 0.0)
+        r_mask = (jr < length) | term
+        actions = rep.action[e, jnp.clip(j[:-1], 0, T - 1)]
+        return actions, z, v_mask, policy, p_mask, r_target / unit, r_mask
+
+    def sample_loss(self, nets: MuZeroNets, obs: Array, targets) -> tuple[Array, Array]:
+        """The unrolled loss of one sample: ``(total, [policy, value, reward])``."""
+        actions, z, v_mask, policy, p_mask, r_target, r_mask = targets
+        k_ = self.cfg.unroll
+        acts = jnp.concatenate([actions, actions[-1:]])
+        r_t = jnp.concatenate([jnp.zeros(1), r_target])
+        r_m = jnp.concatenate([jnp.zeros(1, bool), r_mask])
+
+        def step(carry, xs):
+            s, r_pred = carry
+            a, zk, vm, pk, pm, rt, rm = xs
+            logits, v = prediction(nets, s)
+            lp = -jnp.sum(pk * jax.nn.log_softmax(logits)) * pm
+            lv = (v - zk) ** 2 * vm
+            lr = (r_pred - rt) ** 2 * rm
+            s2, r2 = transition(nets, s, a)
+            return (_scale_gradient(s2, 0.5), r2), jnp.stack([lp, lv, lr])
+
+        s0 = represent(nets, obs)
+        xs = (acts, z, v_mask, policy, p_mask, r_t, r_m)
+        _, parts = jax.lax.scan(step, (s0, jnp.zeros(())), xs)
+        parts = jnp.sum(parts, axis=0) / (k_ + 1)
+        total = parts[0] + self.cfg.value_weight * parts[1] + parts[2]
+        return total, parts
+
+    def loss(self, nets: MuZeroNets, unit: Array, rep: EpisodeReplay, key: PRNGKey):
+        """The mean unrolled loss of ``batch`` states drawn from the replay."""
+        cfg = self.cfg
+        k_e, k_t = jax.random.split(key)
+        stored = jnp.minimum(rep.count, rep.length.shape[0])
+        e = jax.random.randint(k_e, (cfg.batch,), 0, jnp.maximum(stored, 1))
+        t = jnp.floor(jax.random.uniform(k_t, (cfg.batch,)) * rep.length[e]).astype(jnp.int32)
+        tg = jax.vmap(self.targets, (None, None, None, 0, 0))(nets, unit, rep, e, t)
+        total, parts = jax.vmap(self.sample_loss, (None, 0, 0))(nets, rep.obs[e, t], tg)
+        return jnp.mean(total), jnp.mean(parts, axis=0)
+
+    def _train(self, nets: MuZeroNets, opt, rep: EpisodeReplay, key: PRNGKey):
+        """``updates`` AdamW steps (one ``lax.scan``) in the replay's reward unit; returns the
+        networks, the optimiser state, the unit and the last step's metrics."""
+        unit = reward_unit(rep)
+
+        def one(carry, k):
+            nets, opt = carry
+            grad_fn = jax.value_and_grad(self.loss, has_aux=True)
+            (loss, parts), grads = grad_fn(nets, unit, rep, k)
+            upd, opt = self.tx.update(grads, opt, nets)
+            return (eqx.apply_updates(nets, upd), opt), jnp.concatenate([loss[None], parts])
+
+        keys = jax.random.split(key, self.cfg.updates)
+        (nets, opt), m = jax.lax.scan(one, (nets, opt), keys)
+        return nets, opt, unit, m[-1]
+
+    # -- the loop -----------------------------------------------------------------------------
+
+    def evaluate(self, state: MuZeroState, key: PRNGKey, explore: float = 0.0) -> float:
+        """The return of one episode of the search with the state's networks (greedy by
+        default)."""
+        run = self.episode_fn()
+        return float(run(state.nets, state.unit, key, jnp.int32(-1), jnp.float32(explore)).ret)
+
+    def iterate(self, state: MuZeroState) -> tuple[MuZeroState, dict]:
+        """One episode of the loop: collect with the search, add it, then the updates."""
+        t0 = time.perf_counter()
+        key, k_ep, k_train = jax.random.split(state.key, 3)
+        ep = self.episode_fn()(state.nets, state.unit, k_ep, state.episode,
+                               jnp.float32(self.cfg.explore))  # fmt: skip
+        acting.check_finite(ep.kept(), int(state.episode))
+        rep = _replay_add(state.replay, ep)
+        steps = int(jnp.sum(ep.valid))
+        collect_s = time.perf_counter() - t0
+        row = {"episode": int(state.episode) + 1, "return": float(ep.ret),
+               "root_value": float(jnp.mean(ep.extras[1][:steps])),
+               "search_ms": 1e3 * collect_s / max(steps, 1), "loss": float("nan"),
+               "policy_loss": float("nan"), "value_loss": float("nan"),
+               "reward_loss": float("nan"), "train_s": 0.0}  # fmt: skip
+        nets, opt, updates, unit = state.nets, state.opt, state.updates, state.unit
+        if int(state.episode) + 1 >= self.cfg.warmup_episodes and self.cfg.updates:
+            t = time.perf_counter()
+            nets, opt, unit, m = self.train(nets, opt, rep, k_train)
+            m = np.asarray(m)
+            updates = updates + self.cfg.updates
+            row |= {"loss": float(m[0]), "policy_loss": float(m[1]), "value_loss": float(m[2]),
+                    "reward_loss": float(m[3]), "train_s": time.perf_counter() - t}  # fmt: skip
+        state = MuZeroState(nets, opt, rep, key, state.episode + 1, state.env_steps + steps,
+                            updates, unit)  # fmt: skip
+        self.state = state
+        row |= {"env_steps": int(state.env_steps), "updates": int(updates), "unit": float(unit),
+                "episode_s": time.perf_counter() - t0}  # fmt: skip
+        return state, row
+
+    def grow(self, state: MuZeroState, capacity: int) -> MuZeroState:
+        """``state`` with its replay in a ring of ``capacity`` episodes."""
+        return state._replace(replay=replay_grow(state.replay, capacity))
+
+
+__all__ = ["EpisodeReplay", "MuZero", "MuZeroConfig", "MuZeroNets", "MuZeroState",
+           "init_nets", "prediction", "replay_add", "replay_grow", "replay_init", "represent",
+           "transition"]  # fmt: skip

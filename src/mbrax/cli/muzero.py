@@ -1,0 +1,173 @@
+"""`mbrax train muzero`: MuZero on a built-in pure-JAX discrete-action task, in a resumable run
+directory.
+
+    mbrax train muzero --task cartpole-swingup-discrete --simulations 32 --steps 50000 --out DIR
+    mbrax train muzero --resume DIR [--steps N]
+
+One iteration of the runner is one episode (:meth:`mbrax.algos.muzero.MuZero.iterate`: an
+episode of the tree search through the learned model, then the updates); ``--steps`` is the
+run's env steps, a multiple of the task's episode length. The checkpoint after each episode
+holds the whole :class:`~mbrax.algos.muzero.MuZeroState` (networks, optimiser state, the replay
+of episodes with the search's targets, the key), so a resumed run continues with the numbers an
+uninterrupted one gives; ``--resume DIR --steps N`` extends a finished run. Every field of
+MuZeroConfig is a flag (--search, --simulations, --unroll, --td-steps, --bootstrap, ...).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated, ClassVar
+
+import tyro
+from tyro.constructors import ConstructorRegistry
+
+from mbrax.algos.muzero_config import MuZeroConfig
+from mbrax.cli.common import UsageError, _progress, config_registry, open_run, print_stepped_summary
+
+DEFAULT_TASK = "cartpole-swingup-discrete"
+DEFAULT_STEPS = 50_000
+
+
+@dataclass(frozen=True)
+class MuZeroArgs:
+    """Train with MuZero: a representation, a latent dynamics model with reward and value and
+    policy heads, learned from the targets of the tree search (mctx) that acts through them."""
+
+    task: str = DEFAULT_TASK
+    """built-in task with discrete actions (see `mbrax tasks`)"""
+    seed: int = 0
+    """the run's random seed: the same seed gives the same run"""
+    steps: int | None = None
+    """env steps in all (default 50000), a multiple of the task's episode length; with
+    --resume, continue the run up to this many"""
+    out: Path | None = None
+    """run directory (default: runs/muzero-<task>-<time>)"""
+    resume: Path | None = None
+    """continue the run saved in this directory (its own config is used; other flags but
+    --steps and --quiet are ignored)"""
+    quiet: bool = False
+    """no progress bar"""
+    muzero: Annotated[MuZeroConfig, tyro.conf.arg(name="")] = field(default_factory=MuZeroConfig)
+
+    registry: ClassVar[ConstructorRegistry]  # how tyro parses it (set below)
+
+
+MuZeroArgs.registry = config_registry({MuZeroArgs: {}, MuZeroConfig: {"episodes": None}})
+
+RUN_OPTIONS = ("task", "seed", "steps")  # what config.json keeps of the run's own options
+
+
+def _make_task(name: str):
+    from mbrax import tasks
+
+    discrete = sorted(n for n, f in tasks.BUILTIN_TASKS.items() if f().spec.num_actions)
+    if name not in tasks.BUILTIN_TASKS or name not in discrete:
+        raise UsageError(f"train muzero needs a built-in task with discrete actions: "
+                         f"{', '.join(discrete)}; got '{name}'")  # fmt: skip
+    return tasks.make(name)
+
+
+def _config(args: MuZeroArgs, episode_len: int) -> tuple[int, MuZeroConfig]:
+    """The run's env steps and its checked config (episodes from the steps)."""
+    steps = DEFAULT_STEPS if args.steps is None else args.steps
+    if steps <= 0 or steps % episode_len:
+        raise UsageError(f"--steps must be a positive multiple of the episode length "
+                         f"({episode_len} on {args.task}), got {steps}")  # fmt: skip
+    try:
+        cfg = dataclasses.replace(args.muzero, episodes=steps // episode_len)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    return steps, cfg
+
+
+def _stored_args(run_dir: Path) -> MuZeroArgs:
+    from mbrax.cli.sac import stored_run_args
+    from mbrax.cli.train import _from_json
+
+    def build(stored):
+        run = {k: stored["args"][k] for k in RUN_OPTIONS}
+        return MuZeroArgs(**run, muzero=_from_json(MuZeroConfig, stored["muzero"]), out=run_dir)
+
+    return stored_run_args(run_dir, "muzero", build)
+
+
+def _identity(resolved: dict) -> dict:
+    """What makes two runs the same run: the resolved config without its length."""
+    out = json.loads(json.dumps(resolved))
+    out["args"].pop("steps", None)
+    out["muzero"].pop("episodes", None)
+    return out
+
+
+def train_muzero(args: MuZeroArgs) -> Path:
+    """Run one MuZero experiment (or continue one with ``--resume``); returns the run
+    directory."""
+    from mbrax.algos.muzero import MuZero, replay_init
+    from mbrax.runs.rundir import plot_learning_curve, rewrite_metrics, to_jsonable
+    from mbrax.runs.runner import RunRecorder, run_iterations
+
+    resume_dir, quiet, started_with = args.resume, args.quiet, None
+    if resume_dir is not None:
+        extend_to = args.steps
+        args = _stored_args(resume_dir)
+        started_with = args.muzero.episodes  # what its replay holds room for
+        if extend_to is not None:
+            args = dataclasses.replace(args, steps=extend_to)
+    task = _make_task(args.task)
+    spec = task.spec
+    steps, cfg = _config(args, spec.episode_len)
+    out = args.out or Path("runs") / f"muzero-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
+    try:
+        mz = MuZero(task, cfg, seed=args.seed)
+    except (ValueError, TypeError) as err:
+        raise UsageError(str(err)) from None
+    run_args = {"task": args.task, "seed": args.seed, "steps": steps}
+    resolved = {"algo": "muzero", "task": args.task, "task_spec": to_jsonable(spec._asdict()),
+                "seed": args.seed, "args": run_args, "muzero": to_jsonable(cfg)}  # fmt: skip
+    like = None
+    if resume_dir is not None:  # the checkpoint's replay has the room of its own length
+        rep = replay_init(started_with, spec.episode_len, spec.obs_dim, spec.num_actions)
+        like = mz.state._replace(replay=rep)
+
+    def adopt(restored, header):
+        if header["episode"] > cfg.episodes:
+            raise UsageError(f"cannot resume {out} to {steps} env steps: it has "
+                             f"{header['episode'] * spec.episode_len} already")  # fmt: skip
+        return mz.grow(restored, cfg.episodes)
+
+    run_hash, restored, rows = open_run(out, resolved, _identity, resume_like=like, adopt=adopt,
+                                        write_rows=rewrite_metrics)  # fmt: skip
+    if restored is not None:
+        mz.state = restored
+    recorder = RunRecorder(out, run_hash, args.task, rows)
+    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
+    progress = _progress(quiet, unit="env steps", loss_name="loss")
+    with progress:
+        bar = progress.add_task(f"muzero on {args.task}", total=steps,
+                                completed=int(mz.state.env_steps), ret="-",
+                                loss="-")  # fmt: skip
+
+        def on_row(row: dict) -> None:
+            loss = row["loss"]
+            progress.update(bar, completed=row["env_steps"], ret=f"{row['return']:.1f}",
+                            loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
+
+        try:
+            mz.state = run_iterations(mz.iterate, mz.state, done=int(mz.state.episode),
+                                      total=cfg.episodes, recorder=recorder, on_row=on_row,
+                                      wall=lambda: time.perf_counter() - t_start)  # fmt: skip
+        finally:
+            recorder.close()
+    rows = recorder.rows
+    plot_learning_curve(out, f"muzero ({cfg.search}, {cfg.simulations} simulations) on "
+                             f"{args.task}, seed {args.seed}")  # fmt: skip
+    print_stepped_summary(out, rows, time.perf_counter() - t_start)
+    return out
+
+
+__all__ = ["MuZeroArgs", "train_muzero"]

@@ -1,0 +1,211 @@
+"""MuZero: the tree search with a perfect model and value, the unrolled loss and its targets,
+the CLI run and its resume."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mctx
+import numpy as np
+import pytest
+
+from conftest import metrics_rows
+from mbrax import tasks
+from mbrax.algos.muzero import MuZero, MuZeroConfig
+from mbrax.algos.muzero_search import oracle_recurrent_fn, search
+from mbrax.cli import main
+from mbrax.tasks.base import make_task
+from mbrax.types import TaskSpec
+
+# A chain of 7 cells, actions left / stay / right. Arriving at an end cell pays its payoff and
+# terminates; staying pays STAY every step. The payoffs are part of the state [cell, left,
+# right], so two mirrored problems share one compiled search.
+CELLS, GAMMA, STAY = 7, 0.9, 0.1
+
+
+def chain_task():
+    spec = TaskSpec("chain", 3, 1, (0.0,), (2.0,), 10, 1.0, num_actions=3)
+
+    def dynamics(x, a):
+        cell = jnp.clip(x[0] + jnp.round(a[0]) - 1.0, 0.0, CELLS - 1.0)
+        return x.at[0].set(cell)
+
+    def reward(obs, a, next_obs):
+        c = next_obs[0]
+        arrive = jnp.where(c == 0, next_obs[1], jnp.where(c == CELLS - 1, next_obs[2], 0.0))
+        return jnp.where(jnp.round(a[0]) == 1, STAY, 0.0) + arrive
+
+    def terminated(next_obs):
+        return (next_obs[0] == 0) | (next_obs[0] == CELLS - 1)
+
+    return make_task(spec=spec, dynamics=dynamics, observe=lambda x: x,
+                     sample_initial=lambda k: jnp.array([3.0, 1.0, 3.0]), reward=reward,
+                     terminated=terminated)  # fmt: skip
+
+
+def chain_q(left: float, right: float) -> np.ndarray:
+    """Q*[cell, action] of the chain by value iteration (numpy)."""
+    v = np.zeros(CELLS)
+    for _ in range(200):
+        q = np.zeros((CELLS, 3))
+        for c in range(1, CELLS - 1):
+            for a in range(3):
+                c2 = c + a - 1
+                pay = left if c2 == 0 else right if c2 == CELLS - 1 else 0.0
+                end = c2 in (0, CELLS - 1)
+                q[c, a] = (STAY if a == 1 else 0.0) + pay + (0.0 if end else GAMMA * v[c2])
+        v = q.max(axis=1)
+    return q
+
+
+@pytest.mark.parametrize("kind, simulations", [("gumbel", 8), ("puct", 64)])
+def test_search_with_a_perfect_model_and_value_picks_the_optimal_action(kind, simulations):
+    """From every inner cell of two mirrored chains, the search through the true transitions
+    with V* at its leaves picks argmax Q*, the far end's payoff, although staying pays more now
+    (the greedy action). Q*'s gap between the best and the second action is at least 0.09."""
+    task = chain_task()
+    problems = [(1.0, 3.0), (3.0, 1.0)]
+    qs = {p: chain_q(*p) for p in problems}
+    x = np.array([[c, *p] for p in problems for c in range(1, CELLS - 1)], np.float32)
+    best = np.array([qs[p][c].argmax() for p in problems for c in range(1, CELLS - 1)])
+    gaps = [np.diff(np.sort(qs[p][c]))[-1] for p in problems for c in range(1, CELLS - 1)]
+    assert min(gaps) >= 0.09 and set(best) == {0, 2}
+    v_table = jnp.asarray(np.stack([qs[p].max(axis=1) for p in problems]), jnp.float32)
+
+    def v_star(x):  # V*(cell) of the state's problem (0 at the ends)
+        return v_table[jnp.where(x[1] == 1.0, 0, 1), x[0].astype(jnp.int32)]
+
+    def run(value_fn, max_depth):
+        rec = oracle_recurrent_fn(task, GAMMA, value_fn=value_fn)
+        root = mctx.RootFnOutput(prior_logits=jnp.zeros((len(x), 3)),
+                                 value=jax.vmap(value_fn)(jnp.asarray(x)),
+                                 embedding=(jnp.asarray(x), jnp.zeros(len(x), bool)))  # fmt: skip
+        return search(kind, (), jax.random.PRNGKey(0), root, rec, simulations=simulations,
+                      explore=0.0, max_depth=max_depth)[0]  # fmt: skip
+
+    picks = jax.jit(lambda: run(v_star, None))()
+    np.testing.assert_array_equal(np.asarray(picks), best)
+    if kind == "gumbel":  # without the value a one-step search takes the greedy trap: stay
+        greedy = jax.jit(lambda: run(lambda x: jnp.zeros(()), 1))()
+        assert np.sum(np.asarray(greedy) == 1) >= 4
+
+
+TINY = MuZeroConfig(episodes=3, latent=8, hidden=(32,), simulations=4, unroll=3, td_steps=3,
+                    batch=16, updates=2)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    task = tasks.make("cartpole-swingup-discrete", episode_len=20)
+    mz = MuZero(task, TINY, seed=0)
+    state, row = mz.iterate(mz.state)
+    return mz, state, row
+
+
+def test_episode_fills_the_replay_with_the_search_targets(tiny):
+    mz, state, row = tiny
+    rep = state.replay
+    assert int(rep.count) == 1 and int(rep.length[0]) == 20 and not bool(rep.terminal[0])
+    np.testing.assert_allclose(np.asarray(rep.policy[0]).sum(-1), 1.0, rtol=1e-5)
+    assert set(np.unique(np.asarray(rep.action[0]))) <= set(range(5))
+    assert row["env_steps"] == 20 and int(state.updates) == TINY.updates
+    assert np.isfinite(row["loss"]) and np.isfinite(row["return"])
+
+
+def test_value_targets_are_the_n_step_returns(tiny):
+    """At step t the value target is sum_i g^i r_{t+i} + g^n v_{t+n} (the stored root value),
+    and after the time limit the bootstrap is the networks' value of the last observation."""
+    mz, state, _ = tiny
+    rep, n, g, u = state.replay, TINY.td_steps, TINY.discount, float(state.unit)
+    s = u * mz.value_scale  # the unit of values
+    r, v = np.asarray(rep.reward[0], np.float64), np.asarray(rep.value[0], np.float64)
+    assert u == pytest.approx(np.std(r), rel=1e-4)  # the reward unit: their std
+    targets = jax.jit(mz.targets)
+    _, z, v_mask, _, p_mask, r_target, r_mask = targets(state.nets, state.unit, rep, 0, 2)
+    want = [sum(g**i * r[t + i] for i in range(n)) + g**n * v[t + n] for t in range(2, 6)]
+    np.testing.assert_allclose(np.asarray(z) * s, want, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(r_target) * u, r[2:5], rtol=1e-5)
+    assert bool(np.all(v_mask)) and bool(np.all(p_mask)) and bool(np.all(r_mask))
+    _, z, v_mask, _, p_mask, _, r_mask = targets(state.nets, state.unit, rep, 0, 18)
+    assert np.asarray(v_mask).tolist() == [True, True, False, False]
+    assert np.asarray(r_mask).tolist() == [True, True, False]
+    from mbrax.algos.muzero import prediction, represent
+
+    v_end = float(prediction(state.nets, represent(state.nets, rep.obs[0, 20]))[1]) * s
+    assert float(z[0]) * s == pytest.approx(r[18] + g * r[19] + g**2 * v_end, rel=1e-4, abs=1e-5)
+
+
+def test_loss_falls_on_a_tiny_batch(tiny):
+    """Adam on one fixed batch: the loss above its floor (the policy targets' entropy, which
+    no network can go below) falls to under half."""
+    mz, state, _ = tiny
+    key, unit = jax.random.PRNGKey(3), state.unit
+    tx = mz.tx
+
+    @jax.jit
+    def fit(nets):
+        def one(carry, _):
+            nets, opt = carry
+            loss, grads = jax.value_and_grad(lambda n: mz.loss(n, unit, state.replay, key)[0])(nets)
+            upd, opt = tx.update(grads, opt, nets)
+            return (jax.tree.map(lambda p, u: p + u, nets, upd), opt), loss
+
+        (nets, _), losses = jax.lax.scan(one, (nets, tx.init(nets)), None, length=150)
+        return losses[0], mz.loss(nets, unit, state.replay, key)[0]
+
+    floor = policy_entropy_floor(mz, state, key)
+    first, last = (float(v) for v in fit(state.nets))
+    assert first - floor > 0.0
+    assert last - floor < 0.5 * (first - floor)
+
+
+def policy_entropy_floor(mz, state, key):
+    """The mean over the batch of sum_k mask_k H(pi_k) / (K + 1): the loss's lower bound."""
+    cfg = mz.cfg
+    rep = state.replay
+    k_e, k_t = jax.random.split(key)
+    e = jax.random.randint(k_e, (cfg.batch,), 0, 1)
+    t = jnp.floor(jax.random.uniform(k_t, (cfg.batch,)) * rep.length[e]).astype(jnp.int32)
+    tg = jax.vmap(mz.targets, (None, None, None, 0, 0))(state.nets, state.unit, rep, e, t)
+    pi, mask = tg[3], tg[4]
+    ent = -jnp.sum(pi * jnp.log(jnp.maximum(pi, 1e-30)), axis=-1)
+    return float(jnp.mean(jnp.sum(ent * mask, axis=-1) / (cfg.unroll + 1)))
+
+
+def test_muzero_refuses_a_continuous_task():
+    with pytest.raises(ValueError, match="discrete-action task"):
+        MuZero(tasks.make("cartpole-swingup"), TINY)
+
+
+CLI = ["train", "muzero", "--simulations", "4", "--latent", "8", "--hidden", "32", "--unroll",
+       "2", "--td-steps", "2", "--updates", "2", "--batch", "8", "--quiet"]  # fmt: skip
+
+
+def test_cli_bad_input_is_one_line_and_status_2(tmp_path, capsys):
+    assert main([*CLI, "--task", "cartpole-swingup", "--out", str(tmp_path / "a")]) == 2
+    assert main([*CLI, "--steps", "300", "--out", str(tmp_path / "b")]) == 2
+    assert main([*CLI, "--discount", "1.0", "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and "discrete actions" in err[0] and "multiple" in err[1]
+    assert "discount must be in (0, 1)" in err[2]
+    assert not any((tmp_path / d).exists() for d in "abc")
+
+
+def test_cli_two_episodes_and_their_resume(tmp_path):
+    out = tmp_path / "run"
+    assert main([*CLI, "--steps", "400", "--out", str(out)]) == 0
+    rows = metrics_rows(out)
+    assert [r["env_steps"] for r in rows] == ["200", "400"]
+    for name in ("config.json", "metrics.csv", "checkpoint.npz", "learning_curve.png"):
+        assert (out / name).exists()
+    assert main(["train", "muzero", "--resume", str(out), "--steps", "600", "--quiet"]) == 0
+    rows = metrics_rows(out)
+    assert [r["env_steps"] for r in rows] == ["200", "400", "600"]
+    assert [r["updates"] for r in rows] == ["2", "4", "6"]
+
+
+def test_config_checks():
+    with pytest.raises(ValueError, match="unknown search"):
+        dataclasses.replace(TINY, search="bfs")
+    with pytest.raises(ValueError, match="td steps must be positive"):
+        dataclasses.replace(TINY, td_steps=0)

@@ -90,8 +90,8 @@ def test_search_with_a_perfect_model_and_value_picks_the_optimal_action(kind, si
         assert np.sum(np.asarray(greedy) == 1) >= 4
 
 
-TINY = MuZeroConfig(episodes=3, latent=8, hidden=(32,), simulations=4, unroll=3, td_steps=3,
-                    batch=16, updates=2)  # fmt: skip
+TINY = MuZeroConfig(episodes=3, action_repeat=1, latent=8, hidden=(32,), simulations=4,
+                    unroll=3, td_steps=3, batch=16, updates=2, bootstrap="search")  # fmt: skip
 
 
 @pytest.fixture(scope="module")

@@ -24,6 +24,10 @@ an episode an absorbing state (value and reward 0) after a termination, and noth
 time limit. The gradient into the dynamics is halved at every step (MuZero's). ``updates``
 AdamW steps after every episode are one jitted ``lax.scan``.
 
+With ``action_repeat = k`` the agent runs on :func:`mbrax.tasks.repeat.action_repeat` of the
+task (each action held for ``k`` control steps: the replay, the model and the search step
+``k`` at a time); ``env_steps`` counts control steps.
+
 Everything that changes is :class:`MuZeroState`, one pytree value (checkpointed by key path);
 the networks and keys are arguments of the compiled functions, so nothing recompiles.
 """
@@ -46,6 +50,7 @@ from mbrax.algos.muzero_config import MuZeroConfig
 from mbrax.algos.muzero_search import as_action, search
 from mbrax.models.nn import MLP, mlp
 from mbrax.tasks.base import Task
+from mbrax.tasks.repeat import action_repeat
 from mbrax.types import Array, PRNGKey
 
 
@@ -174,7 +179,8 @@ class MuZero:
             raise ValueError(f"MuZero needs a discrete-action task; '{task.spec.name}' is "
                              "continuous (try cartpole-swingup-discrete)")  # fmt: skip
         cfg = MuZeroConfig() if cfg is None else cfg
-        self.task, self.cfg, self.spec = task, cfg, task.spec
+        self.task, self.cfg = action_repeat(task, cfg.action_repeat), cfg
+        self.spec = self.task.spec  # the repeated task's: episode_len in repeated steps
         self.n = task.spec.num_actions
         self.value_scale = 1.0 / (1.0 - cfg.discount)
         self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
@@ -192,30 +198,33 @@ class MuZero:
 
     # -- the search over the learned model ----------------------------------------------------
 
-    def root(self, nets: MuZeroNets, unit: Array, obs: Array) -> mctx.RootFnOutput:
+    # The search runs in the units of the reward (``unit``): rewards as the network gives them,
+    # values times 1 / (1 - gamma); its root value is turned back into the task's units.
+
+    def root(self, nets: MuZeroNets, obs: Array) -> mctx.RootFnOutput:
         """The root of a search at ``obs[B, D]``."""
         s = jax.vmap(represent, (None, 0))(nets, obs)
         logits, v = jax.vmap(prediction, (None, 0))(nets, s)
-        return mctx.RootFnOutput(prior_logits=logits, value=v * unit * self.value_scale,
-                                 embedding=s)  # fmt: skip
+        return mctx.RootFnOutput(prior_logits=logits, value=v * self.value_scale, embedding=s)
 
-    def recurrent_fn(self, params: tuple, key, action: Array, s: Array):
-        """mctx's ``recurrent_fn`` over the learned model; ``params = (nets, unit)``."""
+    def recurrent_fn(self, nets: MuZeroNets, key, action: Array, s: Array):
+        """mctx's ``recurrent_fn`` over the learned model."""
         del key
-        nets, unit = params
         s2, r = jax.vmap(transition, (None, 0, 0))(nets, s, action)
         logits, v = jax.vmap(prediction, (None, 0))(nets, s2)
         disc = jnp.full(r.shape, self.cfg.discount, jnp.float32)
-        out = mctx.RecurrentFnOutput(reward=r * unit, discount=disc, prior_logits=logits,
-                                     value=v * unit * self.value_scale)  # fmt: skip
+        out = mctx.RecurrentFnOutput(reward=r, discount=disc, prior_logits=logits,
+                                     value=v * self.value_scale)  # fmt: skip
         return out, s2
 
     def plan(self, nets: MuZeroNets, unit: Array, key: PRNGKey, obs: Array, explore) -> tuple:
-        """One search at ``obs[B, D]``: ``(action[B], policy target[B, N], root value[B])``."""
+        """One search at ``obs[B, D]``: ``(action[B], policy target[B, N], root value[B])``,
+        the root value in the task's units."""
         cfg = self.cfg
-        return search(cfg.search, (nets, unit), key, self.root(nets, unit, obs),
-                      self.recurrent_fn, simulations=cfg.simulations, explore=explore,
-                      max_depth=cfg.max_depth)  # fmt: skip
+        a, policy, value = search(cfg.search, nets, key, self.root(nets, obs), self.recurrent_fn,
+                                  simulations=cfg.simulations, explore=explore,
+                                  max_depth=cfg.max_depth, q_scale=cfg.q_scale)  # fmt: skip
+        return a, policy, value * unit
 
     def actor(self, nets: MuZeroNets, unit: Array, explore) -> acting.Actor:
         """The search as an actor; its extras are ``(policy target[N], root value)``."""
@@ -352,8 +361,8 @@ class MuZero:
             updates = updates + self.cfg.updates
             row |= {"loss": float(m[0]), "policy_loss": float(m[1]), "value_loss": float(m[2]),
                     "reward_loss": float(m[3]), "train_s": time.perf_counter() - t}  # fmt: skip
-        state = MuZeroState(nets, opt, rep, key, state.episode + 1, state.env_steps + steps,
-                            updates, unit)  # fmt: skip
+        env_steps = state.env_steps + steps * self.cfg.action_repeat
+        state = MuZeroState(nets, opt, rep, key, state.episode + 1, env_steps, updates, unit)
         self.state = state
         row |= {"env_steps": int(state.env_steps), "updates": int(updates), "unit": float(unit),
                 "episode_s": time.perf_counter() - t0}  # fmt: skip

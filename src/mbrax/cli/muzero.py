@@ -6,11 +6,12 @@ directory.
 
 One iteration of the runner is one episode (:meth:`mbrax.algos.muzero.MuZero.iterate`: an
 episode of the tree search through the learned model, then the updates); ``--steps`` is the
-run's env steps, a multiple of the task's episode length. The checkpoint after each episode
+run's env steps (control steps of the task, whatever the action repeat), a multiple of the
+task's episode length. The checkpoint after each episode
 holds the whole :class:`~mbrax.algos.muzero.MuZeroState` (networks, optimiser state, the replay
 of episodes with the search's targets, the key), so a resumed run continues with the numbers an
 uninterrupted one gives; ``--resume DIR --steps N`` extends a finished run. Every field of
-MuZeroConfig is a flag (--search, --simulations, --unroll, --td-steps, --bootstrap, ...).
+MuZeroConfig is a flag (--action-repeat, --search, --simulations, --unroll, --td-steps, ...).
 """
 
 from __future__ import annotations
@@ -131,7 +132,7 @@ def train_muzero(args: MuZeroArgs) -> Path:
                 "seed": args.seed, "args": run_args, "muzero": to_jsonable(cfg)}  # fmt: skip
     like = None
     if resume_dir is not None:  # the checkpoint's replay has the room of its own length
-        rep = replay_init(started_with, spec.episode_len, spec.obs_dim, spec.num_actions)
+        rep = replay_init(started_with, mz.spec.episode_len, spec.obs_dim, spec.num_actions)
         like = mz.state._replace(replay=rep)
 
     def adopt(restored, header):

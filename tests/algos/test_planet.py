@@ -1,5 +1,6 @@
 """PlaNet: action repeat on a task, the loop on a tiny world model, its CLI and resume."""
 
+import json
 import math
 
 import jax
@@ -11,7 +12,9 @@ from conftest import count_compiles, metrics_rows
 from mbrax import tasks
 from mbrax.algos.planet import PlaNet, PlaNetConfig
 from mbrax.cli import main
+from mbrax.models.latent import decode, filter_step, imagine, initial_state
 from mbrax.planners.config import PlannerConfig
+from mbrax.runs.world_diagnose import episode_steps, open_loop
 from mbrax.tasks.repeat import action_repeat
 
 
@@ -59,17 +62,19 @@ def test_after_a_termination_the_repeated_step_stops_where_it_ended():
     assert float(r_k) == pytest.approx(total, rel=1e-5, abs=1e-6)
 
 
+# the CLI tests' sizes (CLI below): the fixture's programs are then those of the resumed CLI
+# run, compiled once for both through the suite's compilation cache
 TINY = PlaNetConfig(
-    deter=16, stoch=4, hidden=16, episodes=3, seed_episodes=1, train_steps=2, batch=4,
-    length=5, action_repeat=2,
-    planner=PlannerConfig(name="cem", horizon=3, population=8, elites=2, iterations=1,
+    deter=8, stoch=2, hidden=8, episodes=3, seed_episodes=1, train_steps=1, batch=2,
+    length=4, action_repeat=8,
+    planner=PlannerConfig(name="cem", horizon=2, population=4, elites=2, iterations=1,
                           momentum=0.0, execute="mean"),
 )  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def run():
-    agent = PlaNet(tasks.make("cartpole-swingup", episode_len=20), TINY, seed=0)
+    agent = PlaNet(tasks.make("cartpole-swingup"), TINY, seed=0)
     rows = []
     for _ in range(2):
         agent.state, row = agent.iterate(agent.state)
@@ -82,16 +87,16 @@ def run():
 
 def test_the_loop_stores_whole_episodes_and_trains_after_the_seed_ones(run):
     agent, rows, _ = run
-    assert agent.spec.episode_len == 10  # 20 control steps, action repeat 2
-    assert [r["env_steps"] for r in rows] == [20, 40, 60]
-    assert int(agent.state.buffer.size) == 3 * 11  # T + 1 steps an episode
+    assert agent.spec.episode_len == 25  # 200 control steps, action repeat 8
+    assert [r["env_steps"] for r in rows] == [200, 400, 600]
+    assert int(agent.state.buffer.size) == 3 * 26  # T + 1 steps an episode
     assert int(agent.state.updates) == 2 * TINY.train_steps
     assert math.isnan(rows[0]["nelbo"]) and math.isnan(rows[0]["plan_ms"])
     for r in rows[1:]:
         assert np.isfinite([r["nelbo"], r["recon"], r["kl"], r["predicted_return"]]).all()
         assert r["kl"] >= 0.0
     first = agent.state.buffer.steps
-    assert bool(first.is_first[0]) and bool(first.is_first[11]) and bool(first.is_first[22])
+    assert bool(first.is_first[0]) and bool(first.is_first[26]) and bool(first.is_first[52])
     np.testing.assert_array_equal(np.asarray(first.action[0]), 0.0)  # o_0 has no action
 
 
@@ -102,9 +107,26 @@ def test_a_new_world_model_compiles_nothing(run):
 
 def test_planned_actions_stay_within_the_bounds_with_the_exploration_noise(run):
     agent, _, _ = run
-    acts = np.asarray(agent.state.buffer.steps.action[11:33])
+    acts = np.asarray(agent.state.buffer.steps.action[27:52])  # a planning episode's
     assert np.all(acts >= -1.0) and np.all(acts <= 1.0)
     assert np.unique(np.round(acts, 6)).size > 5  # planned and noisy, not one constant
+
+
+def test_the_open_loop_prediction_filters_as_the_agent_does_then_imagines(run):
+    agent = run[0]
+    wm = agent.state.wm
+    ep = episode_steps(agent.state.buffer.steps, np.arange(26, 52))  # the 2nd episode, whole
+    ol = open_loop(wm, ep.obs, ep.action, ep.reward, 4, 7)
+    s = initial_state(wm.cfg)
+    for t in range(4):  # the agent's filter, step by step
+        s = filter_step(wm, s, jnp.asarray(ep.action[t]), jnp.asarray(ep.obs[t]), t == 0)
+    imag = imagine(wm, s, jnp.asarray(ep.action[4:11]))
+    want = np.asarray(jax.vmap(lambda z: decode(wm, z))(imag.states[1:]))
+    np.testing.assert_allclose(ol.predicted, want, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(ol.predicted_reward, imag.reward, rtol=1e-4, atol=1e-5)
+    rmse = np.sqrt(np.mean((want - ep.obs[4:11]) ** 2, axis=-1))
+    np.testing.assert_allclose(ol.error, rmse, rtol=1e-4, atol=1e-6)
+    np.testing.assert_array_equal(ol.real_reward, ep.reward[4:11])
 
 
 def test_pixels_observe_frames_stored_as_uint8():
@@ -141,3 +163,10 @@ def test_cli_tiny_run_and_its_resume(tmp_path):
     assert rows[0]["nelbo"] == "nan" and rows[2]["nelbo"] != "nan"
     assert [r["updates"] for r in rows] == ["0", "1", "2"]
     assert (out / "checkpoint.npz").exists()
+    # the open-loop prediction of the last episode (action repeat 8: 26 steps of the model)
+    assert main(["diagnose", str(out), "--context", "3", "--horizon", "20"]) == 0
+    summary = json.loads((out / "diagnose" / "world_model.json").read_text())
+    assert summary["horizon"] == 20 and summary["error_kind"] == "rmse"
+    assert len(summary["error"]) == 20 and np.isfinite(summary["error"]).all()
+    assert (out / "diagnose" / "open_loop_states.png").stat().st_size > 0
+    assert main(["diagnose", str(out), "--context", "20", "--horizon", "20"]) == 2

@@ -2,7 +2,7 @@
 data collection and the updates.
 
 The defaults are a CPU's: a smaller model and planner than the paper's, sized so that an
-episode of cart-pole swing-up (200 control steps, action repeat 4) plans and trains in tens of
+episode of cart-pole swing-up (200 control steps, action repeat 2) plans and trains in tens of
 seconds on 2 cores. Hafner et al. (2019) use deter 200, stoch 30, hidden 200, CNN depth 32,
 CEM with horizon 12, 1000 candidates, 100 elites and 10 iterations, 5 seed episodes, 100
 updates of 50 chunks of 50 steps after every episode (of 1000 control steps), Adam at 1e-3
@@ -68,8 +68,9 @@ class PlaNetConfig:
     """the gradient's global norm is clipped at this"""
     action_noise: float = 0.3
     """std of the Gaussian noise added to the planned action while collecting"""
-    action_repeat: int = 4
-    """control steps each planned action is held for (the model's step spans them)"""
+    action_repeat: int = 2
+    """control steps each planned action is held for (the model's step spans them; 2 on
+    cart-pole at dt 0.05: 0.1 s a step, as PlaNet's 8 x 0.01 s on DeepMind Control's)"""
     eval_every: int = 0
     """every this many episodes, one more without exploration noise, reported apart and not
     stored (0: none)"""

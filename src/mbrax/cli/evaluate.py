@@ -19,7 +19,8 @@ from mbrax.exploration import ExplorationConfig
 
 @dataclass(frozen=True)
 class DiagnoseArgs:
-    """Diagnose a run's final model on the trajectory collected after its last fit."""
+    """Diagnose a run's final model on the trajectory collected after its last fit (a
+    world-model run: its open-loop predictions of the last episode, frames or states)."""
 
     run_dir: tyro.conf.Positional[Path]
     horizon: int | None = None
@@ -27,6 +28,8 @@ class DiagnoseArgs:
     recalibrate: Literal["isotonic", "temperature", "none"] = "isotonic"
     """also show the calibration after a recalibration: the model's own if it has one, else
     one of this kind fitted here on the episode before the held-out one"""
+    context: int = 5
+    """world-model runs (planet): observations filtered before the open-loop prediction"""
 
 
 def _load_model(run_dir: Path):
@@ -49,6 +52,11 @@ def diagnose_run(args: DiagnoseArgs) -> dict:
     )
 
     run_dir = args.run_dir
+    config_path = run_dir / "config.json"
+    if config_path.exists() and json.loads(config_path.read_text()).get("algo") == "planet":
+        from mbrax.cli.planet import diagnose_planet
+
+        return diagnose_planet(run_dir, args.horizon, args.context)
     for name in ("config.json", "model.json", "model.npz", "buffer.npz"):
         if not (run_dir / name).exists():
             raise UsageError(

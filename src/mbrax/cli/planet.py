@@ -178,4 +178,52 @@ def train_planet(args: PlaNetArgs) -> Path:
     return out
 
 
-__all__ = ["PlaNetArgs", "train_planet"]
+def load_planet(run_dir: Path):
+    """``(agent, state)``: the PlaNet of the run saved in ``run_dir`` and its newest
+    checkpoint (``UsageError`` in one line when it has none that can be read)."""
+    from mbrax.algos.planet import PlaNet
+    from mbrax.runs.checkpoint import CheckpointError, config_hash
+    from mbrax.runs.runner import restore_state
+
+    args = _stored_args(run_dir)
+    agent = PlaNet(_make_task(args.task, args.obs), args.planet, seed=args.seed)
+    stored = json.loads((run_dir / "config.json").read_text())
+    try:
+        state, _ = restore_state(run_dir, config_hash(_identity(stored)), agent.state,
+                                 warn=lambda m: None)  # fmt: skip
+    except (CheckpointError, ValueError) as err:
+        raise UsageError(f"cannot read {run_dir}: {err}") from None
+    return agent, state
+
+
+def diagnose_planet(run_dir: Path, horizon: int | None, context: int) -> dict:
+    """``mbrax diagnose`` on a PlaNet run: the open-loop prediction of its last stored
+    episode (:mod:`mbrax.runs.world_diagnose`), written into ``run_dir/diagnose``."""
+    import numpy as np
+
+    from mbrax.runs.world_diagnose import episode_steps, open_loop, write_open_loop
+
+    agent, state = load_planet(run_dir)
+    steps = state.buffer.steps
+    size = int(state.buffer.size)
+    ids = np.asarray(steps.episode[:size])
+    idx = np.flatnonzero(ids == ids.max())
+    ep = episode_steps(steps, idx)
+    horizon = horizon or min(50, idx.size - context)
+    if context < 1 or horizon < 1 or context + horizon > idx.size:
+        raise UsageError(f"the last episode has {idx.size} steps: --context {context} and "
+                         f"--horizon {horizon} do not fit in it")  # fmt: skip
+    ol = open_loop(state.wm, ep.obs, ep.action, ep.reward, context, horizon)
+    paths = write_open_loop(ol, run_dir / "diagnose", context=context)
+    kind = "mean |pixel error|" if ol.real.ndim == 4 else "RMSE"
+    marks = ", ".join(f"k={k}: {ol.error[k - 1]:.4f}" for k in (1, 5, 10, 20, 50) if k <= horizon)
+    print(
+        f"episode {int(ids.max()) + 1}: {context} steps filtered, {horizon} predicted open "
+        f"loop; {kind}: {marks}"
+    )
+    for p in paths:
+        print(f"  {p}")
+    return json.loads(paths[-1].read_text())
+
+
+__all__ = ["PlaNetArgs", "diagnose_planet", "load_planet", "train_planet"]

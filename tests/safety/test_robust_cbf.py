@@ -159,10 +159,13 @@ def test_the_learned_model_filters_lower_the_next_barrier_by_the_robust_margin()
         lambda **kw: ensemble_cbf_filter(model, params, barrier=barrier, **kw),
         lambda **kw: model_filter(lambda o, a: o + 0.1 * a, barrier=barrier, **kw),
     ):
-        h = []
-        for dist in (0.0, d):
+        # the bound traced (as the filters take it): one compilation for both bounds
+        @jax.jit
+        def h_next(dist, make=make):
             flt = make(low=-1.0, high=1.0, disturbance=dist, sqp_steps=1)
-            h.append(np.asarray(jax.jit(flt.filter)(flt.init(), obs, u)[2].h_next))
+            return flt.filter(flt.init(), obs, u)[2].h_next
+
+        h = [np.asarray(h_next(jnp.float32(dist))) for dist in (0.0, d)]
         np.testing.assert_allclose(h[0] - h[1], margin, rtol=1e-4)
 
 

@@ -163,18 +163,22 @@ def test_the_learned_termination_head_ends_rollouts():
 
 
 def test_add_masked_keeps_the_valid_transitions_in_order_around_the_ring():
+    # jitted, on host arrays: a few compilations instead of one per eager primitive and shape
+    add, newest = jax.jit(add_masked), jax.jit(sample_newest, static_argnums=2)
     buf = buffer_init(5, 1, 1)
-    tr = lambda v: Transition(jnp.asarray(v, jnp.float32)[:, None], jnp.zeros((len(v), 1)),  # noqa: E731
-                              jnp.zeros(len(v)), jnp.zeros((len(v), 1)), jnp.zeros(len(v), bool),
-                              jnp.zeros(len(v), bool), jnp.zeros(len(v), jnp.int32))  # fmt: skip
-    buf = add_masked(buf, tr([1, 2, 3, 4]), jnp.array([True, False, True, True]))
+    f32 = np.float32
+    tr = lambda v: Transition(np.asarray(v, f32)[:, None], np.zeros((len(v), 1), f32),  # noqa: E731
+                              np.zeros(len(v), f32), np.zeros((len(v), 1), f32),
+                              np.zeros(len(v), bool), np.zeros(len(v), bool),
+                              np.zeros(len(v), np.int32))  # fmt: skip
+    buf = add(buf, tr([1, 2, 3, 4]), np.array([True, False, True, True]))
     assert int(buf.size) == 3 and int(buf.ptr) == 3
-    np.testing.assert_array_equal(buf.data.obs[:3, 0], [1, 3, 4])
-    buf = add_masked(buf, tr([5, 6, 7]), jnp.array([True, True, True]))
+    np.testing.assert_array_equal(np.asarray(buf.data.obs)[:3, 0], [1, 3, 4])
+    buf = add(buf, tr([5, 6, 7]), np.array([True, True, True]))
     assert int(buf.size) == 5 and int(buf.ptr) == 1
-    np.testing.assert_array_equal(buf.data.obs[:, 0], [7, 3, 4, 5, 6])
+    np.testing.assert_array_equal(np.asarray(buf.data.obs)[:, 0], [7, 3, 4, 5, 6])
     # the newest 2 are 7 and 6, whatever the draw
-    got = np.asarray(sample_newest(buf, jax.random.PRNGKey(0), 200, jnp.int32(2)).obs[:, 0])
+    got = np.asarray(newest(buf, jax.random.PRNGKey(0), 200, jnp.int32(2)).obs[:, 0])
     assert set(got) == {6.0, 7.0}
 
 

@@ -36,18 +36,24 @@ import optax
 
 from mbrax import acting
 from mbrax.algos.planet_config import PlaNetConfig
-from mbrax.data.sequence import SequenceBuffer, add_transitions, sample_chunks, sequence_init
+from mbrax.data.sequence import SequenceBuffer, add_transitions, sample_chunks
 from mbrax.models.base import single
 from mbrax.models.latent import (
     LatentDynamics,
     RSSMConfig,
     WorldModel,
-    filter_step,
-    initial_state,
     make_update,
     optimizer_init,
     world_model_init,
     world_model_optimizer,
+)
+from mbrax.models.latent.replay import (
+    LatentActing,
+    acting_init,
+    filtered,
+    grow_replay,
+    observation_of,
+    replay_for,
 )
 from mbrax.planners.config import build_planner
 from mbrax.rollout import model_objective
@@ -66,13 +72,6 @@ class PlaNetState(NamedTuple):
     key: PRNGKey
     episode: Array  # int32 []: episodes stored
     updates: Array  # int32 []: world-model gradient steps done
-
-
-def observation_of(task: Task) -> tuple[tuple[int, ...], jnp.dtype]:
-    """The shape and dtype of what ``task`` returns as its observation (a frame, a
-    measurement or the state vector)."""
-    obs = jax.eval_shape(task.reset, jax.random.PRNGKey(0))[1]
-    return tuple(obs.shape), obs.dtype
 
 
 def rssm_config(cfg: PlaNetConfig, obs_shape: tuple[int, ...], act_dim: int) -> RSSMConfig:
@@ -94,9 +93,7 @@ class PlaNet:
         cfg = PlaNetConfig() if cfg is None else cfg
         task = action_repeat(task, cfg.action_repeat)
         self.task, self.cfg, self.spec = task, cfg, task.spec
-        obs_shape, obs_dtype = observation_of(task)
-        if len(obs_shape) not in (1, 3):
-            raise ValueError(f"PlaNet observes vectors or frames [H, W, C], got {obs_shape}")
+        obs_shape, _ = observation_of(task)
         self.pixels = len(obs_shape) == 3
         self.rssm = rssm_config(cfg, obs_shape, self.spec.act_dim)
         self.model = LatentDynamics(self.rssm)
@@ -104,13 +101,10 @@ class PlaNet:
         self.tx = world_model_optimizer(cfg.lr, cfg.grad_clip)
         key, k_model = jax.random.split(jax.random.PRNGKey(seed))
         wm = world_model_init(k_model, self.rssm)
-        if self.pixels and obs_dtype != jnp.uint8:
-            raise ValueError(f"frames must be uint8, got {obs_dtype}")
-        self.obs_shape, self.obs_dtype = obs_shape, (jnp.uint8 if self.pixels else jnp.float32)
         self.state = PlaNetState(
             wm=wm,
             opt=optimizer_init(self.tx, wm),
-            buffer=self.new_buffer(self.capacity(cfg.episodes)),
+            buffer=replay_for(task, cfg.episodes),
             key=key,
             episode=jnp.zeros((), jnp.int32),
             updates=jnp.zeros((), jnp.int32),
@@ -118,21 +112,10 @@ class PlaNet:
         self._compiled: dict[str, Callable] = {}
         self.train_many = jax.jit(self._train_many)
 
-    def capacity(self, episodes: int) -> int:
-        """The replay's steps for ``episodes`` whole episodes (``T + 1`` steps each)."""
-        return episodes * (self.spec.episode_len + 1)
-
-    def new_buffer(self, capacity: int) -> SequenceBuffer:
-        return sequence_init(capacity, self.obs_shape, self.spec.act_dim, self.obs_dtype)
-
-    def with_capacity(self, state: PlaNetState, capacity: int) -> PlaNetState:
-        """``state`` with its replay in ``capacity`` steps: the stored steps copied (the
-        replay holds every episode of the run, so it never wrapped), as many as fit."""
-        buf, fresh = state.buffer, self.new_buffer(capacity)
-        n = min(buf.capacity, capacity)
-        steps = jax.tree.map(lambda f, o: f.at[:n].set(o[:n]), fresh.steps, buf.steps)
-        size = jnp.minimum(buf.size, n)
-        return state._replace(buffer=SequenceBuffer(steps, size, size % capacity))
+    def with_capacity(self, state: PlaNetState, episodes: int) -> PlaNetState:
+        """``state`` with its replay made room for ``episodes`` episodes (the stored steps
+        copied, as many as fit)."""
+        return state._replace(buffer=grow_replay(state.buffer, replay_for(self.task, episodes)))
 
     # -- the world model ----------------------------------------------------------------------
 
@@ -170,23 +153,22 @@ class PlaNet:
 
     def actor(self, wm: WorldModel, noise: float) -> acting.Actor:
         """The planning agent: filter the model state on each observation, plan from it, act
-        with Gaussian noise of std ``noise``. Its state is ``(s, a_prev, planner state,
-        first)``; its extras the planner's predicted return of the executed plan."""
+        with Gaussian noise of std ``noise``. Its state is ``(LatentActing, planner state)``;
+        its extras the planner's predicted return of the executed plan."""
         planner, cfg = self.planner, self.rssm
         low, high = jnp.asarray(self.spec.act_low), jnp.asarray(self.spec.act_high)
 
         def init(key, obs):
-            zeros = jnp.zeros(cfg.act_dim, jnp.float32)
-            return (initial_state(cfg), zeros, planner.init(), jnp.ones((), bool))
+            return acting_init(cfg), planner.init()
 
         def act(astate, key, obs, task_state):
-            s, a_prev, pstate, first = astate
-            s = filter_step(wm, s, a_prev, obs, first)
+            st, pstate = astate
+            s = filtered(wm, st, obs)
             k_plan, k_noise = jax.random.split(key)
             seq, pstate, info = planner.plan(pstate, k_plan, s, self.objective(wm, s))
             a = seq[0] + noise * jax.random.normal(k_noise, seq[0].shape, seq[0].dtype)
             a = jnp.clip(a, low, high)
-            return a, (s, a, pstate, jnp.zeros((), bool)), info.plan_return
+            return a, (LatentActing(s, a, jnp.zeros((), bool)), pstate), info.plan_return
 
         return acting.Actor(init, act)
 
@@ -268,4 +250,4 @@ class PlaNet:
         return self.state, row
 
 
-__all__ = ["PlaNet", "PlaNetConfig", "PlaNetState", "observation_of", "rssm_config"]
+__all__ = ["PlaNet", "PlaNetConfig", "PlaNetState", "rssm_config"]

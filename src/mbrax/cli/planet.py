@@ -139,13 +139,13 @@ def train_planet(args: PlaNetArgs) -> Path:
                 "seed": args.seed, "args": run_args, "planet": to_jsonable(cfg)}  # fmt: skip
     like = None
     if resume_dir is not None:  # the checkpoint's replay has the room of its own length
-        like = agent.with_capacity(agent.state, agent.capacity(started_with))
+        like = agent.with_capacity(agent.state, started_with)
 
     def adopt(restored, header):
         if header["episode"] > cfg.episodes:
             raise UsageError(f"cannot resume {out} to {steps} env steps: it has "
                              f"{header['episode'] * task.spec.episode_len} already")  # fmt: skip
-        return agent.with_capacity(restored, agent.capacity(cfg.episodes))
+        return agent.with_capacity(restored, cfg.episodes)
 
     run_hash, restored, rows = open_run(out, resolved, _identity, resume_like=like, adopt=adopt,
                                         write_rows=rewrite_metrics)  # fmt: skip

@@ -130,9 +130,10 @@ def _bce_logits(logit: Array, target: Array) -> Array:
     return jax.nn.softplus(logit) - target * logit  # -log Bernoulli(target; sigmoid(logit))
 
 
-def loss(wm: WorldModel, chunk: Chunk, key: PRNGKey) -> tuple[Array, dict]:
+def loss(wm: WorldModel, chunk: Chunk, key: PRNGKey, with_states: bool = False):
     """The negative ELBO with KL balancing and free bits of a chunk (fields ``[B, L, ...]``,
-    see the module docstring): ``(loss[], metrics)``."""
+    see the module docstring): ``(loss[], metrics)``, or ``(loss[], (metrics, states[B, L,
+    D]))`` with ``with_states`` (the posterior's draws, where Dreamer's imagination starts)."""
     cfg = wm.cfg
     b, length = chunk.mask.shape
     over_bl = lambda f: jax.vmap(jax.vmap(f))
@@ -159,7 +160,7 @@ def loss(wm: WorldModel, chunk: Chunk, key: PRNGKey) -> tuple[Array, dict]:
         cont=mean(cont_nll),
         kl=mean(kl_val),
     )
-    return total, metrics
+    return total, ((metrics, jax.lax.stop_gradient(states)) if with_states else metrics)
 
 
 def world_model_optimizer(lr: float = 3e-4, clip: float = 100.0) -> optax.GradientTransformation:
@@ -173,13 +174,14 @@ def optimizer_init(optimizer: optax.GradientTransformation, wm: WorldModel):
     return optimizer.init(ravel_pytree(wm)[0])
 
 
-def make_update(optimizer: optax.GradientTransformation):
+def make_update(optimizer: optax.GradientTransformation, with_states: bool = False):
     """``update(wm, opt_state, chunk, key) -> (wm, opt_state, metrics)``: one jitted gradient
-    step on the chunk's loss; ``opt_state = optimizer_init(optimizer, wm)``."""
+    step on the chunk's loss; ``opt_state = optimizer_init(optimizer, wm)``. With
+    ``with_states`` the metrics are ``(metrics, states[B, L, D])`` (:func:`loss`)."""
 
     @jax.jit
     def update(wm: WorldModel, opt_state, chunk: Chunk, key: PRNGKey):
-        grads, metrics = jax.grad(loss, has_aux=True)(wm, chunk, key)
+        grads, metrics = jax.grad(loss, has_aux=True)(wm, chunk, key, with_states)
         flat, unravel = ravel_pytree(wm)
         updates, opt_state = optimizer.update(ravel_pytree(grads)[0], opt_state, flat)
         return unravel(flat + updates), opt_state, metrics

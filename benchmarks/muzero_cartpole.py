@@ -1,19 +1,25 @@
 """MuZero on cartpole-swingup-discrete: its learning curve against MCTS on the true dynamics.
 
     .venv/bin/python benchmarks/muzero_cartpole.py [--steps 50000] [--chunk 5000] [--seed 0]
-        [--simulations 32] [--rollout 20] [--eval-episodes 3] [--write]
+        [--simulations 32] [--rollout 5] [--eval-episodes 3] [--pets-episodes 15] [--write]
 
-The run is one `mbrax train muzero --simulations S` (the MuZeroConfig defaults otherwise) in
-benchmarks/out/muzero_cartpole/seed<S>, trained in chunks of ``--chunk`` env steps with
-``--resume``: rerunning the command continues it where it stopped. After every chunk the
-checkpoint's networks are evaluated greedily (the search without exploration noise) over
-``--eval-episodes`` episodes, the learning curve (kept in evals.json beside the run). The
-reference is the same search (Gumbel MuZero, S simulations, greedy) through the task's true
-dynamics and reward from the true state, a uniform prior, and a leaf value the discounted return
-of ``--rollout`` uniformly random actions (S (1 + rollout) model evaluations per step), and,
-as a lower bar, with value 0 (S evaluations per step); evaluated once (reference.json). The
-figure is MuZero's best evaluated mean return as a share of the reference's (target: 90%).
-The markdown section is printed (``--write`` also puts it in BENCHMARKS.md and the figures in
+The run is one `mbrax train muzero --simulations S` (the MuZeroConfig defaults otherwise:
+actions held k = 4 control steps) in benchmarks/out/muzero_cartpole/seed<seed>, trained in
+chunks of ``--chunk`` env steps with ``--resume``: rerunning the command continues it where it
+stopped. After every chunk the checkpoint's networks are evaluated greedily (the search without
+exploration noise) over ``--eval-episodes`` episodes (the learning curve, kept in
+seed<seed>-evals.json). The reference is the same search (Gumbel MuZero, S simulations,
+greedy, mctx's default Q transform) through the task's true dynamics and exact rewards from the
+true state, with a uniform prior, three ways: actions held k steps as MuZero's, a leaf's value
+the discounted return of ``--rollout`` random held actions; the same with value 0; and without
+the repeat, rollouts of ``rollout * k`` single random actions; evaluated once
+(reference-*.json). The figure is MuZero's best evaluated mean return as a share of the
+stronger rollout reference (target: 90%). Beside it, PETS (`mbrax train pets` on the
+continuous cartpole-swingup, ``--pets-episodes`` episodes) with a planner as cheap in model
+calls: CEM, one iteration, one particle of one elite member, population x horizon = 32
+(MuZero's learned-model calls per decision) and 8 (per control step) ensemble-member calls per
+control step (plus the returned plan's re-evaluation). The markdown section is printed
+(``--write`` also puts it in BENCHMARKS.md and the figures in
 benchmarks/results/muzero_cartpole.json).
 """
 
@@ -96,6 +102,36 @@ def reference(simulations: int, rollout: int, episodes: int, discount: float,
     return out
 
 
+PETS_BUDGETS = ((8, 4), (2, 4))  # (population, horizon): 32 and 8 model calls per control step
+
+
+def train_pets(args, out: Path) -> dict:
+    """PETS at each budget of :data:`PETS_BUDGETS`: its returns by episode (resumable)."""
+    from mbrax.cli import main
+
+    results = {}
+    for pop, horizon in PETS_BUDGETS:
+        run = out / f"pets-p{pop}-h{horizon}-seed{args.seed}"
+        rs = rows(run)
+        if len(rs) < args.pets_episodes and not args.report_only:
+            if (run / "config.json").exists():
+                argv = ["train", "pets", "--resume", str(run), "--episodes",
+                        str(args.pets_episodes), "--quiet"]  # fmt: skip
+            else:
+                argv = ["train", "pets", "--task", "cartpole-swingup", "--seed", str(args.seed),
+                        "--episodes", str(args.pets_episodes), "--planner", "cem",
+                        "--population", str(pop), "--horizon", str(horizon), "--iterations",
+                        "1", "--elites", str(min(2, pop - 1)), "--particles", "1",
+                        "--fitting.elites", "1", "--propagation", "ts1", "--out", str(run),
+                        "--quiet"]  # fmt: skip
+            if main(argv) != 0:
+                raise SystemExit(f"muzero_cartpole: {' '.join(argv)} failed")
+            rs = rows(run)
+        if rs:
+            results[f"{pop}x{horizon}"] = [r["return"] for r in rs]
+    return results
+
+
 def train(args, run: Path, evals_path: Path) -> None:
     from mbrax.cli import main
 
@@ -134,9 +170,10 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=5000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--simulations", type=int, default=32)
-    ap.add_argument("--rollout", type=int, default=20)
+    ap.add_argument("--rollout", type=int, default=5)
     ap.add_argument("--eval-episodes", type=int, default=3)
     ap.add_argument("--share", type=float, default=0.9)
+    ap.add_argument("--pets-episodes", type=int, default=15)
     ap.add_argument("--report-only", action="store_true",
                     help="train nothing more: report the run as it stands")  # fmt: skip
     ap.add_argument("--write", action="store_true", help="put the section in BENCHMARKS.md")
@@ -168,11 +205,12 @@ def main() -> None:
     evals_path = out / f"seed{args.seed}-evals.json"
     if not args.report_only:
         train(args, run, evals_path)
+    pets = train_pets(args, out) if args.pets_episodes > 0 else {}
     loads.append(os.getloadavg()[0])
-    report(args, run, evals_path, ref, loads, k)
+    report(args, run, evals_path, ref, loads, k, pets)
 
 
-def report(args, run: Path, evals_path: Path, ref: dict, loads, k: int) -> None:
+def report(args, run: Path, evals_path: Path, ref: dict, loads, k: int, pets: dict) -> None:
     rs = rows(run)
     evals = json.loads(evals_path.read_text()) if evals_path.exists() else {}
     curve = sorted((int(k), sum(v["returns"]) / len(v["returns"]), v["ms"])
@@ -234,6 +272,14 @@ def report(args, run: Path, evals_path: Path, ref: dict, loads, k: int) -> None:
         f"- Best evaluation: {best[1]:.1f} at {best[0]} env steps, "
         f"**{share:.0%}** of MCTS on the true dynamics (target {args.share:.0%}: {met}).",
     ]
+    for budget, rets in pets.items():
+        pop, horizon = map(int, budget.split("x"))
+        last = rets[-3:]
+        lines.append(f"- PETS, CEM population {pop} x horizon {horizon} ({pop * horizon} model "
+                     f"calls per control step), {len(rets)} episodes: mean of the last "
+                     f"{len(last)} {sum(last) / len(last):.1f} "
+                     f"({sum(last) / len(last) / denom:.0%} of the reference); returns "
+                     f"{', '.join(f'{v:.0f}' for v in rets)}.")  # fmt: skip
     if rs:
         rets = ", ".join(f"{x['return']:.0f}" for x in rs)
         lines.append(f"- Training episodes' returns (with Gumbel noise): {rets}.")

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import TINY_RUN
 from mbrax.cli import main
 from mbrax.models import member
 from mbrax.planners.config import PlannerConfig
@@ -35,9 +36,9 @@ def assert_one_line_error(code, err, *fragments):
 
 
 def test_train_end_to_end(tmp_path, capsys):
+    # the suite's tiny run (conftest): its programs are compiled once for the suite
     out = tmp_path / "run"
-    code, stdout, _ = run_cli(["train", "pets", "--task", "pendulum-swingup", "--out", str(out),
-                               *TINY], capsys)  # fmt: skip
+    code, stdout, _ = run_cli([*TINY_RUN, "--out", str(out)], capsys)
     assert code == 0
     for name in ("config.json", "metrics.csv", "learning_curve.png", "model.npz", "buffer.npz"):
         assert (out / name).exists(), name
@@ -50,18 +51,16 @@ def test_train_end_to_end(tmp_path, capsys):
     assert float(rows[1]["env_steps"]) == 400
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["pets"]["planner"]["population"] == 16 and cfg["task"] == "pendulum-swingup"
-    assert cfg["pets"]["fitting"]["max_epochs"] == 2  # resolved: every default written out
+    assert cfg["pets"]["fitting"]["max_epochs"] == 5  # resolved: every default written out
     model, params, elites = load_model(out)
     mean, var = model.predict(member(params, int(elites[0])), jnp.zeros(3), jnp.zeros(1))[:2]
     assert mean.shape == (3,) and np.all(np.isfinite(mean)) and np.all(np.asarray(var) > 0)
 
     # the same directory again: refused, nothing overwritten
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    code, _, err = run_cli(["train", "pets", "--task", "pendulum-swingup", "--out", str(out),
-                            *TINY], capsys)  # fmt: skip
+    code, _, err = run_cli([*TINY_RUN, "--out", str(out)], capsys)
     assert_one_line_error(code, err, "already holds this run")
-    code, _, err = run_cli(["train", "pets", "--task", "pendulum-swingup", "--out", str(out),
-                            *TINY, "--seed", "1"], capsys)  # fmt: skip
+    code, _, err = run_cli([*TINY_RUN, "--out", str(out), "--seed", "1"], capsys)
     assert_one_line_error(code, err, "already holds a different run")
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 

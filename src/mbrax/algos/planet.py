@@ -40,7 +40,6 @@ from mbrax.data.sequence import SequenceBuffer, add_transitions, sample_chunks
 from mbrax.models.base import single
 from mbrax.models.latent import (
     LatentDynamics,
-    RSSMConfig,
     WorldModel,
     make_update,
     optimizer_init,
@@ -54,6 +53,7 @@ from mbrax.models.latent.replay import (
     grow_replay,
     observation_of,
     replay_for,
+    rssm_config,
 )
 from mbrax.planners.config import build_planner
 from mbrax.rollout import model_objective
@@ -72,14 +72,6 @@ class PlaNetState(NamedTuple):
     key: PRNGKey
     episode: Array  # int32 []: episodes stored
     updates: Array  # int32 []: world-model gradient steps done
-
-
-def rssm_config(cfg: PlaNetConfig, obs_shape: tuple[int, ...], act_dim: int) -> RSSMConfig:
-    """The world model's config of a PlaNet config for observations ``obs_shape``."""
-    return RSSMConfig(obs_shape, act_dim, latent=cfg.latent, deter=cfg.deter, stoch=cfg.stoch,
-                      classes=cfg.classes, hidden=cfg.hidden, depth=cfg.depth,
-                      min_std=cfg.min_std, free_nats=cfg.free_nats, kl_balance=cfg.kl_balance,
-                      kl_scale=cfg.kl_scale)  # fmt: skip
 
 
 class PlaNet:
@@ -250,4 +242,4 @@ class PlaNet:
         return self.state, row
 
 
-__all__ = ["PlaNet", "PlaNetConfig", "PlaNetState", "rssm_config"]
+__all__ = ["PlaNet", "PlaNetConfig", "PlaNetState"]

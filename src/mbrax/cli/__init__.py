@@ -8,7 +8,8 @@
     mbrax train mpq --task cartpole-swingup --horizon 8 --steps 10000 --out DIR (cli/mpq.py)
     mbrax train muzero --task cartpole-swingup-discrete --steps 50000 --out DIR (cli/muzero.py)
     mbrax train planet --task cartpole-swingup --obs pixels --steps 12000 --out DIR
-                                                                          (cli/planet.py)
+    mbrax train dreamer --task cartpole-swingup --obs state --steps 20000 --out DIR
+                                                                          (cli/latent.py)
     mbrax eval DIR --video;  mbrax diagnose DIR                           (cli/evaluate.py)
     mbrax export DIR --dataset-id ID;  mbrax fit-model --dataset ID ...   (cli/datasets.py)
     mbrax sysid --task cartpole-swingup;  mbrax sysid --data FILE --system cartpole
@@ -29,18 +30,18 @@ from mbrax.cli.datasets import ExportArgs, FitModelArgs, export_run, fit_model_c
 from mbrax.cli.distill import DistillArgs, train_distill
 from mbrax.cli.evaluate import DiagnoseArgs, EvalArgs, diagnose_run, eval_run
 from mbrax.cli.ilqr import ILQRArgs, train_ilqr
+from mbrax.cli.latent import DreamerArgs, PlaNetArgs, train_latent
 from mbrax.cli.mbpo import MBPOArgs, train_mbpo
 from mbrax.cli.mpq import MPQArgs, train_mpq
 from mbrax.cli.muzero import MuZeroArgs, train_muzero
 from mbrax.cli.pilco import PILCOArgs, train_pilco
-from mbrax.cli.planet import PlaNetArgs, train_planet
 from mbrax.cli.sac import SACArgs, train_sac
 from mbrax.cli.sysid import SysidArgs, sysid_cmd
 from mbrax.cli.train import TrainArgs, train
 from mbrax.runs.runner import RunStopped
 
 # the verbs of `mbrax train`
-ALGOS = ("pets", "ilqr", "pilco", "sac", "mbpo", "distill", "mpq", "planet", "muzero")
+ALGOS = ("pets", "ilqr", "pilco", "sac", "mbpo", "distill", "mpq", "planet", "dreamer", "muzero")
 
 
 def list_tasks() -> None:
@@ -122,7 +123,10 @@ def main(argv: list[str] | None = None) -> int:
                 train_muzero(_parse(MuZeroArgs, rest[1:], prog="mbrax train muzero"))
                 return 0
             if algo == "planet":
-                train_planet(_parse(PlaNetArgs, rest[1:], prog="mbrax train planet"))
+                train_latent(_parse(PlaNetArgs, rest[1:], prog="mbrax train planet"))
+                return 0
+            if algo == "dreamer":
+                train_latent(_parse(DreamerArgs, rest[1:], prog="mbrax train dreamer"))
                 return 0
             if algo == "mbpo":
                 from mbrax.cli.mbpo import parse_args

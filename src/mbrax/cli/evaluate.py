@@ -29,7 +29,7 @@ class DiagnoseArgs:
     """also show the calibration after a recalibration: the model's own if it has one, else
     one of this kind fitted here on the episode before the held-out one"""
     context: int = 5
-    """world-model runs (planet): observations filtered before the open-loop prediction"""
+    """world-model runs (planet, dreamer): observations filtered before the open-loop prediction"""
 
 
 def _load_model(run_dir: Path):
@@ -53,10 +53,11 @@ def diagnose_run(args: DiagnoseArgs) -> dict:
 
     run_dir = args.run_dir
     config_path = run_dir / "config.json"
-    if config_path.exists() and json.loads(config_path.read_text()).get("algo") == "planet":
-        from mbrax.cli.planet import diagnose_planet
+    world = ("planet", "dreamer")
+    if config_path.exists() and json.loads(config_path.read_text()).get("algo") in world:
+        from mbrax.cli.latent import diagnose_latent
 
-        return diagnose_planet(run_dir, args.horizon, args.context)
+        return diagnose_latent(run_dir, args.horizon, args.context)
     for name in ("config.json", "model.json", "model.npz", "buffer.npz"):
         if not (run_dir / name).exists():
             raise UsageError(

@@ -34,6 +34,14 @@ def observation_of(task: Task) -> tuple[tuple[int, ...], jnp.dtype]:
     return shape, (jnp.uint8 if len(shape) == 3 else jnp.float32)
 
 
+def rssm_config(cfg, obs_shape: tuple[int, ...], act_dim: int) -> RSSMConfig:
+    """The world model's config from an agent's config ``cfg`` (its fields latent, deter,
+    stoch, classes, hidden, depth, min_std, free_nats, kl_balance, kl_scale)."""
+    names = ("latent", "deter", "stoch", "classes", "hidden", "depth", "min_std", "free_nats",
+             "kl_balance", "kl_scale")  # fmt: skip
+    return RSSMConfig(obs_shape, act_dim, **{n: getattr(cfg, n) for n in names})
+
+
 def replay_for(task: Task, episodes: int) -> SequenceBuffer:
     """An empty replay with room for ``episodes`` whole episodes of ``task``."""
     shape, dtype = observation_of(task)
@@ -69,4 +77,4 @@ def filtered(wm: WorldModel, st: LatentActing, obs: Array) -> Array:
 
 
 __all__ = ["LatentActing", "acting_init", "filtered", "grow_replay", "observation_of",
-           "replay_for"]  # fmt: skip
+           "replay_for", "rssm_config"]  # fmt: skip

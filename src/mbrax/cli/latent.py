@@ -1,16 +1,19 @@
-"""`mbrax train planet`: PlaNet on a built-in pure-JAX task, in a resumable run directory.
+"""`mbrax train planet` and `mbrax train dreamer`: the agents on a latent world model, on a
+built-in pure-JAX task, in a resumable run directory.
 
-    mbrax train planet --task cartpole-swingup --obs pixels --steps 20000 --out DIR
+    mbrax train planet --task cartpole-swingup --obs pixels --steps 12000 --out DIR
+    mbrax train dreamer --task cartpole-swingup --obs state --steps 20000 --out DIR
     mbrax train planet --resume DIR [--steps N]
+    mbrax diagnose DIR          (the open-loop prediction of the last episode)
 
-One iteration of the runner is one episode (:meth:`mbrax.algos.planet.PlaNet.iterate`: the
-world-model updates, then one planning episode stored whole); ``--steps`` is the run's env
-(control) steps, a multiple of the task's episode length. The checkpoint after each episode
-holds the whole :class:`~mbrax.algos.planet.PlaNetState` (the world model, its optimiser's
-state, the sequence replay, the key), so a resumed run continues with the numbers an
-uninterrupted one gives; ``--resume DIR --steps N`` extends a finished run. Every field of
-PlaNetConfig is a flag (--action-repeat, --train-steps, --planner.population, ...);
-``--horizon`` is ``--planner.horizon``.
+One iteration of the runner is one episode (:meth:`mbrax.algos.planet.PlaNet.iterate`,
+:meth:`mbrax.algos.dreamer.Dreamer.iterate`: the updates, then one episode stored whole);
+``--steps`` is the run's env (control) steps, a multiple of the task's episode length. The
+checkpoint after each episode holds the agent's whole state (the world model, the behaviour,
+the optimisers' states, the sequence replay, the key), so a resumed run continues with the
+numbers an uninterrupted one gives; ``--resume DIR --steps N`` extends a finished run. Every
+field of the agent's config is a flag (--action-repeat, --train-steps, --planner.population,
+--horizon, ...); for PlaNet ``--horizon`` is ``--planner.horizon``.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from typing import Annotated, ClassVar
 import tyro
 from tyro.constructors import ConstructorRegistry
 
+from mbrax.algos.dreamer_config import DreamerConfig
 from mbrax.algos.planet_config import PlaNetConfig
 from mbrax.cli.common import UsageError, _progress, config_registry, open_run, print_stepped_summary
 from mbrax.planners.config import PlannerConfig
@@ -34,10 +38,8 @@ DEFAULT_STEPS = 12_000
 
 
 @dataclass(frozen=True)
-class PlaNetArgs:
-    """Train with PlaNet: a recurrent state-space world model learned from the observations
-    (frames, measurements or states), and CEM planning in its latent space on its learned
-    reward."""
+class _RunArgs:
+    """The run's own options, shared by the agents."""
 
     task: str = "cartpole-swingup"
     """built-in task (see `mbrax tasks`)"""
@@ -55,13 +57,44 @@ class PlaNetArgs:
     --steps and --quiet are ignored)"""
     quiet: bool = False
     """no progress bar"""
+
+
+@dataclass(frozen=True)
+class PlaNetArgs(_RunArgs):
+    """Train with PlaNet: a recurrent state-space world model learned from the observations
+    (frames, measurements or states), and CEM planning in its latent space on its learned
+    reward."""
+
     planet: Annotated[PlaNetConfig, tyro.conf.arg(name="")] = field(default_factory=PlaNetConfig)
+
+    registry: ClassVar[ConstructorRegistry]  # how tyro parses it (set below)
+
+
+@dataclass(frozen=True)
+class DreamerArgs(_RunArgs):
+    """Train with Dreamer: a recurrent state-space world model learned from the observations,
+    and an actor and a critic learned on trajectories imagined in its latent space."""
+
+    dreamer: Annotated[DreamerConfig, tyro.conf.arg(name="")] = field(default_factory=DreamerConfig)
 
     registry: ClassVar[ConstructorRegistry]  # how tyro parses it (set below)
 
 
 PlaNetArgs.registry = config_registry({PlaNetArgs: {}, PlaNetConfig: {"episodes": None},
                                        PlannerConfig: {"horizon": ("--horizon",)}})  # fmt: skip
+DreamerArgs.registry = config_registry({DreamerArgs: {}, DreamerConfig: {"episodes": None}})
+ARGS = {"planet": PlaNetArgs, "dreamer": DreamerArgs}
+
+
+def _agent_class(algo: str):
+    if algo == "planet":
+        from mbrax.algos.planet import PlaNet
+
+        return PlaNet
+    from mbrax.algos.dreamer import Dreamer
+
+    return Dreamer
+
 
 RUN_OPTIONS = ("task", "obs", "seed", "steps")  # what config.json keeps of the run's options
 
@@ -71,72 +104,79 @@ def _make_task(name: str, obs: str):
 
     if name not in tasks.BUILTIN_TASKS:
         names = ", ".join(sorted(tasks.BUILTIN_TASKS))
-        raise UsageError(f"train planet supports the built-in tasks: {names}; got '{name}'")
+        raise UsageError(f"this agent runs on the built-in tasks: {names}; got '{name}'")
     try:
         return tasks.make(name, obs=obs)
     except ValueError as err:
         raise UsageError(str(err)) from None
 
 
-def _config(args: PlaNetArgs, episode_len: int) -> tuple[int, PlaNetConfig]:
+def _algo(args) -> str:
+    return "planet" if isinstance(args, PlaNetArgs) else "dreamer"
+
+
+def _config(args, episode_len: int):
     """The run's env steps and its checked config (episodes from the steps)."""
     steps = DEFAULT_STEPS if args.steps is None else args.steps
     if steps <= 0 or steps % episode_len:
         raise UsageError(f"--steps must be a positive multiple of the episode length "
                          f"({episode_len} on {args.task}), got {steps}")  # fmt: skip
     episodes = steps // episode_len
-    if args.planet.seed_episodes >= episodes:
-        raise UsageError(f"--steps {steps} leaves no planning episode after the "
-                         f"{args.planet.seed_episodes} seed episodes")  # fmt: skip
+    cfg = getattr(args, _algo(args))
+    if cfg.seed_episodes >= episodes:
+        raise UsageError(f"--steps {steps} leaves no learning episode after the "
+                         f"{cfg.seed_episodes} seed episodes")  # fmt: skip
     try:
-        return steps, dataclasses.replace(args.planet, episodes=episodes)
+        return steps, dataclasses.replace(cfg, episodes=episodes)
     except ValueError as err:
         raise UsageError(str(err)) from None
 
 
-def _stored_args(run_dir: Path) -> PlaNetArgs:
+def _stored_args(run_dir: Path, algo: str):
     from mbrax.cli.sac import stored_run_args
     from mbrax.cli.train import _from_json
 
+    cls, cfg_cls = ARGS[algo], (PlaNetConfig if algo == "planet" else DreamerConfig)
+
     def build(stored):
         run = {k: stored["args"][k] for k in RUN_OPTIONS}
-        return PlaNetArgs(**run, planet=_from_json(PlaNetConfig, stored["planet"]), out=run_dir)
+        return cls(**run, **{algo: _from_json(cfg_cls, stored[algo])}, out=run_dir)
 
-    return stored_run_args(run_dir, "planet", build)
+    return stored_run_args(run_dir, algo, build)
 
 
 def _identity(resolved: dict) -> dict:
     """What makes two runs the same run: the resolved config without its length."""
     out = json.loads(json.dumps(resolved))
     out["args"].pop("steps", None)
-    out["planet"].pop("episodes", None)
+    out[out["algo"]].pop("episodes", None)
     return out
 
 
-def train_planet(args: PlaNetArgs) -> Path:
-    """Run one PlaNet experiment (or continue one with ``--resume``); returns the run
-    directory."""
-    from mbrax.algos.planet import PlaNet
+def train_latent(args) -> Path:
+    """Run one PlaNet or Dreamer experiment (``PlaNetArgs`` or ``DreamerArgs``; or continue
+    one with ``--resume``); returns the run directory."""
     from mbrax.runs.rundir import plot_learning_curve, rewrite_metrics, to_jsonable
     from mbrax.runs.runner import RunRecorder, run_iterations
 
+    algo = _algo(args)
     resume_dir, quiet, started_with = args.resume, args.quiet, None
     if resume_dir is not None:
         extend_to = args.steps
-        args = _stored_args(resume_dir)
-        started_with = args.planet.episodes  # what its replay holds room for
+        args = _stored_args(resume_dir, algo)
+        started_with = getattr(args, algo).episodes  # what its replay holds room for
         if extend_to is not None:
             args = dataclasses.replace(args, steps=extend_to)
     task = _make_task(args.task, args.obs)
     steps, cfg = _config(args, task.spec.episode_len)
-    out = args.out or Path("runs") / f"planet-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
+    out = args.out or Path("runs") / f"{algo}-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
     try:
-        agent = PlaNet(task, cfg, seed=args.seed)
+        agent = _agent_class(algo)(task, cfg, seed=args.seed)
     except (ValueError, TypeError) as err:
         raise UsageError(str(err)) from None
     run_args = {"task": args.task, "obs": args.obs, "seed": args.seed, "steps": steps}
-    resolved = {"algo": "planet", "task": args.task, "task_spec": to_jsonable(agent.spec._asdict()),
-                "seed": args.seed, "args": run_args, "planet": to_jsonable(cfg)}  # fmt: skip
+    resolved = {"algo": algo, "task": args.task, "task_spec": to_jsonable(agent.spec._asdict()),
+                "seed": args.seed, "args": run_args, algo: to_jsonable(cfg)}  # fmt: skip
     like = None
     if resume_dir is not None:  # the checkpoint's replay has the room of its own length
         like = agent.with_capacity(agent.state, started_with)
@@ -156,7 +196,7 @@ def train_planet(args: PlaNetArgs) -> Path:
     progress = _progress(quiet, unit="env steps", loss_name="-ELBO")
     done = int(agent.state.episode)
     with progress:
-        bar = progress.add_task(f"planet on {args.task} ({args.obs})", total=steps,
+        bar = progress.add_task(f"{algo} on {args.task} ({args.obs})", total=steps,
                                 completed=done * task.spec.episode_len, ret="-",
                                 loss="-")  # fmt: skip
 
@@ -172,22 +212,23 @@ def train_planet(args: PlaNetArgs) -> Path:
         finally:
             recorder.close()
     rows = recorder.rows
-    plot_learning_curve(out, f"planet ({args.obs}, action repeat {cfg.action_repeat}) on "
+    plot_learning_curve(out, f"{algo} ({args.obs}, action repeat {cfg.action_repeat}) on "
                              f"{args.task}, seed {args.seed}")  # fmt: skip
     print_stepped_summary(out, rows, time.perf_counter() - t_start)
     return out
 
 
-def load_planet(run_dir: Path):
-    """``(agent, state)``: the PlaNet of the run saved in ``run_dir`` and its newest
-    checkpoint (``UsageError`` in one line when it has none that can be read)."""
-    from mbrax.algos.planet import PlaNet
+def load_latent(run_dir: Path):
+    """``(agent, state)``: the PlaNet or Dreamer of the run saved in ``run_dir`` and its
+    newest checkpoint (``UsageError`` in one line when it has none that can be read)."""
     from mbrax.runs.checkpoint import CheckpointError, config_hash
     from mbrax.runs.runner import restore_state
 
-    args = _stored_args(run_dir)
-    agent = PlaNet(_make_task(args.task, args.obs), args.planet, seed=args.seed)
     stored = json.loads((run_dir / "config.json").read_text())
+    algo = stored.get("algo")
+    args = _stored_args(run_dir, algo)
+    agent = _agent_class(algo)(_make_task(args.task, args.obs), getattr(args, algo),
+                               seed=args.seed)  # fmt: skip
     try:
         state, _ = restore_state(run_dir, config_hash(_identity(stored)), agent.state,
                                  warn=lambda m: None)  # fmt: skip
@@ -196,14 +237,14 @@ def load_planet(run_dir: Path):
     return agent, state
 
 
-def diagnose_planet(run_dir: Path, horizon: int | None, context: int) -> dict:
-    """``mbrax diagnose`` on a PlaNet run: the open-loop prediction of its last stored
+def diagnose_latent(run_dir: Path, horizon: int | None, context: int) -> dict:
+    """``mbrax diagnose`` on a PlaNet or Dreamer run: the open-loop prediction of its last stored
     episode (:mod:`mbrax.runs.world_diagnose`), written into ``run_dir/diagnose``."""
     import numpy as np
 
     from mbrax.runs.world_diagnose import episode_steps, open_loop, write_open_loop
 
-    agent, state = load_planet(run_dir)
+    agent, state = load_latent(run_dir)
     steps = state.buffer.steps
     size = int(state.buffer.size)
     ids = np.asarray(steps.episode[:size])
@@ -226,4 +267,4 @@ def diagnose_planet(run_dir: Path, horizon: int | None, context: int) -> dict:
     return json.loads(paths[-1].read_text())
 
 
-__all__ = ["PlaNetArgs", "diagnose_planet", "load_planet", "train_planet"]
+__all__ = ["DreamerArgs", "PlaNetArgs", "diagnose_latent", "load_latent", "train_latent"]

@@ -124,7 +124,8 @@ def test_full_disk_in_the_middle_of_a_metrics_row(tmp_path, reference, monkeypat
 
     monkeypatch.setattr(runner, "append_metrics", append_metrics)
     capsys.readouterr()
-    stopped(["train", "pets", *TINY, "--episodes", "2", "--out", str(out)], 1)
+    # the reference's run (its compiled fit and episodes are reused): it stops at the second row
+    stopped(["train", "pets", *TINY, "--out", str(out)], 1)
     err = lines(capsys.readouterr().err)
     assert len(err) == 1 and err[0].startswith(
         f"mbrax: no space left on device while writing {out / 'metrics.csv'}; the checkpoint of "
@@ -289,8 +290,9 @@ def test_sac_stops_on_sigterm_and_resumes_to_the_uninterrupted_rows(
 
 
 def test_a_pets_fit_that_turns_nan_is_rolled_back_and_recorded(tmp_path, monkeypatch, capsys):
-    """The first fit (episode 2) turns NaN in its second epoch: episode 2 plans with the params
-    of its first epoch, its row says fit_diverged 1, and episode 3 fits and plans as usual."""
+    """The second fit (episode 3) turns NaN in its second epoch: episode 3 plans with the params
+    of its first epoch, its row says fit_diverged 1, and episode 4 fits and plans as usual. (The
+    reference's four episodes: the compiled fit of its buffer size is reused.)"""
     fit_module = sys.modules["mbrax.models.fit"]
     real = fit_module._fitter
     epochs = []
@@ -301,27 +303,28 @@ def test_a_pets_fit_that_turns_nan_is_rolled_back_and_recorded(tmp_path, monkeyp
         def bad_epoch(params, opt_state, data, key):
             new, new_opt, loss = epoch(params, opt_state, data, key)
             epochs.append(1)
-            return new, new_opt, loss * np.nan if len(epochs) == 2 else loss
+            # the first fit takes its 3 epochs, the second turns NaN in its second
+            return new, new_opt, loss * np.nan if len(epochs) == 3 + 2 else loss
 
         return model, opt, prepare, bad_epoch, score, keep_best
 
     monkeypatch.setattr(fit_module, "_fitter", fitter)
     out = tmp_path / "run"
     capsys.readouterr()
-    assert main(["train", "pets", *TINY, "--episodes", "3", "--out", str(out)]) == 0
+    assert main(["train", "pets", *TINY, "--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert ("mbrax: warning: the model fit turned non-finite in epoch 2; its params were rolled "
             "back to those of the finite epoch before it") in err  # fmt: skip
     assert err.count("non-finite") == 1  # said once
     rows = metrics_rows(out)
-    assert [r["fit_diverged"] for r in rows] == ["0", "1", "0"]
-    assert [r["fit_epochs"] for r in rows] == ["0", "1", "3"]
+    assert [r["fit_diverged"] for r in rows] == ["0", "0", "1", "0"]
+    assert [r["fit_epochs"] for r in rows] == ["0", "3", "1", "3"]
     for r in rows:
         assert np.isfinite(float(r["return"]))
     assert all(np.isfinite(float(r["model_holdout_loss"])) for r in rows[1:])
-    # the params episode 2 planned with (its checkpoint, now the previous one) are finite
+    # the params episode 3 planned with (its checkpoint, now the previous one) are finite
     with np.load(out / PREVIOUS) as z:
-        assert json.loads(z["__header__"].tobytes().decode())["episode"] == 2
+        assert json.loads(z["__header__"].tobytes().decode())["episode"] == 3
         params = {k: z[k] for k in z.files if k.startswith(".params")}
     assert params and all(np.all(np.isfinite(a)) for a in params.values())
     from mbrax.runs.rundir import load_model

@@ -1,11 +1,12 @@
-"""PlaNet on cartpole-swingup from states or pixels against the oracle, resumable.
+"""PlaNet or Dreamer on cartpole-swingup from states or pixels against the oracle, resumable.
 
-    .venv/bin/python benchmarks/planet_cartpole.py --obs state --steps 50000 [--budget-min 60]
-    .venv/bin/python benchmarks/planet_cartpole.py --obs pixels --steps 100000 --budget-min 120
-    .venv/bin/python benchmarks/planet_cartpole.py --obs state --report   (no training)
+    .venv/bin/python benchmarks/world_cartpole.py --algo planet --obs state --steps 50000 \
+        [--budget-min 60]
+    .venv/bin/python benchmarks/world_cartpole.py --algo dreamer --obs pixels --steps 100000
+    .venv/bin/python benchmarks/world_cartpole.py --algo planet --obs state --report
 
-Runs ``mbrax train planet`` (the default CPU config unless flags after ``--`` say otherwise)
-in ``benchmarks/out/planet-<obs>-seed<seed>``; a run that exists is resumed, so successive
+Runs ``mbrax train <algo>`` (the default CPU config unless flags after ``--`` say otherwise)
+in ``benchmarks/out/<algo>-<obs>-seed<seed>``; a run that exists is resumed, so successive
 calls with a budget carry one run to ``--steps``: at the budget the run is stopped with
 SIGTERM, which saves it after the episode in progress. The oracle is PETS's iCEM on the true
 dynamics from the true state (``benchmarks/pets_cartpole.py``'s, 3 episodes, kept in
@@ -52,9 +53,9 @@ def oracle_return(episodes: int = 3) -> float:
 def train(run_dir: Path, args, extra: list[str]) -> None:
     mbrax = str(Path(sys.executable).parent / "mbrax")
     if (run_dir / "checkpoint.npz").exists():
-        cmd = [mbrax, "train", "planet", "--resume", str(run_dir), "--steps", str(args.steps)]
+        cmd = [mbrax, "train", args.algo, "--resume", str(run_dir), "--steps", str(args.steps)]
     else:
-        cmd = [mbrax, "train", "planet", "--task", "cartpole-swingup", "--obs", args.obs,
+        cmd = [mbrax, "train", args.algo, "--task", "cartpole-swingup", "--obs", args.obs,
                "--seed", str(args.seed), "--steps", str(args.steps), "--eval-every",
                str(args.eval_every), "--out", str(run_dir), *extra]  # fmt: skip
     print(" ".join(cmd[1:]), flush=True)
@@ -70,7 +71,7 @@ def train(run_dir: Path, args, extra: list[str]) -> None:
 def report(run_dir: Path, args, oracle: float) -> None:
     with open(run_dir / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
-    cfg = json.loads((run_dir / "config.json").read_text())["planet"]
+    cfg = json.loads((run_dir / "config.json").read_text())[args.algo]
     steps = np.array([int(r["env_steps"]) for r in rows])
     ret = np.array([float(r["return"]) for r in rows])
     ev = [(int(r["env_steps"]), float(r["eval_return"])) for r in rows
@@ -87,21 +88,31 @@ def report(run_dir: Path, args, oracle: float) -> None:
         {"name": f"{args.obs}_env_steps", "value": int(steps[-1]), "unit": "steps"},
         {"name": f"{args.obs}_wall_s", "value": wall, "unit": "s"},
     ]  # fmt: skip
-    write_results(f"planet_cartpole_{args.obs}", figures,
+    name = f"{args.algo}_cartpole_{args.obs}"
+    write_results(name, figures,
                   {"env_steps": steps.tolist(), "returns": ret.tolist(), "eval": ev,
                    "oracle": oracle, "config": cfg})  # fmt: skip
-    pl = cfg["planner"]
-    sizes = (f"GRU {cfg['deter']}, {cfg['latent']} latent {cfg['stoch']}, hidden {cfg['hidden']}"
-             + (f", CNN depth {cfg['depth']}" if args.obs == "pixels" else "")
-             + f"; CEM horizon {pl['horizon']}, {pl['population']} candidates, {pl['elites']} "
-             f"elites, {pl['iterations']} iterations; {cfg['train_steps']} updates of "
-             f"{cfg['batch']} x {cfg['length']} after each episode; action repeat "
-             f"{cfg['action_repeat']}, exploration noise {cfg['action_noise']}")  # fmt: skip
+    sizes = f"GRU {cfg['deter']}, {cfg['latent']} latent {cfg['stoch']}, hidden {cfg['hidden']}" + (
+        f", CNN depth {cfg['depth']}" if args.obs == "pixels" else ""
+    )
+    if args.algo == "planet":
+        pl = cfg["planner"]
+        sizes += (f"; CEM horizon {pl['horizon']}, {pl['population']} candidates, "
+                  f"{pl['elites']} elites, {pl['iterations']} iterations; exploration noise "
+                  f"{cfg['action_noise']}")  # fmt: skip
+    else:
+        sizes += (f"; imagination {cfg['horizon']} steps, gamma {cfg['gamma']}, lambda "
+                  f"{cfg['lam']}, critic {cfg['critic']}, return normalisation "
+                  f"{cfg['return_norm']}, entropy {cfg['entropy']}")  # fmt: skip
+    sizes += (f"; {cfg['train_steps']} updates of {cfg['batch']} x {cfg['length']} after each "
+              f"episode; action repeat {cfg['action_repeat']}")  # fmt: skip
     lines = [
-        f"## PlaNet on cartpole-swingup from {args.obs}",
+        f"## {'PlaNet' if args.algo == 'planet' else 'Dreamer'} on cartpole-swingup from "
+        f"{args.obs}",
         "",
         f"Machine: {machine()}. Date: {time.strftime('%Y-%m-%d')}. Command: `.venv/bin/python "
-        f"benchmarks/planet_cartpole.py --obs {args.obs} --steps {args.steps}` (resumed "
+        f"benchmarks/world_cartpole.py --algo {args.algo} --obs {args.obs} --steps "
+        f"{args.steps}` (resumed "
         f"until done; seed {args.seed}).",
         "",
         f"Sizes: {sizes}. Oracle: PETS's iCEM on the true dynamics, **{oracle:.1f}**. Target: "
@@ -130,12 +141,13 @@ def report(run_dir: Path, args, oracle: float) -> None:
         f"- The run: {int(steps[-1]):,} of {args.steps:,} env steps, {len(rows)} episodes, "
         f"{wall / 60:.0f} min of wall time on this machine.",
     ]
-    update_section(f"planet_cartpole_{args.obs}", "\n".join(lines))
+    update_section(name, "\n".join(lines))
     print("\n".join(lines))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--algo", choices=("planet", "dreamer"), default="planet")
     ap.add_argument("--obs", choices=("state", "pixels"), default="state")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
@@ -146,7 +158,7 @@ def main() -> None:
     extra = [x for x in extra if x != "--"]
     args.steps = args.steps or TARGET[args.obs][1]
     OUT.mkdir(parents=True, exist_ok=True)
-    run_dir = OUT / f"planet-{args.obs}-seed{args.seed}"
+    run_dir = OUT / f"{args.algo}-{args.obs}-seed{args.seed}"
     oracle = oracle_return()
     if not args.report:
         train(run_dir, args, extra)

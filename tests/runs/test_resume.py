@@ -82,8 +82,8 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_previous(tmp_path, referenc
 
 def test_checkpoint_of_another_run_is_refused(tmp_path, reference, capsys):
     other = tmp_path / "other"
-    assert main(["train", "pets", *TINY, "--episodes", "2", "--seed", "5", "--out",
-                 str(other)]) == 0  # fmt: skip
+    # the reference's episodes (its compiled fit is reused), another seed
+    assert main(["train", "pets", *TINY, "--seed", "5", "--out", str(other)]) == 0
     out = tmp_path / "run"
     out.mkdir()
     for p in reference.iterdir():

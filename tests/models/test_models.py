@@ -112,13 +112,14 @@ def test_gaussian_variance_is_calibrated_on_known_heteroskedastic_noise():
 
 
 def test_fit_keeps_best_holdout_params_and_compiles_once():
-    buf = cartpole_random_buffer()
-    config = ModelConfig(kind="gaussian", members=3, hidden=(32, 32))
+    # the data and model of the non-finite fit below (their prepare and score compile once)
+    buf = cartpole_random_buffer(2, seed=4)
+    config = ModelConfig(kind="gaussian", members=2, hidden=(16,))
     model = make_model(config, 5, 1)
     cfg = FitConfig(max_epochs=15, patience=3)
     params, res = fit(model, model.init(jax.random.PRNGKey(0)), buf, jax.random.PRNGKey(1), cfg)
     assert res.epochs >= 1 and np.all(np.isfinite(res.holdout_mse))
-    assert len(res.elites) == 3 and res.holdout_mse[res.elites[0]] == res.holdout_mse.min()
+    assert len(res.elites) == 2 and res.holdout_mse[res.elites[0]] == res.holdout_mse.min()
     # the reported holdout error is the one of the params returned
     _, _, prepare, epoch, score, _ = _fitter(config, 5, 1, cfg)
     _, data = prepare(params, buf, jax.random.split(jax.random.PRNGKey(1))[0])

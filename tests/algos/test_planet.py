@@ -27,14 +27,15 @@ def test_action_repeat_is_k_inner_steps_with_their_rewards_summed():
     a = jnp.array([0.7])
     st, obs, r, done = jax.jit(task.step)(state, a)
     ref, total = state, 0.0
+    inner_step = jax.jit(inner.step)
     for _ in range(3):
-        ref, ref_obs, ri, _ = inner.step(ref, a)
+        ref, ref_obs, ri, _ = inner_step(ref, a)
         total += float(ri)
     np.testing.assert_allclose(st.x, ref.x, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(obs, ref_obs, rtol=1e-5, atol=1e-6)
     assert float(r) == pytest.approx(total, rel=1e-5) and not bool(done)
     assert int(st.t) == 1  # the counter counts repeated steps: the time limit stays in place
-    np.testing.assert_allclose(task.dynamics(state.x, a), ref.x, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(jax.jit(task.dynamics)(state.x, a), ref.x, rtol=1e-5, atol=1e-6)
     assert action_repeat(inner, 1) is inner
     with pytest.raises(ValueError, match="positive integer"):
         action_repeat(inner, 0)
@@ -44,9 +45,10 @@ def test_after_a_termination_the_repeated_step_stops_where_it_ended():
     inner = tasks.make("cartpole-track-terminal")
     state, _ = inner.reset(jax.random.PRNGKey(0))
     a = jnp.array([1.0])
+    inner_step = jax.jit(inner.step)
     n, st = 0, state  # inner steps of full push until the cart leaves the track
     while True:
-        st, _, _, done = inner.step(st, a)
+        st, _, _, done = inner_step(st, a)
         n += 1
         if bool(done):
             break
@@ -57,7 +59,7 @@ def test_after_a_termination_the_repeated_step_stops_where_it_ended():
     np.testing.assert_allclose(st_k.x, st.x, rtol=1e-5, atol=1e-6)  # not stepped past it
     ref, total = state, 0.0
     for _ in range(n):
-        ref, _, ri, _ = inner.step(ref, a)
+        ref, _, ri, _ = inner_step(ref, a)
         total += float(ri)
     assert float(r_k) == pytest.approx(total, rel=1e-5, abs=1e-6)
 

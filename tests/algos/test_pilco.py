@@ -31,6 +31,22 @@ TINY = ["--trials", "2", "--horizon", str(H), "--controller", "linear", "--optim
         "--quiet"]  # fmt: skip
 
 
+# the Monte-Carlo estimates jitted: one compilation each instead of one per eager primitive
+@jax.jit
+def _tip_cost_mc(m, S):
+    xs = m + jax.random.normal(jax.random.key(1), (100_000, 4)) @ jnp.linalg.cholesky(S).T
+    tip = jnp.stack([xs[:, 0] + 0.6 * jnp.sin(xs[:, 2]), -0.6 * jnp.cos(xs[:, 2])], 1)
+    d2 = jnp.sum((tip - jnp.array([0.0, 0.6])) ** 2, 1)
+    return jnp.mean(1.0 - jnp.exp(-0.5 * d2 / 0.25**2))
+
+
+@jax.jit
+def _saturating_cost_mc(mu, Sig, W):
+    zs = mu + jax.random.normal(jax.random.key(2), (100_000, 2)) @ jnp.linalg.cholesky(Sig).T
+    mc = 1.0 - jnp.exp(-0.5 * jnp.einsum("ni,ij,nj->n", zs, W, zs))
+    return mc.mean(), mc.std()
+
+
 def test_expected_saturating_cost_against_monte_carlo():
     prob = cartpole_problem(width=0.25)
     rng = np.random.default_rng(0)
@@ -39,19 +55,15 @@ def test_expected_saturating_cost_against_monte_carlo():
             A = 0.2 * rng.standard_normal((4, 4))
             S = jnp.asarray(A @ A.T + 0.01 * np.eye(4))
             c = jax.jit(state_cost, static_argnums=0)(prob, m, S)
-            xs = m + jax.random.normal(jax.random.key(1), (100_000, 4)) @ jnp.linalg.cholesky(S).T
-            tip = jnp.stack([xs[:, 0] + 0.6 * jnp.sin(xs[:, 2]), -0.6 * jnp.cos(xs[:, 2])], 1)
-            d2 = jnp.sum((tip - jnp.array([0.0, 0.6])) ** 2, 1)
-            mc = 1.0 - jnp.exp(-0.5 * d2 / 0.25**2)
+            mc = float(_tip_cost_mc(m, S))
             # [p, sin, cos] is treated as Gaussian (PILCO's approximation): close, not exact
-            assert abs(float(c) - float(mc.mean())) < 0.02, (float(c), float(mc.mean()))
+            assert abs(float(c) - mc) < 0.02, (float(c), mc)
         # exact for a Gaussian argument: a generic W, full rank in 2-D
         mu, Sig = jnp.array([0.3, -0.1]), jnp.array([[0.2, 0.05], [0.05, 0.1]])
         W = jnp.array([[2.0, 0.3], [0.3, 1.0]])
-        zs = mu + jax.random.normal(jax.random.key(2), (100_000, 2)) @ jnp.linalg.cholesky(Sig).T
-        mc = 1.0 - jnp.exp(-0.5 * jnp.einsum("ni,ij,nj->n", zs, W, zs))
-        c = expected_saturating_cost(mu, Sig, jnp.zeros(2), W)
-        assert abs(float(c) - float(mc.mean())) < 5 * float(mc.std()) / np.sqrt(1e5)
+        mc_mean, mc_std = _saturating_cost_mc(mu, Sig, W)
+        c = jax.jit(expected_saturating_cost)(mu, Sig, jnp.zeros(2), W)
+        assert abs(float(c) - float(mc_mean)) < 5 * float(mc_std) / np.sqrt(1e5)
 
 
 def test_bucket_sizes_are_powers_of_two():

@@ -80,16 +80,17 @@ def test_sac_approaches_the_clipped_lqr_return_in_3k_steps(trained):
 
 def test_train_chunk_does_not_recompile():
     """Two calls of the compiled loop on a small config (the learning run above checks the
-    same at its own size): one compilation."""
-    cfg = SACConfig(hidden=(16, 16), batch_size=32, buffer_capacity=256, warmup_steps=10,
-                    n_envs=2, chunk_steps=20)  # fmt: skip
+    same at its own size): one compilation. The config of the tiny `mbrax train sac` runs
+    (tests/cli/test_train_sac.py, tests/runs/test_faults.py): the suite compiles it once."""
+    cfg = SACConfig(hidden=(16,), batch_size=32, buffer_capacity=400, warmup_steps=50,
+                    chunk_steps=50)  # fmt: skip
     sac = SAC(tasks.make("point-mass"), cfg)
     key = jax.random.PRNGKey(0)
     state, envs = sac.init(key), sac.envs_init(jax.random.fold_in(key, 1))
     state, envs, _ = sac.train_chunk(state, envs)
     first = sac.train_chunk._cache_size()
     state, envs, m = sac.train_chunk(state, envs)
-    assert int(m["env_steps"]) == 80
+    assert int(m["env_steps"]) == 100
     assert first == sac.train_chunk._cache_size() == 1
 
 

@@ -61,13 +61,17 @@ def test_ensemble_is_one_pytree_with_member_axis():
     model = make_model(ModelConfig(members=4, hidden=(8, 8)), 3, 2)
     params = model.init(jax.random.PRNGKey(0))
     assert all(x.shape[0] == 4 for x in jax.tree.leaves(params))
-    mean, var = ensemble_predict(model, params, jnp.ones(3), jnp.ones(2))
+    # jitted: one compilation each instead of one per eager primitive
+    mean, var = jax.jit(lambda p, o, a: ensemble_predict(model, p, o, a))(
+        params, jnp.ones(3), jnp.ones(2)
+    )
     assert mean.shape == (4, 3) and var.shape == (4, 3)
     assert np.all(np.asarray(var) > 0)
     # members differ (independent initialisation)
     assert not np.allclose(mean[0], mean[1])
     # a key samples around the mean
-    s = model.predict(member(params, 0), jnp.ones(3), jnp.ones(2), key=jax.random.PRNGKey(1)).mean
+    sample = jax.jit(lambda p, o, a, k: model.predict(member(p, 0), o, a, key=k).mean)
+    s = sample(params, jnp.ones(3), jnp.ones(2), jax.random.PRNGKey(1))
     assert not np.allclose(s, mean[0])
 
 

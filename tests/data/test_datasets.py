@@ -70,9 +70,10 @@ def test_cli_export_fit_model_eval_and_train_from_it(tiny_run_dir, tmp_path, cap
     assert main(["eval", str(model_dir), "--episodes", "1"]) == 0
 
     run = tmp_path / "from-model"
+    # the planner of the tiny run too: its compiled MPC episode is reused
     assert main(["train", "pets", "--task", "pendulum-swingup", "--init-model", str(model_dir),
                  "--episodes", "1", "--seed-episodes", "0", "--population", "16", "--elites",
-                 "4", "--horizon", "5", "--iterations", "1", "--particles", "2", "--quiet",
+                 "4", "--horizon", "8", "--iterations", "1", "--particles", "2", "--quiet",
                  "--out", str(run)]) == 0  # fmt: skip
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["pets"]["ensemble"]["hidden"] == [16]  # the architecture came from the model

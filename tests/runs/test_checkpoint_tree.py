@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import TINY_RUN
 from mbrax import tasks
 from mbrax.algos.pets import PETS, PETSConfig
 from mbrax.cli import main
@@ -65,10 +66,8 @@ def test_a_changed_structure_is_refused_with_its_key_path():
 
 def test_resume_refuses_a_checkpoint_of_another_structure_by_name(tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["train", "pets", "--task", "pendulum-swingup", "--episodes", "2", "--population",
-            "8", "--elites", "2", "--horizon", "3", "--iterations", "1", "--hidden", "8",
-            "--members", "1", "--particles", "1", "--max-epochs", "1", "--quiet"]  # fmt: skip
-    assert main([*args, "--out", str(out)]) == 0
+    # the suite's tiny run (conftest): its programs are compiled once for the suite
+    assert main([*TINY_RUN, "--out", str(out)]) == 0
     arrays, header = load_checkpoint(out / "checkpoint.npz", header_hash(out))
     assert set(header["layout"]) == set(arrays)
     # a checkpoint as another version of the state would write it: a leaf renamed

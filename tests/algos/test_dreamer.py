@@ -98,7 +98,7 @@ CLI = ["train", "dreamer", "--task", "cartpole-swingup", "--obs", "state", "--de
        "--quiet"]  # fmt: skip
 
 
-def test_cli_run_its_diagnosis_and_bad_input(tmp_path, capsys):
+def test_cli_run_its_diagnosis_its_evaluation_and_bad_input(tmp_path, capsys):
     out = tmp_path / "run"
     assert main([*CLI, "--steps", "600", "--out", str(out)]) == 0
     rows = metrics_rows(out)
@@ -106,6 +106,10 @@ def test_cli_run_its_diagnosis_and_bad_input(tmp_path, capsys):
     assert main(["diagnose", str(out), "--context", "3", "--horizon", "10"]) == 0
     summary = json.loads((out / "diagnose" / "world_model.json").read_text())
     assert len(summary["error"]) == 10 and np.isfinite(summary["error"]).all()
+    assert main(["eval", str(out), "--episodes", "2", "--video"]) == 0  # the actor's mode
+    ev = json.loads((out / "eval.json").read_text())
+    assert len(ev["returns"]) == 2 and np.isfinite(ev["returns"]).all()
+    assert (out / "eval.gif").stat().st_size > 0
     capsys.readouterr()
     assert main([*CLI, "--gamma", "1.5", "--steps", "600", "--out", str(tmp_path / "a")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -170,6 +170,11 @@ class Dreamer:
             self._compiled[kind] = run
         return self._compiled[kind]
 
+    def evaluate_episode(self, key: PRNGKey, episode_id: int = 0):
+        """One episode of the actor's mode (an ``Episode``)."""
+        s = self.state
+        return self.episode_fn("eval")(s.wm, s.behaviour.actor, key, episode_id)
+
     def run_episode(self, kind: str):
         s = self.state
         k, key = jax.random.split(s.key)

@@ -197,6 +197,10 @@ class PlaNet:
         jax.block_until_ready(ep)
         return ep, time.perf_counter() - t
 
+    def evaluate_episode(self, key: PRNGKey, episode_id: int = 0):
+        """One episode of the current agent without exploration noise (an ``Episode``)."""
+        return self.episode_fn("eval")(self.state.wm, key, episode_id)
+
     def store(self, ep) -> None:
         """Append an episode, whole, to the sequence replay."""
         s = self.state

@@ -116,7 +116,8 @@ def _recalibrated(model, params, elites, buf, last: int, mode: str):
 
 @dataclass(frozen=True)
 class EvalArgs:
-    """Run a saved run's controller (its final model and planner) without learning."""
+    """Run a saved run's controller (its final model and planner, or a world-model agent)
+    without learning."""
 
     run_dir: tyro.conf.Positional[Path]
     episodes: int = 5
@@ -132,6 +133,12 @@ def eval_run(args: EvalArgs) -> dict:
 
     if args.episodes <= 0:
         raise UsageError(f"episodes must be positive, got {args.episodes}")
+    config_path = args.run_dir / "config.json"
+    world = ("planet", "dreamer")
+    if config_path.exists() and json.loads(config_path.read_text()).get("algo") in world:
+        from mbrax.cli.latent import eval_latent
+
+        return eval_latent(args.run_dir, args.episodes, args.seed, args.video)
     stored = _stored_args(args.run_dir, "evaluate")
     # the saved controller as it exploits: without the exploration bonus it was trained with
     cfg = dataclasses.replace(_pets_config(stored), exploration=ExplorationConfig())

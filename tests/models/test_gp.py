@@ -166,15 +166,14 @@ def test_padded_training_set_with_mask_matches_the_unpadded_gp(adam_fit):
     np.testing.assert_allclose(f1.log_sn, f0.log_sn, rtol=1e-6, atol=1e-6)
 
 
-def test_unmasked_and_masked_fits_share_one_program_and_agree():
+def test_unmasked_and_masked_fits_share_one_program_and_agree(adam_fit):
     from mbrax.models import gp as gp_mod
 
-    rng = np.random.default_rng(11)
-    X = rng.uniform(-2, 2, (24, 2))
-    Y = np.stack([np.sin(X[:, 0]), X[:, 1] ** 2], 1) + 0.05 * rng.standard_normal((24, 2))
-    f0 = fit_gp(X, Y, method="adam", iterations=15, lr=0.1)
+    # the data and settings of the Adam fit above (its unmasked fit compiled the program)
+    X, Y, _ = adam_fit
+    f0 = fit_gp(X, Y, method="adam", iterations=60, lr=0.1)
     compiled = gp_mod._fit._cache_size()
-    f1 = fit_gp(X, Y, method="adam", iterations=15, lr=0.1, mask=np.ones(24, bool))
+    f1 = fit_gp(X, Y, method="adam", iterations=60, lr=0.1, mask=np.ones(len(X), bool))
     assert gp_mod._fit._cache_size() == compiled  # the unmasked call compiled the masked one
     for a, b in zip(f0, f1, strict=True):
         np.testing.assert_array_equal(a, b)

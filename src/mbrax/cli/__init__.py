@@ -50,7 +50,9 @@ def list_tasks() -> None:
     print("built-in tasks (pure JAX):")
     for name in sorted(tasks.BUILTIN_TASKS):
         spec = tasks.make(name).spec
-        print(f"  {name:26s} obs {spec.obs_dim}, action {spec.act_dim}, "
+        n = spec.num_actions
+        action = f"action {spec.act_dim}" if n is None else f"{n} discrete actions"
+        print(f"  {name:26s} obs {spec.obs_dim}, {action}, "
               f"{spec.episode_len} steps of {spec.dt} s")  # fmt: skip
     print("Gymnasium ids with a registered JAX reward (use as --task):")
     for env_id, entry in sorted(tasks.GYM_REWARDS.items()):

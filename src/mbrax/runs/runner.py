@@ -39,8 +39,15 @@ from mbrax.runs.checkpoint import load_latest, restore_tree, save_tree_checkpoin
 from mbrax.runs.rundir import append_metrics
 
 # what one iteration of each command is called in its messages
-UNITS = {"pets": "episode", "sac": "evaluation", "mbpo": "evaluation", "mpq": "episode",
-         "planet": "episode", "dreamer": "episode", "muzero": "episode"}
+UNITS = {
+    "pets": "episode",
+    "sac": "evaluation",
+    "mbpo": "evaluation",
+    "mpq": "episode",
+    "planet": "episode",
+    "dreamer": "episode",
+    "muzero": "episode",
+}
 
 
 class RunStopped(SystemExit):

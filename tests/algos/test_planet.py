@@ -41,6 +41,22 @@ def test_action_repeat_is_k_inner_steps_with_their_rewards_summed():
         action_repeat(inner, 0)
 
 
+def test_an_impulse_lands_in_the_repeated_step_that_holds_its_control_step():
+    from mbrax.tasks.disturbances import Disturbance, disturbed
+
+    kick = Disturbance("impulse", "dynamics", 1.0, 6, (3,))  # at control step 6
+    plain = action_repeat(tasks.make("cartpole-swingup"), 4)
+    kicked = action_repeat(disturbed(tasks.make("cartpole-swingup"), kick), 4)
+    a = jnp.array([0.0])
+    s0, _ = plain.reset(jax.random.PRNGKey(0))
+    xs = []
+    for task in (plain, kicked):
+        step, st = jax.jit(task.step), s0
+        xs.append([np.asarray((st := step(st, a)[0]).x) for _ in range(3)])
+    np.testing.assert_array_equal(xs[0][0], xs[1][0])  # control steps 0-3: before the kick
+    assert np.abs(xs[0][1] - xs[1][1]).max() > 0.1  # steps 4-7 hold step 6
+
+
 def test_after_a_termination_the_repeated_step_stops_where_it_ended():
     inner = tasks.make("cartpole-track-terminal")
     state, _ = inner.reset(jax.random.PRNGKey(0))

@@ -11,7 +11,8 @@ dynamics). The agent acts without planning: it filters its model state on each o
 evaluation episodes).
 
 The loop (:meth:`Dreamer.iterate`), one episode an iteration: ``seed_episodes`` episodes of
-uniformly random actions, then repeat: ``train_steps`` updates, each a world-model step on a
+uniformly random actions, then repeat (the updates once the replay holds a
+chunk of ``length`` steps): ``train_steps`` updates, each a world-model step on a
 chunk ``[batch, length]`` of the replay followed by an actor and a critic step on imagination
 from that chunk's posterior states (all one compiled ``lax.scan``, sampling included), then one
 episode of the actor (one compiled ``lax.scan``) stored whole. Everything that changes is
@@ -32,7 +33,7 @@ import optax
 
 from mbrax import acting
 from mbrax.algos.dreamer_config import DreamerConfig
-from mbrax.data.sequence import SequenceBuffer, add_transitions, sample_chunks
+from mbrax.data.sequence import SequenceBuffer, add_transitions, can_sample, sample_chunks
 from mbrax.models.latent import WorldModel, make_update, optimizer_init, world_model_init
 from mbrax.models.latent import world_model_optimizer as wm_optimizer
 from mbrax.models.latent.replay import (
@@ -196,7 +197,7 @@ class Dreamer:
         names = ("nelbo", "recon", "kl", "actor_loss", "critic_loss", "imag_return", "entropy",
                  "return_scale")  # fmt: skip
         row = {"episode": ep_i + 1, **{n: float("nan") for n in names}, "train_s": 0.0}
-        if not random_actions:
+        if not random_actions and can_sample(state.buffer, cfg.length):
             t = time.perf_counter()
             m = self.train()
             row |= {n: m[n] for n in names} | {"train_s": time.perf_counter() - t}

@@ -82,8 +82,8 @@ class DreamerConfig:
                      "train_steps", "batch", "length", "action_repeat"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if not 0 <= self.seed_episodes < self.episodes:
-            raise ValueError(f"seed_episodes must be in [0, episodes), got "
+        if not 1 <= self.seed_episodes < self.episodes:
+            raise ValueError(f"seed_episodes must be in [1, episodes), got "
                              f"{self.seed_episodes} of {self.episodes}")  # fmt: skip
         if not (0.0 < self.gamma <= 1.0 and 0.0 <= self.lam <= 1.0):
             raise ValueError(f"gamma must be in (0, 1] and lam in [0, 1], got {self.gamma}, "

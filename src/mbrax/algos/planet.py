@@ -12,7 +12,8 @@ planned action, plus Gaussian exploration noise of std ``action_noise`` (clipped
 bounds), is executed; the planner's shifted mean warm-starts the next step.
 
 The loop (:meth:`PlaNet.iterate`), one episode an iteration: ``seed_episodes`` episodes of
-uniformly random actions, then repeat: ``train_steps`` updates of the world model on chunks
+uniformly random actions, then repeat (the updates once the replay holds a
+chunk of ``length`` steps): ``train_steps`` updates of the world model on chunks
 ``[batch, length]`` of the sequence replay (one compiled ``lax.scan``, sampling included),
 then one planning episode (one compiled ``lax.scan`` of the acting loop) stored whole. Every
 ``eval_every`` episodes one more episode runs without exploration noise (its return is
@@ -36,7 +37,7 @@ import optax
 
 from mbrax import acting
 from mbrax.algos.planet_config import PlaNetConfig
-from mbrax.data.sequence import SequenceBuffer, add_transitions, sample_chunks
+from mbrax.data.sequence import SequenceBuffer, add_transitions, can_sample, sample_chunks
 from mbrax.models.base import single
 from mbrax.models.latent import (
     LatentDynamics,
@@ -219,7 +220,7 @@ class PlaNet:
         row = {"episode": ep_i + 1, "nelbo": float("nan"), "nelbo_first": float("nan"),
                "recon": float("nan"), "reward_loss": float("nan"), "kl": float("nan"),
                "train_s": 0.0}  # fmt: skip
-        if not random_actions:
+        if not random_actions and can_sample(state.buffer, cfg.length):
             t = time.perf_counter()
             m = self.train()
             row |= {"nelbo": m["nelbo"], "nelbo_first": m["nelbo_first"], "recon": m["recon"],

@@ -80,8 +80,8 @@ class PlaNetConfig:
                      "train_steps", "batch", "length", "action_repeat"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if not 0 <= self.seed_episodes < self.episodes:
-            raise ValueError(f"seed_episodes must be in [0, episodes), got "
+        if not 1 <= self.seed_episodes < self.episodes:
+            raise ValueError(f"seed_episodes must be in [1, episodes), got "
                              f"{self.seed_episodes} of {self.episodes}")  # fmt: skip
         if self.propagation not in ("mean", "tsinf"):
             raise ValueError(f"unknown propagation '{self.propagation}'; choose mean or tsinf")

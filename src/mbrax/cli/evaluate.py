@@ -41,6 +41,17 @@ def _load_model(run_dir: Path):
         raise UsageError(str(err)) from None
 
 
+def _algo_of(config_path: Path) -> str | None:
+    """The algorithm a run's config.json names (None without one; a broken one is a
+    ``UsageError``)."""
+    if not config_path.exists():
+        return None
+    try:
+        return json.loads(config_path.read_text()).get("algo")
+    except (ValueError, AttributeError) as err:
+        raise UsageError(f"{config_path} is not an mbrax run config ({err})") from None
+
+
 def diagnose_run(args: DiagnoseArgs) -> dict:
     from mbrax.data.buffer import load_buffer
     from mbrax.runs.diagnose import (
@@ -54,7 +65,7 @@ def diagnose_run(args: DiagnoseArgs) -> dict:
     run_dir = args.run_dir
     config_path = run_dir / "config.json"
     world = ("planet", "dreamer")
-    if config_path.exists() and json.loads(config_path.read_text()).get("algo") in world:
+    if _algo_of(config_path) in world:
         from mbrax.cli.latent import diagnose_latent
 
         return diagnose_latent(run_dir, args.horizon, args.context)
@@ -135,7 +146,7 @@ def eval_run(args: EvalArgs) -> dict:
         raise UsageError(f"episodes must be positive, got {args.episodes}")
     config_path = args.run_dir / "config.json"
     world = ("planet", "dreamer")
-    if config_path.exists() and json.loads(config_path.read_text()).get("algo") in world:
+    if _algo_of(config_path) in world:
         from mbrax.cli.latent import eval_latent
 
         return eval_latent(args.run_dir, args.episodes, args.seed, args.video)

@@ -271,23 +271,29 @@ def eval_latent(run_dir: Path, episodes: int, seed: int, video: bool) -> dict:
     """``mbrax eval`` on a PlaNet or Dreamer run: ``episodes`` episodes of the saved agent
     without exploration noise (PlaNet's planner without its noise, Dreamer's actor's mode),
     ``eval.json`` and, with ``video``, ``eval.gif`` of the first (its frames as the agent saw
-    them, or the task's renderer on its states)."""
+    them, or the task's renderer on its true states)."""
     import jax
     import numpy as np
 
+    from mbrax import tasks
+    from mbrax.tasks.render import RENDERERS, render_episode
+
     agent, state = load_latent(run_dir)
+    task_name = json.loads((run_dir / "config.json").read_text())["task"]
+    if video and not agent.pixels and task_name not in RENDERERS:
+        raise UsageError(f"no video renderer for '{task_name}' yet; run without --video")
     agent.state = state
     t0 = time.perf_counter()
     returns, first = [], None
     for i in range(episodes):
-        trs = agent.evaluate_episode(jax.random.fold_in(jax.random.PRNGKey(seed), i), i).kept()
+        ep = agent.evaluate_episode(jax.random.fold_in(jax.random.PRNGKey(seed), i), i)
+        trs = ep.kept()
         returns.append(float(np.sum(trs.reward)))
-        first = trs if first is None else first
+        first = (ep, trs) if first is None else first
     returns = np.array(returns)
     summary = {"episodes": episodes, "seed": seed, "returns": returns.tolist(),
                "mean": float(returns.mean()), "std": float(returns.std()),
                "wall_s": time.perf_counter() - t0}  # fmt: skip
-    task_name = json.loads((run_dir / "config.json").read_text())["task"]
     print(f"{task_name}: return {returns.mean():.1f} +- {returns.std():.1f} over {episodes} "
           f"episodes (min {returns.min():.1f}, max {returns.max():.1f})")  # fmt: skip
     (run_dir / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -295,10 +301,12 @@ def eval_latent(run_dir: Path, episodes: int, seed: int, video: bool) -> dict:
     if video:
         import imageio.v2 as imageio
 
-        from mbrax.tasks.render import render_episode
-
-        obs = np.asarray(first.obs)
-        frames = obs if agent.pixels else np.asarray(render_episode(task_name, first.obs))
+        ep, trs = first
+        if agent.pixels:  # the frames the agent saw
+            frames = np.asarray(trs.obs)
+        else:  # the renderer on the true states (the agent may have seen positions only)
+            observe = jax.vmap(tasks.make(task_name).observe)
+            frames = np.asarray(render_episode(task_name, observe(ep.x[: trs.obs.shape[0]])))
         path = run_dir / "eval.gif"
         imageio.mimsave(path, list(frames), duration=1e3 * agent.spec.dt, loop=0)
         print(f"  {path}")

@@ -6,9 +6,11 @@ observation, the sum of the ``k`` rewards and whether the MDP ended on any of th
 termination the remaining inner steps are skipped (the state and the observation stay those
 of the terminal step). Its ``spec`` has ``episode_len = ceil(T / k)`` and ``dt = k dt``, its
 step counter counts repeated steps, so :func:`mbrax.acting.episode` truncates it where the
-inner task's time limit falls (rounded up). ``dynamics`` applies the inner dynamics ``k``
-times and ``reward(obs, action, next_obs)``, what planners score predicted observations with,
-is :func:`mbrax.tasks.dmc_rewards.repeated` of the inner reward (exact for ``k = 1``). PlaNet
+inner task's time limit falls (rounded up); the inner steps of repeated step ``j`` see the
+control steps' counter ``k j .. k j + k - 1`` (what disturbances are timed by). ``dynamics``
+applies the inner dynamics ``k`` times and ``reward(obs, action, next_obs)``, what planners
+score predicted observations with, is :func:`mbrax.tasks.dmc_rewards.repeated` of the inner
+reward (exact for ``k = 1``). PlaNet
 repeats actions (``k = 8`` on cart-pole in its paper) so that the model's steps span more
 time and planning costs fewer calls per second of control.
 """
@@ -45,7 +47,8 @@ def action_repeat(task: Task, k: int) -> Task:
             return (st2, obs2, total + jnp.where(done, 0.0, r), done | term), None
 
         zero = jnp.zeros((), jnp.float32)
-        start = (state, jnp.zeros(obs_like.shape, obs_like.dtype), zero, jnp.zeros((), bool))
+        inner = state._replace(t=state.t * k)  # the inner steps see the control step's time
+        start = (inner, jnp.zeros(obs_like.shape, obs_like.dtype), zero, jnp.zeros((), bool))
         (st, obs, total, done), _ = jax.lax.scan(one, start, None, length=k)
         return st._replace(t=state.t + 1), obs, total, done
 

@@ -20,8 +20,10 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
 	$(VENV)/bin/ruff format --check src tests benchmarks
 
-# The tests, then those marked `numerics` again on code generated for AVX only (no AVX2, FMA or
-# AVX-512): what they assert must hold on any x86-64 CPU, not only on this one. The first pass
+# The tests, then those marked `numerics` on code generated for AVX only (no AVX2, FMA or
+# AVX-512): what they assert must hold on any x86-64 CPU, not only on this one. The numerics
+# tests run in that pass only (at full optimisation, the code users run, on the narrowest ISA);
+# running them in the first pass too, unoptimised on this CPU's ISA, cost about 40 s of CPU. The first pass
 # compiles with XLA's backend optimisation off (TEST_XLA_FLAGS): most of the suite's time is
 # compilation, which this cuts by a fifth to a quarter; the numerics pass keeps the full
 # optimisation, so the solvers are also tested on the code users run. (Skipping LLVM's expensive
@@ -38,7 +40,7 @@ NUMERICS_FILES := tests/safety/test_cbf.py tests/planners/test_lqr.py tests/plan
 TEST_XLA_FLAGS ?= --xla_backend_optimization_level=0 --xla_cpu_multi_thread_eigen=false
 TEST_ENV := OPENBLAS_NUM_THREADS=1
 test: $(STAMP) lint
-	$(TEST_ENV) XLA_FLAGS="$$XLA_FLAGS $(TEST_XLA_FLAGS)" $(VENV)/bin/pytest -n 2 --dist loadfile --durations=15 -m "not learning" tests
+	$(TEST_ENV) XLA_FLAGS="$$XLA_FLAGS $(TEST_XLA_FLAGS)" $(VENV)/bin/pytest -n 2 --dist loadfile --durations=15 -m "not learning and not numerics" tests
 	XLA_FLAGS="$$XLA_FLAGS --xla_cpu_max_isa=$(NUMERICS_ISA)" $(VENV)/bin/pytest -n 2 --dist loadfile -m numerics $(NUMERICS_FILES)
 
 test-learning: $(STAMP)

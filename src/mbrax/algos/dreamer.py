@@ -14,7 +14,7 @@ The loop (:meth:`Dreamer.iterate`), one episode an iteration: ``seed_episodes`` 
 uniformly random actions, then repeat (the updates once the replay holds a
 chunk of ``length`` steps): ``train_steps`` updates, each a world-model step on a
 chunk ``[batch, length]`` of the replay followed by an actor and a critic step on imagination
-from that chunk's posterior states (all one compiled ``lax.scan``, sampling included), then one
+from that chunk's posterior states (each update one compiled call, sampling included), then one
 episode of the actor (one compiled ``lax.scan``) stored whole. Everything that changes is
 :class:`DreamerState`, one pytree value; with ``action_repeat = k`` the agent runs on
 :func:`mbrax.tasks.repeat.action_repeat` of the task and ``env_steps`` counts control steps.
@@ -107,7 +107,8 @@ class Dreamer:
             actor_tx=self.actor_tx, critic_tx=self.critic_tx, low=self.low, high=self.high,
         )  # fmt: skip
         self._compiled: dict[str, Callable] = {}
-        self.train_many = jax.jit(self._train_many)
+        self.wm_update = make_update(self.wm_tx, with_states=True)
+        self.train_step = jax.jit(self._train_step)
 
     def with_capacity(self, state: DreamerState, episodes: int) -> DreamerState:
         """``state`` with its replay made room for ``episodes`` episodes."""
@@ -115,30 +116,27 @@ class Dreamer:
 
     # -- learning -----------------------------------------------------------------------------
 
-    def _train_many(self, wm, opt, behaviour, buffer, key):
+    def _train_step(self, wm, opt, behaviour, buffer, key):
         cfg = self.cfg
-        wm_update = make_update(self.wm_tx, with_states=True)
-
-        def one(carry, k):
-            wm, opt, b = carry
-            k_chunk, k_loss, k_imag = jax.random.split(k, 3)
-            chunk = sample_chunks(buffer, k_chunk, cfg.batch, cfg.length)
-            wm, opt, (m, states) = wm_update(wm, opt, chunk, k_loss)
-            b, mb = self.behaviour_update(b, wm, states.reshape(-1, states.shape[-1]), k_imag)
-            return (wm, opt, b), {**m, **mb}
-
-        keys = jax.random.split(key, cfg.train_steps)
-        (wm, opt, behaviour), ms = jax.lax.scan(one, (wm, opt, behaviour), keys)
-        return wm, opt, behaviour, jax.tree.map(jnp.mean, ms)
+        k_chunk, k_loss, k_imag = jax.random.split(key, 3)
+        chunk = sample_chunks(buffer, k_chunk, cfg.batch, cfg.length)
+        wm, opt, (m, states) = self.wm_update(wm, opt, chunk, k_loss)
+        b, mb = self.behaviour_update(behaviour, wm, states.reshape(-1, states.shape[-1]), k_imag)
+        return wm, opt, b, {**m, **mb}
 
     def train(self) -> dict:
-        """``train_steps`` updates (one compiled ``lax.scan``); the metrics are their means."""
+        """``train_steps`` updates, each one compiled call (a Python loop: see
+        :meth:`mbrax.algos.planet.PlaNet.train`); the metrics are their means."""
         s = self.state
         k, key = jax.random.split(s.key)
-        wm, opt, b, m = self.train_many(s.wm, s.opt, s.behaviour, s.buffer, k)
+        wm, opt, b, ms = s.wm, s.opt, s.behaviour, []
+        for kk in jax.random.split(k, self.cfg.train_steps):
+            wm, opt, b, m = self.train_step(wm, opt, b, s.buffer, kk)
+            ms.append(m)
         self.state = s._replace(wm=wm, opt=opt, behaviour=b, key=key,
                                 updates=s.updates + self.cfg.train_steps)  # fmt: skip
-        return {name: float(v) for name, v in jax.device_get(m).items()}
+        ms = jax.device_get(ms)
+        return {name: float(np.mean([m[name] for m in ms])) for name in ms[0]}
 
     # -- acting -------------------------------------------------------------------------------
 

@@ -14,7 +14,7 @@ bounds), is executed; the planner's shifted mean warm-starts the next step.
 The loop (:meth:`PlaNet.iterate`), one episode an iteration: ``seed_episodes`` episodes of
 uniformly random actions, then repeat (the updates once the replay holds a
 chunk of ``length`` steps): ``train_steps`` updates of the world model on chunks
-``[batch, length]`` of the sequence replay (one compiled ``lax.scan``, sampling included),
+``[batch, length]`` of the sequence replay (each one compiled call, sampling included),
 then one planning episode (one compiled ``lax.scan`` of the acting loop) stored whole. Every
 ``eval_every`` episodes one more episode runs without exploration noise (its return is
 reported, its data not stored). Everything that changes is :class:`PlaNetState`, one pytree
@@ -103,7 +103,8 @@ class PlaNet:
             updates=jnp.zeros((), jnp.int32),
         )
         self._compiled: dict[str, Callable] = {}
-        self.train_many = jax.jit(self._train_many)
+        self.update = make_update(self.tx)
+        self.train_step = jax.jit(self._train_step)
 
     def with_capacity(self, state: PlaNetState, episodes: int) -> PlaNetState:
         """``state`` with its replay made room for ``episodes`` episodes (the stored steps
@@ -112,29 +113,26 @@ class PlaNet:
 
     # -- the world model ----------------------------------------------------------------------
 
-    def _train_many(self, wm, opt, buffer, key):
-        cfg = self.cfg
-        update = make_update(self.tx)
-
-        def one(carry, k):
-            wm, opt = carry
-            k_chunk, k_loss = jax.random.split(k)
-            chunk = sample_chunks(buffer, k_chunk, cfg.batch, cfg.length)
-            wm, opt, m = update(wm, opt, chunk, k_loss)
-            return (wm, opt), m
-
-        (wm, opt), ms = jax.lax.scan(one, (wm, opt), jax.random.split(key, cfg.train_steps))
-        first = jax.tree.map(lambda x: x[0], ms)
-        return wm, opt, {**jax.tree.map(jnp.mean, ms), "nelbo_first": first["nelbo"]}
+    def _train_step(self, wm, opt, buffer, key):
+        k_chunk, k_loss = jax.random.split(key)
+        chunk = sample_chunks(buffer, k_chunk, self.cfg.batch, self.cfg.length)
+        return self.update(wm, opt, chunk, k_loss)
 
     def train(self) -> dict:
-        """``train_steps`` updates (one compiled ``lax.scan``); the metrics are their means
-        (``nelbo_first``: the first update's)."""
+        """``train_steps`` updates, each one compiled call (sampling included); the metrics are
+        their means (``nelbo_first``: the first update's). A Python loop, not a ``lax.scan``:
+        XLA's CPU convolutions inside a loop body ran about 16 times slower than in a call of
+        their own (3 updates of the pixel model: 51.7 s against 3.2 s)."""
         s = self.state
         k, key = jax.random.split(s.key)
-        wm, opt, m = self.train_many(s.wm, s.opt, s.buffer, k)
+        wm, opt, ms = s.wm, s.opt, []
+        for kk in jax.random.split(k, self.cfg.train_steps):
+            wm, opt, m = self.train_step(wm, opt, s.buffer, kk)
+            ms.append(m)
         self.state = s._replace(wm=wm, opt=opt, key=key, updates=s.updates + self.cfg.train_steps)
-        return {name: float(v) for name, v in jax.device_get(m).items()}
+        ms = jax.device_get(ms)
+        out = {name: float(np.mean([m[name] for m in ms])) for name in ms[0]}
+        return out | {"nelbo_first": float(ms[0]["nelbo"])}
 
     # -- acting -------------------------------------------------------------------------------
 

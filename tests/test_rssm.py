@@ -103,6 +103,13 @@ def probed(trained):
 H, N = 5, 6  # imagined steps, candidate action sequences
 
 
+def test_a_drawn_prediction_reads_its_reward_at_the_drawn_state(trained, probed):
+    wm, pred = trained[1], probed[3][4]
+    assert float(pred.reward) == pytest.approx(float(wm.reward(pred.mean)[0]), rel=1e-5, abs=1e-6)
+    assert float(pred.term_logit) == pytest.approx(float(-wm.cont(pred.mean)[0]), rel=1e-5,
+                                                   abs=1e-6)  # fmt: skip
+
+
 def test_imagined_rollouts_have_the_stated_shapes(probed):
     cfg, cat, _, (starts, im, _, _, _, im_c) = probed
     d = cfg.deter + cfg.stoch

@@ -237,9 +237,10 @@ class LatentDynamics:
     ``predict(params, s, a, *, key=None)`` is one prior step: ``mean = [h', E z']`` (the
     Gaussian's mean, or the categoricals' mode) with ``var = [0, sigma^2]`` (Gaussian: the
     rollouts' trajectory sampling draws the latent), or a draw of ``z'`` with a key; the reward
-    and termination heads read the next state's mean. ``probabilistic`` for the Gaussian
-    latent only (a categorical draw is not a Gaussian's: without a key its rollouts follow
-    the modes).
+    and termination heads read the state returned (the mean, or the draw; trajectory sampling
+    in ``rollout.propagate`` adds its noise after ``predict``, so there they read the mean).
+    ``probabilistic`` for the Gaussian latent only (a categorical draw is not a Gaussian's:
+    without a key its rollouts follow the modes).
     """
 
     cfg: RSSMConfig
@@ -274,14 +275,14 @@ class LatentDynamics:
             mean, var = jnp.concatenate([h, prior[0]]), jnp.concatenate([zeros, prior[1] ** 2])
         else:
             mean, var = jnp.concatenate([h, mode(cfg, prior)]), jnp.zeros(cfg.state_size)
-        reward = wm.reward(mean)[0]
-        term_logit = -wm.cont(mean)[0]
         if key is not None:
             z = jax.random.normal(key, mean.shape, mean.dtype)
             if cfg.latent == "gaussian":
                 mean = mean + jnp.sqrt(var) * z
             else:
                 mean = jnp.concatenate([h, sample(cfg, prior, noise(cfg, key))])
+        reward = wm.reward(mean)[0]  # of the state returned: the mean, or the draw
+        term_logit = -wm.cont(mean)[0]
         return Prediction(mean, var, reward, jnp.zeros_like(reward), term_logit)
 
     def encode(self, params: PyTree, obs: Array) -> Array:

@@ -121,7 +121,9 @@ class Dreamer:
         k_chunk, k_loss, k_imag = jax.random.split(key, 3)
         chunk = sample_chunks(buffer, k_chunk, cfg.batch, cfg.length)
         wm, opt, (m, states) = self.wm_update(wm, opt, chunk, k_loss)
-        b, mb = self.behaviour_update(behaviour, wm, states.reshape(-1, states.shape[-1]), k_imag)
+        starts = states.reshape(-1, states.shape[-1])
+        start_cont = 1.0 - chunk.is_terminal.reshape(-1).astype(jnp.float32)
+        b, mb = self.behaviour_update(behaviour, wm, starts, start_cont, k_imag)
         return wm, opt, b, {**m, **mb}
 
     def train(self) -> dict:

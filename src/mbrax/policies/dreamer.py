@@ -12,12 +12,12 @@ From every posterior state ``s_0`` of a chunk of real data, the actor's samples 
 with ``v`` the slow critic (an EMA of the critic's params, rate ``slow_rate``). The actor
 maximises ``R_t`` by backpropagating through the learned dynamics (continuous actions), plus
 ``entropy`` times its entropy, each step weighted by the imagined probability of getting
-there, ``prod_(i<t) gamma c_i``; with ``return_norm`` the returns are divided by ``max(1, S)``,
-``S`` an EMA (rate 0.01) of the 95th minus the 5th percentile of the batch's returns
-(DreamerV3), so the entropy's weight means the same whatever the reward's scale. The critic
-regresses ``v(s_t)`` on ``sg(R_t)``: a squared error (``critic='mse'``), or DreamerV3's
-two-hot cross-entropy over 255 bins spaced evenly in symlog space from -20 to 20
-(``critic='twohot'``).
+there, ``c_start prod_(i<t) gamma c_i`` (``c_start`` 0 at a terminal start); with
+``return_norm`` the returns are divided by ``max(1, S)``, ``S`` an EMA (rate 0.01) of the
+95th minus the 5th percentile of the batch's returns (DreamerV3), so the entropy's weight
+means the same whatever the reward's scale. The critic regresses ``v(s_t)`` on ``sg(R_t)``:
+a squared error (``critic='mse'``), or DreamerV3's two-hot cross-entropy over 255 bins
+spaced evenly in symlog space from -20 to 20 (``critic='twohot'``).
 
 Actions are ``c + s tanh(u)``, ``u ~ N(mu(s), sigma(s)^2)``, ``sigma = softplus(.) + 0.1``,
 scaled to the bounds; the entropy is the Gaussian's before the squashing (Dreamer's). All
@@ -131,19 +131,20 @@ def lambda_returns(reward: Array, cont: Array, values: Array, gamma: float, lam:
 
 def make_update(*, horizon: int, gamma: float, lam: float, entropy: float, critic_kind: Critic,
                 return_norm: bool, slow_rate: float, actor_tx, critic_tx, low, high):  # fmt: skip
-    """``update(beh, wm, starts[N, D], key) -> (beh, metrics)``: one actor and one critic step
-    on trajectories imagined from ``starts`` (the world model held fixed)."""
+    """``update(beh, wm, starts[N, D], start_cont[N], key) -> (beh, metrics)``: one actor and
+    one critic step on trajectories imagined from ``starts`` (the world model held fixed);
+    ``start_cont`` is 0 where a start is a terminal state (its imagination weighs nothing)."""
     low, high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
     vmapped = lambda c, ss: jax.vmap(jax.vmap(lambda s: value(c, s, critic_kind)))(ss)
 
-    def actor_loss(actor, beh, wm, starts, key):
+    def actor_loss(actor, beh, wm, starts, start_cont, key):
         keys = jax.random.split(key, starts.shape[0])
         roll = lambda s, k: imagine_with(wm, actor, s, horizon, k, low, high)
         states, ent, reward, cont = jax.vmap(roll)(starts, keys)
         values = vmapped(beh.slow, states)  # [N, H + 1]
         rets = jax.vmap(lambda r, c, v: lambda_returns(r, c, v, gamma, lam))(reward, cont, values)
         weight = jax.lax.stop_gradient(jnp.cumprod(
-            jnp.concatenate([jnp.ones_like(cont[:, :1]), gamma * cont[:, :-1]], 1), 1))  # fmt: skip
+            jnp.concatenate([start_cont[:, None], gamma * cont[:, :-1]], 1), 1))  # fmt: skip
         lo, hi = jnp.percentile(rets, 5.0), jnp.percentile(rets, 95.0)
         scale = 0.99 * beh.scale + 0.01 * jax.lax.stop_gradient(hi - lo)
         norm = jnp.maximum(1.0, scale) if return_norm else 1.0
@@ -162,10 +163,10 @@ def make_update(*, horizon: int, gamma: float, lam: float, entropy: float, criti
         return jnp.mean(weight * per)
 
     @jax.jit
-    def update(beh: Behaviour, wm: WorldModel, starts: Array, key: PRNGKey):
+    def update(beh: Behaviour, wm: WorldModel, starts: Array, start_cont: Array, key: PRNGKey):
         wm = jax.lax.stop_gradient(wm)
         (a_loss, aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            beh.actor, beh, wm, starts, key)  # fmt: skip
+            beh.actor, beh, wm, starts, start_cont, key)  # fmt: skip
         states, rets, weight, scale, ent = aux
         c_loss, c_grads = jax.value_and_grad(critic_loss)(beh.critic, states, rets, weight)
         upd, actor_opt = actor_tx.update(a_grads, beh.actor_opt, beh.actor)

@@ -82,6 +82,8 @@ def report(run_dir: Path, args, oracle: float) -> None:
     best = int(np.argmax(avg))
     hit = next((int(steps[i + win - 1]) for i, m in enumerate(avg) if m >= frac * oracle), None)
     wall = float(rows[-1]["wall_s"])
+    ev_hit = next((st for st, r in ev if r >= frac * oracle), None)
+    ev_last = float(np.mean([r for _, r in ev[-3:]])) if ev else float("nan")
     figures = [
         {"name": f"{args.obs}_best5_over_oracle", "value": float(avg[best] / oracle),
          "unit": "ratio", "target": {"min": frac}},
@@ -135,9 +137,20 @@ def report(run_dir: Path, args, oracle: float) -> None:
         "",
         f"- Best mean of {win} consecutive training episodes: {avg[best]:.1f} = "
         f"**{100 * avg[best] / oracle:.0f}%** of the oracle, ending at "
-        f"{int(steps[best + win - 1]):,} env steps; the target's "
-        f"{100 * frac:.0f}% first reached at "
-        f"{f'{hit:,} env steps' if hit else 'no point yet'}.",
+        f"{int(steps[best + win - 1]):,} env steps; the target's {100 * frac:.0f}% "
+        + (f"first reached at {hit:,} env steps." if hit else "not reached yet."),
+        f"- Evaluation episodes (no exploration noise, one every {args.eval_every} episodes): "
+        + (
+            (
+                f"the first at >= {100 * frac:.0f}% of the oracle at {ev_hit:,} env steps"
+                if ev_hit
+                else f"none at {100 * frac:.0f}% of the oracle yet"
+            )
+            + f"; the mean "
+            f"of the last 3, {ev_last:.1f} = **{100 * ev_last / oracle:.0f}%**."
+            if ev
+            else "none yet."
+        ),
         f"- The run: {int(steps[-1]):,} of {args.steps:,} env steps, {len(rows)} episodes, "
         f"{wall / 60:.0f} min of wall time on this machine.",
     ]

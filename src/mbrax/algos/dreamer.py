@@ -39,15 +39,13 @@ from mbrax.models.latent import world_model_optimizer as wm_optimizer
 from mbrax.models.latent.replay import (
     LatentActing,
     acting_init,
+    agent_task,
     filtered,
     grow_replay,
-    observation_of,
     replay_for,
-    rssm_config,
 )
 from mbrax.policies import dreamer as beh
 from mbrax.tasks.base import Task
-from mbrax.tasks.repeat import action_repeat
 from mbrax.types import PRNGKey
 
 
@@ -69,15 +67,9 @@ class Dreamer:
     ``self.state`` (a :class:`DreamerState`), :meth:`iterate` the loop as a function of it."""
 
     def __init__(self, task: Task, cfg: DreamerConfig | None = None, *, seed: int = 0):
-        if not isinstance(task, Task):
-            raise ValueError(f"Dreamer runs on the built-in pure-JAX tasks; '{task.spec.name}' "
-                             "is a Gymnasium task")  # fmt: skip
         cfg = DreamerConfig() if cfg is None else cfg
-        task = action_repeat(task, cfg.action_repeat)
+        task, self.rssm, self.pixels = agent_task(task, cfg, "Dreamer")
         self.task, self.cfg, self.spec = task, cfg, task.spec
-        obs_shape, _ = observation_of(task)
-        self.pixels = len(obs_shape) == 3
-        self.rssm = rssm_config(cfg, obs_shape, self.spec.act_dim)
         self.low = jnp.asarray(self.spec.act_low, jnp.float32)
         self.high = jnp.asarray(self.spec.act_high, jnp.float32)
         self.wm_tx = wm_optimizer(cfg.model_lr, 100.0)

@@ -50,16 +50,14 @@ from mbrax.models.latent import (
 from mbrax.models.latent.replay import (
     LatentActing,
     acting_init,
+    agent_task,
     filtered,
     grow_replay,
-    observation_of,
     replay_for,
-    rssm_config,
 )
 from mbrax.planners.config import build_planner
 from mbrax.rollout import model_objective
 from mbrax.tasks.base import Task
-from mbrax.tasks.repeat import action_repeat
 from mbrax.types import Array, PRNGKey
 
 
@@ -80,15 +78,9 @@ class PlaNet:
     ``self.state`` (a :class:`PlaNetState`), :meth:`iterate` the loop as a function of it."""
 
     def __init__(self, task: Task, cfg: PlaNetConfig | None = None, *, seed: int = 0):
-        if not isinstance(task, Task):
-            raise ValueError(f"PlaNet runs on the built-in pure-JAX tasks; '{task.spec.name}' "
-                             "is a Gymnasium task")  # fmt: skip
         cfg = PlaNetConfig() if cfg is None else cfg
-        task = action_repeat(task, cfg.action_repeat)
+        task, self.rssm, self.pixels = agent_task(task, cfg, "PlaNet")
         self.task, self.cfg, self.spec = task, cfg, task.spec
-        obs_shape, _ = observation_of(task)
-        self.pixels = len(obs_shape) == 3
-        self.rssm = rssm_config(cfg, obs_shape, self.spec.act_dim)
         self.model = LatentDynamics(self.rssm)
         self.planner = build_planner(cfg.planner, self.spec)
         self.tx = world_model_optimizer(cfg.lr, cfg.grad_clip)

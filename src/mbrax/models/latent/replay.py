@@ -18,6 +18,7 @@ from mbrax.data.sequence import SequenceBuffer, sequence_init
 from mbrax.models.latent.rssm import RSSMConfig, initial_state
 from mbrax.models.latent.world_model import WorldModel, filter_step
 from mbrax.tasks.base import Task
+from mbrax.tasks.repeat import action_repeat
 from mbrax.types import Array
 
 
@@ -40,6 +41,18 @@ def rssm_config(cfg, obs_shape: tuple[int, ...], act_dim: int) -> RSSMConfig:
     names = ("latent", "deter", "stoch", "classes", "hidden", "depth", "min_std", "free_nats",
              "kl_balance", "kl_scale")  # fmt: skip
     return RSSMConfig(obs_shape, act_dim, **{n: getattr(cfg, n) for n in names})
+
+
+def agent_task(task: Task, cfg, agent: str) -> tuple[Task, RSSMConfig, bool]:
+    """``(task, rssm, pixels)`` of an agent on a world model: ``task`` under the config's
+    ``action_repeat``, the world model's config for its observations, and whether they are
+    frames. ValueError, one line, for a task that is not a pure-JAX one."""
+    if not isinstance(task, Task):
+        raise ValueError(f"{agent} runs on the built-in pure-JAX tasks; '{task.spec.name}' "
+                         "is a Gymnasium task")  # fmt: skip
+    task = action_repeat(task, cfg.action_repeat)
+    obs_shape, _ = observation_of(task)
+    return task, rssm_config(cfg, obs_shape, task.spec.act_dim), len(obs_shape) == 3
 
 
 def replay_for(task: Task, episodes: int) -> SequenceBuffer:
@@ -76,5 +89,5 @@ def filtered(wm: WorldModel, st: LatentActing, obs: Array) -> Array:
     return filter_step(wm, st.s, st.a_prev, obs, st.first)
 
 
-__all__ = ["LatentActing", "acting_init", "filtered", "grow_replay", "observation_of",
+__all__ = ["LatentActing", "acting_init", "agent_task", "filtered", "grow_replay", "observation_of",
            "replay_for", "rssm_config"]  # fmt: skip

@@ -12,117 +12,57 @@ true dynamics for the oracle), and their actions join the sampled candidates
 as many candidates as without the policy in its first iteration (iCEM evaluates the extra
 candidates again in each later one, on top of its decayed population). Whether the executed
 plan is one of the policy's candidates is recorded per step (with ``execute='best'`` the plan
-is the best candidate evaluated, a policy candidate or a sampled one).
+is the best candidate evaluated, a policy candidate or a sampled one). The pieces other
+algorithms share (the student, its fit, the candidates) are :mod:`mbrax.policy_prior`'s; these
+are PETS's views of them.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import functools
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
-import numpy as np
-import optax
 
-from mbrax.policies.imitation import (
-    Student,
-    fit_student,
-    size_bucket,
-    student_init,
-    with_normalizer,
-)
-from mbrax.policy_rollout import oracle_policy_candidates, policy_candidates
+from mbrax import policy_prior
+from mbrax.policy_prior import PolicyPrior, from_policy
 from mbrax.safety.belief import belief_margin_filter, belief_model_filter
 from mbrax.safety.learned import ensemble_cbf_filter, ensemble_next_barrier, model_filter
-from mbrax.types import Array, PyTree, TaskSpec
+from mbrax.types import Array, TaskSpec
 
-POLICY_LR = 1e-3  # Adam's learning rate of the behaviour cloning
-POLICY_BATCH = 256
-
-
-class PolicyPrior(NamedTuple):
-    """The student and its optimiser state (part of ``PETSState``, so checkpoints hold it)."""
-
-    student: Student
-    opt_state: PyTree
+policy_fn = policy_prior.student_policy  # the student's action plus noise (half-widths)
 
 
 def policy_count(cfg) -> int:
     """``M``, the policy's candidates per planner iteration (0 without a policy)."""
-    return int(round(cfg.policy_share * cfg.planner.population)) if cfg.policy_share else 0
+    return policy_prior.policy_count(cfg.policy_share, cfg.planner.population)
 
 
 def planner_config(cfg):
     """The planner's config with its sampled population shrunk by the policy's candidates."""
-    m = policy_count(cfg)
-    if m == 0:
-        return cfg.planner
-    p = cfg.planner
-    if m >= p.population:
-        raise ValueError(f"policy share {cfg.policy_share} leaves no sampled candidates of the "
-                         f"population {p.population}")  # fmt: skip
-    return dataclasses.replace(p, population=p.population - m,
-                               elites=min(p.elites, p.population - m))  # fmt: skip
+    return policy_prior.sampled_planner(cfg.planner, cfg.policy_share)
 
 
 def policy_init(key, spec: TaskSpec, cfg) -> PolicyPrior | None:
     if policy_count(cfg) == 0:
         return None
-    student = student_init(key, spec, hidden=cfg.policy_hidden)
-    return PolicyPrior(student, optax.adam(POLICY_LR).init(student))
-
-
-@functools.partial(jax.jit, static_argnames=("steps",))
-def _fit(prior: PolicyPrior, obs, actions, size, key, steps: int) -> PolicyPrior:
-    weights = (jnp.arange(obs.shape[0]) < size).astype(jnp.float32)
-    student = with_normalizer(prior.student, obs, weights)
-    student, opt_state, _ = fit_student(student, prior.opt_state, optax.adam(POLICY_LR), obs,
-                                        actions, size, key, steps=steps,
-                                        batch_size=POLICY_BATCH)  # fmt: skip
-    return PolicyPrior(student, opt_state)
+    return policy_prior.prior_init(key, spec, hidden=cfg.policy_hidden)
 
 
 def fit_policy(prior: PolicyPrior, buffer, key, steps: int, first_episode: int) -> PolicyPrior:
-    """``prior`` after ``steps`` Adam steps of behaviour cloning on the buffer's transitions of
-    episodes ``>= first_episode`` (the planned ones: its observations and the actions taken),
-    padded to a power of two so the fit compiles once per size bucket."""
-    d, n = buffer.data, int(buffer.size)
-    keep = np.flatnonzero((np.arange(buffer.capacity) < n)
-                          & (np.asarray(d.episode) >= first_episode))  # fmt: skip
-    if keep.size == 0:
-        return prior
-    pad = size_bucket(keep.size)
-    idx = np.concatenate([keep, np.full(pad - keep.size, keep[0])])
-    obs, act = jnp.asarray(np.asarray(d.obs)[idx]), jnp.asarray(np.asarray(d.action)[idx])
-    return _fit(prior, obs, act, jnp.asarray(keep.size), key, steps)
-
-
-def policy_fn(student: Student, obs: Array, noise: Array) -> Array:
-    """The student's action plus ``noise`` (in half-widths of the action box)."""
-    return student(obs) + student.scale * noise
+    """``prior`` cloned on the planned episodes' actions (:func:`mbrax.policy_prior.fit_prior`)."""
+    return policy_prior.fit_prior(prior, buffer, key, steps, first_episode)
 
 
 def candidates(pets, params, members, key, obs, x, prior: PolicyPrior) -> Array:
     """The policy's ``[M, H, A]`` candidates from ``obs`` (through the model's mean) or from the
     true state ``x`` (the oracle)."""
     cfg, spec = pets.cfg, pets.spec
-    k_noise, k_roll = jax.random.split(jax.random.fold_in(key, 7))
     shape = (policy_count(cfg), cfg.planner.horizon, spec.act_dim)
-    noise = cfg.policy_noise * jax.random.normal(k_noise, shape)
     if cfg.model == "oracle":
         task = pets.task
-        return oracle_policy_candidates(task.dynamics, task.observe, x, policy_fn, prior.student,
-                                        noise)  # fmt: skip
-    return policy_candidates(pets.model, params, k_roll, obs, policy_fn, prior.student, noise,
-                             members=members)  # fmt: skip
-
-
-def from_policy(seq: Array, extra: Array, low, high) -> Array:
-    """Whether the plan ``seq[H, A]`` is one of the (clipped) policy candidates ``extra``."""
-    extra = jnp.clip(extra, jnp.asarray(low), jnp.asarray(high))
-    return jnp.any(jnp.all(jnp.abs(extra - seq[None]) <= 1e-6, axis=(1, 2)))
+        return policy_prior.oracle_candidates(task.dynamics, task.observe, x, key, policy_fn,
+                                              prior.student, shape, cfg.policy_noise)  # fmt: skip
+    return policy_prior.model_candidates(pets.model, params, key, obs, policy_fn, prior.student,
+                                         shape, cfg.policy_noise, members=members)  # fmt: skip
 
 
 def evaluate_many(pets, keys: Array):

@@ -3,6 +3,7 @@ policy phase), PPO's clipped objective and its gradient, GAE, fictitious traject
 random members, one compiled program per stage, and `mbrax train metrpo` (resume gives the
 uninterrupted rows; bad input is one line and status 2, nothing written)."""
 
+import dataclasses
 import json
 import shutil
 
@@ -143,6 +144,23 @@ def test_add_valid_appends_the_valid_transitions_in_order_around_the_ring():
     buf = add(buf, tr([4, 5, 6]), np.array([True, True, True]))
     assert (int(buf.size), int(buf.ptr)) == (4, 1)
     np.testing.assert_array_equal(np.asarray(buf.data.obs)[:, 0], [6, 3, 4, 5])
+
+
+def test_more_episodes_than_start_slots_keep_the_last_starts_one_a_slot():
+    """5 episodes into 3 start slots keep the starts of episodes 2, 3, 4 (in ring order 3, 4,
+    2), the same states a 5-slot ring holds in its slots 2-4. (Before, two episodes were written
+    to one slot in one scatter, whose order XLA leaves to the backend.)"""
+    point = tasks.make("point-mass")
+    rings = []
+    for cap in (5, 3):
+        cfg = dataclasses.replace(TINY, episodes_per_iter=5, start_capacity=cap)
+        metrpo = METRPO(point, cfg)
+        state, _ = metrpo.collect(metrpo.init(jax.random.PRNGKey(1)))
+        assert int(state.n_starts) == 5
+        rings.append(np.asarray(state.starts))
+    wide, narrow = rings
+    assert len(np.unique(wide, axis=0)) == 5
+    np.testing.assert_array_equal(narrow[[2, 0, 1]], wide[2:])
 
 
 # -- fictitious trajectories and the loop -----------------------------------------------------

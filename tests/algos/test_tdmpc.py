@@ -183,12 +183,13 @@ def test_cli_bad_input_is_one_line_and_status_2(tmp_path, capsys):
     assert main([*CLI, "--elites", "13", "--out", str(tmp_path / "d")]) == 2
     assert main([*CLI, "--steps", "200", "--out", str(tmp_path / "e")]) == 2
     assert main([*CLI, "--preset", "gpu", "--out", str(tmp_path / "f")]) == 2
+    assert main([*CLI, "--action-repeat", "3", "--out", str(tmp_path / "g")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 6
+    assert len(err) == 7
     assert "continuous actions" in err[0] and "multiple" in err[1]
     assert "multiple of simnorm" in err[2] and "elites" in err[3] and "seed_steps" in err[4]
-    assert "unknown preset 'gpu'" in err[5]
-    assert not any((tmp_path / d).exists() for d in "abcdef")
+    assert "unknown preset 'gpu'" in err[5] and "does not divide the episode's 200" in err[6]
+    assert not any((tmp_path / d).exists() for d in "abcdefg")
 
 
 def test_paper_preset_under_the_flags():

@@ -174,9 +174,10 @@ class METRPO:
             jax.random.split(k_eps, n), ids)  # fmt: skip
         flat = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), eps.transitions)
         buf = add_valid(state.buffer, flat, eps.valid.reshape(-1))
-        c = cfg.start_capacity
-        slots = (state.n_starts + jnp.arange(n)) % c
-        starts = state.starts.at[slots].set(eps.transitions.obs[:, 0])
+        c, skip = cfg.start_capacity, max(n - cfg.start_capacity, 0)
+        # more episodes than slots: only the last c starts are kept, so no two share a slot
+        slots = (state.n_starts + skip + jnp.arange(n - skip)) % c
+        starts = state.starts.at[slots].set(eps.transitions.obs[skip:, 0])
         steps = jnp.sum(eps.valid).astype(jnp.int32)
         state = state._replace(buffer=buf, starts=starts, n_starts=state.n_starts + n, key=key,
                                env_steps=state.env_steps + steps,

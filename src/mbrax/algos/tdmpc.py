@@ -24,7 +24,7 @@ the ensemble (the target ensemble an EMA of the Q functions, rate ``tau``). Adam
 clipped, the encoder's learning rate scaled by ``enc_lr_scale``. The policy (:meth:`TDMPC.pi_loss`)
 maximises ``sum_t rho^t (Q(z_t, pi(z_t)) / S + entropy_coef H[pi])`` on the rolled-out latents
 (held fixed), ``Q`` the mean of two drawn Q functions, ``S`` a running (rate ``tau``) 5-95
-percentile range of ``Q`` at ``t = 0``, at least 1.
+percentile range of ``Q`` at ``t = 0``, each range floored at 1 before it enters the average.
 
 Planning (:meth:`TDMPC.plan`) is TD-MPC2's MPPI in latent space: ``policy_trajs`` trajectories of
 the policy rolled through ``d`` from ``z = h(s)`` join ``samples`` Gaussian sequences around the
@@ -33,7 +33,9 @@ every call) in each of ``iterations`` iterations; every sequence is scored by
 ``sum_(t<H) gamma^t R(z_t, a_t) + gamma^H Q(z_H, pi(z_H))`` (:meth:`TDMPC.trajectory_value`),
 the ``elites`` best move the mean and std (weights ``exp(temperature (v - max v))``, std
 clipped to ``[min_std, max_std]``), and the executed action is the first of one elite drawn by
-those weights, plus ``std_0 N(0, 1)`` while exploring.
+those weights, plus ``std_0 N(0, 1)`` while exploring. The latent model has no termination head,
+so a plan scores every sequence as if the episode went on to ``H`` and beyond (as TD-MPC2 does
+outside its episodic variant); terminations enter only the TD targets, through ``term_t``.
 
 The loop (:meth:`TDMPC.iterate`), one episode an iteration: episodes of uniformly random actions
 until ``seed_steps`` env steps, then after each episode ``G T`` updates (``G =
@@ -210,6 +212,9 @@ class TDMPC:
                              f"{task.spec.num_actions} discrete ones")  # fmt: skip
         cfg = TDMPCConfig() if cfg is None else cfg
         self.cfg = cfg
+        if task.spec.episode_len % cfg.action_repeat:
+            raise ValueError(f"action repeat {cfg.action_repeat} does not divide the episode's "
+                             f"{task.spec.episode_len} steps of '{task.spec.name}'")  # fmt: skip
         if isinstance(task, Task):
             self.task, self.env = action_repeat(task, cfg.action_repeat), None
             self.spec = self.task.spec  # episode_len in agent steps
@@ -526,9 +531,11 @@ class TDMPC:
         q = self.q_value(world.qs, zs, a, k_q, "avg")  # [H + 1, B]
         q0 = jax.lax.stop_gradient(q[0])
         spread = jnp.percentile(q0, 95.0) - jnp.percentile(q0, 5.0)
-        scale = (1.0 - cfg.tau) * scale + cfg.tau * spread
+        # floored at 1 before the running average (as TD-MPC2 does), so the scale, which starts
+        # at 1, never falls below it and a flat Q early on cannot inflate the policy's gradient
+        scale = (1.0 - cfg.tau) * scale + cfg.tau * jnp.maximum(spread, 1.0)
         w = cfg.rho ** jnp.arange(zs.shape[0], dtype=jnp.float32)
-        per_t = -jnp.mean(cfg.entropy_coef * -log_prob + q / jnp.maximum(scale, 1.0), axis=1)
+        per_t = -jnp.mean(cfg.entropy_coef * -log_prob + q / scale, axis=1)
         return jnp.mean(w * per_t), (scale, -jnp.mean(log_prob))
 
     def update(self, state: TDMPCState, batch: Transition, key: PRNGKey):

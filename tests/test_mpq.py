@@ -178,3 +178,63 @@ def test_cli_tiny_run_and_its_resume(tmp_path):
     assert [float(r["lam"]) for r in rows] == [1.0, 0.5]  # lambda_0 / (1 + kappa sqrt t)
     assert rows[0]["q_loss"] == "nan" and rows[1]["q_loss"] != "nan"  # Q learns from the 2nd on
     assert (out / "checkpoint.npz").exists()
+
+
+# -- MPC with a policy ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def mpq_policy():
+    """The small oracle run with a quarter of MPPI's 8 candidates from the student (noise 0)."""
+    cfg = dataclasses.replace(small_config(), policy_share=0.25, policy_noise=0.0,
+                              policy_steps=5, policy_hidden=(8,))  # fmt: skip
+    return MPQ(TASK, cfg, seed=0)
+
+
+def test_the_policy_share_of_the_population_is_honoured(mpq_policy):
+    mpq = mpq_policy
+    assert mpq.n_policy == 2 and mpq.planner_cfg.population == 6  # 8 in all, as without it
+    assert MPQ(TASK, small_config()).planner_cfg.population == 8
+    s = mpq.state
+    state, obs = TASK.reset(jax.random.PRNGKey(3))
+    extra = jax.jit(mpq.policy_candidates)(s.params, s.elites, jax.random.PRNGKey(4), obs,
+                                           state.x, s.policy.student)  # fmt: skip
+    assert extra.shape == (2, 3, 1)
+
+    # with noise 0 a candidate is the student's own closed-loop rollout through the dynamics
+    def rollout(x, _):
+        a = s.policy.student(TASK.observe(x))
+        return TASK.dynamics(x, a), a
+
+    want = jax.jit(lambda x: jax.lax.scan(rollout, x, None, length=3)[1])(state.x)
+    np.testing.assert_allclose(np.asarray(extra[0]), np.asarray(want), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(extra[1]), np.asarray(want), rtol=1e-5, atol=1e-6)
+
+
+def test_a_new_student_compiles_nothing_and_its_plans_are_counted(mpq_policy):
+    mpq = mpq_policy
+    trs, plans, share = mpq.collect_with_share(False, 1.0)
+    assert plans.shape == (200, 3, 1) and share.shape == (200,)
+    assert np.all((share >= 0) & (share <= 1 + 1e-6)) and share.max() > 0
+    mpq.add(trs, plans)
+    before = np.asarray(jax.tree.leaves(mpq.state.policy.student)[0]).copy()
+    state, row = mpq.iterate(mpq.state)  # the student is refitted on the planned episode
+    assert not np.array_equal(before, np.asarray(jax.tree.leaves(state.policy.student)[0]))
+    assert 0.0 <= row["policy_plans"] <= 1.0
+    with count_compiles() as compiles:
+        mpq.collect_with_share(False, 0.5)
+    assert compiles == []
+    assert mpq._compiled["episode_random=False"]._cache_size() == 1
+
+
+def test_cli_bad_policy_share_is_one_line_and_status_2(tmp_path, capsys):
+    assert main([*TINY, "--policy-share", "1.0", "--out", str(tmp_path / "a")]) == 2
+    assert main([*TINY, "--policy-share", "0.01", "--out", str(tmp_path / "b")]) == 2
+    assert main([*TINY, "--policy-share", "0.25", "--policy-noise", "-1",
+                 "--out", str(tmp_path / "c")]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3, err
+    assert "policy share must be in [0, 1)" in err[0]
+    assert "gives no candidate of the population 8" in err[1]
+    assert "policy noise must be >= 0" in err[2]
+    assert not any((tmp_path / n).exists() for n in "abc")

@@ -22,6 +22,15 @@ the ensemble on all the data (warm-started), the Q rounds, one MPC episode (one 
 ``lax.scan``), its transitions and warm starts into the buffer. Everything that changes is
 :class:`MPQState`, one pytree value; model and critic params, lambda and the keys are arguments
 of the compiled functions, so nothing recompiles after the first episode.
+
+MPC with a policy (``MPQConfig.policy_share``, :mod:`mbrax.policy_prior`): ``M =
+round(policy_share * population)`` of MPPI's candidates in every iteration follow a student
+behaviour-cloned on the actions executed in the planned episodes (refitted before every MPC
+episode), under Gaussian noise, closed loop through the model's mean (the true dynamics for the
+oracle); MPPI samples ``M`` fewer, so the population is the same. ``policy_plans`` is the mean
+over the episode's steps of MPPI's weight on the policy's candidates in its last iteration (its
+plan is a weighted mean, never one candidate), read through :func:`mbrax.policy_prior.marked`.
+The student's params are an argument of the compiled episode like the critics'.
 """
 
 from __future__ import annotations
@@ -37,6 +46,7 @@ import numpy as np
 import optax
 
 from mbrax import acting
+from mbrax import policy_prior as prior
 from mbrax.algos.mpq_config import MPQConfig
 from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_grow, buffer_init
 from mbrax.models.build import build_model
@@ -61,6 +71,7 @@ class MPQState(NamedTuple):
     key: PRNGKey
     episode: Array  # int32 []: episodes done
     updates: Array  # int32 []: Q gradient steps done
+    policy: PyTree = None  # the planner's policy (policy_prior.PolicyPrior), None without one
 
 
 def lam_schedule(lam0: float, decay: float, t: int, lam_min: float = 0.0) -> float:
@@ -82,7 +93,10 @@ class MPQ:
             raise ValueError(f"model oracle needs a task whose observation gives its state; "
                              f"'{task.spec.name}' has none")  # fmt: skip
         self.spec = spec = task.spec
-        self.planner = build_planner(cfg.planner, spec)
+        self.n_policy = prior.policy_count(cfg.policy_share, cfg.planner.population)
+        # with a policy, MPPI samples n_policy fewer and ranks by the marked objective's returns
+        self.planner_cfg = prior.sampled_planner(cfg.planner, cfg.policy_share, no_penalty=True)
+        self.planner = build_planner(self.planner_cfg, spec)
         self.low, self.high = spec.act_low, spec.act_high
         self.critic_tx = optax.adam(cfg.q_lr)
         key, k_model, k_critic = jax.random.split(jax.random.PRNGKey(seed), 3)
@@ -100,7 +114,9 @@ class MPQ:
             key=key,
             episode=jnp.zeros((), jnp.int32),
             updates=jnp.zeros((), jnp.int32),
-        )
+            policy=prior.prior_init(jax.random.fold_in(jax.random.PRNGKey(seed), 11), spec,
+                                    cfg.policy_hidden) if self.n_policy else None,
+        )  # fmt: skip
         self._compiled: dict[str, Callable] = {}
         self.update_many = jax.jit(self._update_many)
 
@@ -207,35 +223,56 @@ class MPQ:
 
     # -- acting -------------------------------------------------------------------------------
 
-    def actor(self, params, elites, critic, lam, random_actions: bool) -> acting.Actor:
-        """The acting policy: uniform random actions, or MPPI on the blended objective. Its
-        extras are the warm start MPPI holds for the next observation ``[H, A]``."""
+    def policy_candidates(self, params, members, key, obs, x, student) -> Array:
+        """The student's ``[M, H, A]`` candidates from ``obs`` through the model's mean (from
+        the true state ``x`` for the oracle)."""
+        cfg, task = self.cfg, self.task
+        shape = (self.n_policy, cfg.planner.horizon, self.spec.act_dim)
+        if cfg.model == "oracle":
+            return prior.oracle_candidates(task.dynamics, task.observe, x, key,
+                                           prior.student_policy, student, shape,
+                                           cfg.policy_noise)  # fmt: skip
+        return prior.model_candidates(self.model, params, key, obs, prior.student_policy, student,
+                                      shape, cfg.policy_noise, members=members)  # fmt: skip
+
+    def actor(self, params, elites, critic, lam, random_actions: bool,
+              policy=None) -> acting.Actor:  # fmt: skip
+        """The acting policy: uniform random actions, or MPPI on the blended objective (with a
+        ``policy``, its candidates in the population). Its extras are the warm start MPPI holds
+        for the next observation ``[H, A]`` and the policy's weight in the plan (NaN without)."""
         planner, spec = self.planner, self.spec
+        nan = jnp.full((), jnp.nan, jnp.float32)
         if random_actions:
             rand = acting.uniform_actor(spec.act_low, spec.act_high)
             mid = planner.init().mean
 
             def act_random(state, key, obs, task_state):
                 a, state, _ = rand.act(state, key, obs, task_state)
-                return a, state, mid
+                return a, state, (mid, nan)
 
             return acting.actor(act_random)
 
         def act(pstate, key, obs, task_state):
             objective = self.objective(params, elites, critic, lam, obs, task_state.x)
-            seq, pstate, _ = planner.plan(pstate, key, obs, objective)
-            return seq[0], pstate, pstate.mean
+            if policy is None:
+                seq, pstate, _ = planner.plan(pstate, key, obs, objective)
+                return seq[0], pstate, (pstate.mean, nan)
+            extra = self.policy_candidates(params, elites, key, obs, task_state.x,
+                                           policy.student)  # fmt: skip
+            objective = prior.marked(objective, self.n_policy, self.cfg.planner.violation_penalty)
+            seq, pstate, info = planner.plan(pstate, key, obs, objective, extra=extra)
+            return seq[0], pstate, (pstate.mean, info.violations)
 
         return acting.actor(act, init=lambda key, obs: planner.init())
 
     def episode_fn(self, random_actions: bool) -> Callable:
-        """A compiled ``(params, elites, critic, lam, key, episode_id) -> Episode``."""
+        """A compiled ``(params, elites, critic, lam, key, episode_id, policy) -> Episode``."""
         name = f"episode_random={random_actions}"
         if name not in self._compiled:
 
             @jax.jit
-            def run(params, elites, critic, lam, key, episode_id):
-                act = self.actor(params, elites, critic, lam, random_actions)
+            def run(params, elites, critic, lam, key, episode_id, policy=None):
+                act = self.actor(params, elites, critic, lam, random_actions, policy)
                 return acting.episode(self.task, act, key, episode_id=episode_id)
 
             self._compiled[name] = run
@@ -243,14 +280,21 @@ class MPQ:
 
     def collect(self, random_actions: bool, lam: float = 1.0) -> tuple[Transition, np.ndarray]:
         """One real episode: its valid transitions and warm starts (numpy)."""
+        trs, plans, _ = self.collect_with_share(random_actions, lam)
+        return trs, plans
+
+    def collect_with_share(self, random_actions: bool, lam: float = 1.0):
+        """:meth:`collect` and the policy's weight in each step's plan ``[T]`` (NaN without)."""
         s = self.state
         k, key = jax.random.split(s.key)
         self.state = s._replace(key=key)
         run = self.episode_fn(random_actions)
-        ep = run(s.params, s.elites, s.critic, jnp.float32(lam), k, s.episode)
+        ep = run(s.params, s.elites, s.critic, jnp.float32(lam), k, s.episode,
+                 None if random_actions else s.policy)  # fmt: skip
         trs = ep.kept()
-        plans = np.asarray(ep.extras)[: trs.obs.shape[0]]
-        return acting.check_finite(trs, int(s.episode)), plans
+        n = trs.obs.shape[0]
+        plans, share = (np.asarray(e)[:n] for e in ep.extras)
+        return acting.check_finite(trs, int(s.episode)), plans, share
 
     def add(self, trs: Transition, plans) -> None:
         """Append transitions and their warm starts (the ring's indices, as ``buffer_add``)."""
@@ -308,8 +352,14 @@ class MPQ:
             t = time.perf_counter()
             row |= self.update_q(lam)
             row["q_s"] = time.perf_counter() - t
+        if self.state.policy is not None and not random_actions:  # it imitates what was planned
+            s = self.state
+            k, key = jax.random.split(s.key)
+            first = self.cfg.seed_episodes if self.learned else 0
+            self.state = s._replace(key=key, policy=prior.fit_prior(
+                s.policy, s.buffer, k, self.cfg.policy_steps, first))  # fmt: skip
         t = time.perf_counter()
-        trs, plans = self.collect(random_actions, lam)
+        trs, plans, share = self.collect_with_share(random_actions, lam)
         wall = time.perf_counter() - t
         self.add(trs, plans)
         self.state = self.state._replace(episode=self.state.episode + 1)
@@ -318,6 +368,8 @@ class MPQ:
                 "plan_ms": float("nan") if random_actions else 1e3 * wall / max(steps, 1),
                 "updates": int(self.state.updates),
                 "episode_s": time.perf_counter() - t0}  # fmt: skip
+        if self.n_policy:  # the policy's mean weight in the plans (NaN for a random episode)
+            row["policy_plans"] = float("nan") if random_actions else float(np.mean(share))
         return self.state, row
 
 

@@ -14,6 +14,7 @@ from typing import Literal
 from mbrax.models.ensemble import ModelConfig
 from mbrax.models.fit import FitConfig
 from mbrax.planners.config import PlannerConfig
+from mbrax.policy_prior import check_share
 from mbrax.rollout import METHODS
 
 DEFAULT_PLANNER = PlannerConfig(name="mppi", horizon=8, population=200, iterations=2,
@@ -71,6 +72,16 @@ class MPQConfig:
     particles: int | None = None
     """trajectories per candidate (ts1/tsinf: a multiple of the members used); None: one per
     member"""
+    policy_share: float = 0.0
+    """MPC with a policy: this share of MPPI's population follows a student that imitates the
+    executed actions (mbrax.policy_prior), closed loop through the model's mean (the true
+    dynamics for the oracle), at equal total population; 0: none"""
+    policy_noise: float = 0.2
+    """the std of the noise on the policy's actions, in half-widths of the action box"""
+    policy_steps: int = 500
+    """Adam steps of the policy's behaviour cloning before every MPC episode"""
+    policy_hidden: tuple[int, ...] = (64, 64)
+    """the policy's hidden layers"""
     planner: PlannerConfig = field(default_factory=lambda: DEFAULT_PLANNER)
     """the MPC planner: MPPI (the soft targets are its free energy)"""
     ensemble: ModelConfig = field(default_factory=lambda: DEFAULT_ENSEMBLE)
@@ -109,6 +120,13 @@ class MPQConfig:
                              f"{', '.join(METHODS)}")  # fmt: skip
         if self.particles is not None and self.particles <= 0:
             raise ValueError(f"particles must be positive, got {self.particles}")
+        check_share(self.policy_share, self.planner.population, self.planner.name)
+        if self.policy_noise < 0 or self.policy_steps < 1:
+            raise ValueError(f"policy noise must be >= 0 and policy steps positive, got "
+                             f"{self.policy_noise} and {self.policy_steps}")  # fmt: skip
+        if not self.policy_hidden or any(h <= 0 for h in self.policy_hidden):
+            raise ValueError(f"policy hidden sizes must be positive and non-empty, got "
+                             f"{self.policy_hidden}")  # fmt: skip
         k = self.members_used
         if self.propagation in ("ts1", "tsinf") and self.n_particles % k:
             raise ValueError(f"particles ({self.particles}) must be a multiple of the members "

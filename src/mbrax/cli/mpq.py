@@ -10,7 +10,10 @@ task's episode length. The checkpoint after each episode holds the whole
 MPPI's warm starts, the key), so a resumed run continues with the numbers an uninterrupted one
 gives; ``--resume DIR --steps N`` extends a finished run. Every field of MPQConfig is a flag
 (--lam-decay, --q-rounds, --planner.population, --ensemble.members, ...); ``--horizon`` is
-``--planner.horizon``.
+``--planner.horizon``. ``--policy-share s`` (and ``--policy-noise``, ``--policy-steps``,
+``--policy-hidden``) seeds MPPI's population with ``round(s * population)`` closed-loop
+candidates of a student cloned on the executed actions, at equal population; metrics.csv then
+has ``policy_plans``, the policy's mean weight in the plans.
 """
 
 from __future__ import annotations

@@ -3,7 +3,9 @@ steps, nothing after a predicted termination), the real/model mix of a minibatch
 chunk and rollout whatever k, the schedule and presets, and `mbrax train mbpo` (resume gives
 the uninterrupted rows; bad input is one line and status 2)."""
 
+import dataclasses
 import json
+import re
 import shutil
 
 import equinox as eqx
@@ -12,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import assert_same_rows, metrics_rows
+from conftest import assert_same_rows, count_compiles, metrics_rows
 from mbrax import tasks
 from mbrax.algos.mbpo import MBPO, add_masked, sample_newest
 from mbrax.algos.mbpo_config import PRESETS, MBPOConfig
@@ -21,6 +23,8 @@ from mbrax.cli.mbpo import FIELDS
 from mbrax.data.buffer import buffer_init
 from mbrax.models.ensemble import ModelConfig
 from mbrax.models.fit import FitConfig
+from mbrax.planners.config import PlannerConfig
+from mbrax.policies import networks as nets
 from mbrax.policies.sac import SACConfig
 from mbrax.runs.checkpoint import LATEST
 from mbrax.types import Transition
@@ -217,6 +221,79 @@ def test_the_rollout_schedule_and_the_papers_presets():
     assert hop.model_capacity == 100_000 * 1000 // 250 * 15
 
 
+# -- acting by planning, the SAC actor's candidates in the population ---------------------------
+
+PLAN = dataclasses.replace(TINY, act="plan", policy_share=0.25,
+                           planner=PlannerConfig(name="icem", horizon=4, population=16, elites=4,
+                                                 iterations=1))  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def planning():
+    """Two iterations acting by iCEM, one iteration a plan (the random one, then one planned
+    chunk)."""
+    mbpo = MBPO(bounded_point_mass(), PLAN)
+    state = mbpo.init(jax.random.PRNGKey(0))
+    rows = []
+    for _ in range(2):
+        state, m = mbpo.iterate(state)
+        rows.append(m)
+    return mbpo, state, rows
+
+
+def test_planning_takes_the_policy_share_of_the_population_and_counts_its_plans(planning,
+                                                                              trained):  # fmt: skip
+    mbpo, state, rows = planning
+    # 4 of the 16 candidates are the actor's, the sampled population 12
+    assert mbpo.plan.n_policy == 4 and mbpo.plan.planner_cfg.population == 12
+    assert np.isnan(rows[0]["policy_plans"])  # uniform steps: no plan
+    assert 0.0 <= rows[1]["policy_plans"] <= 1.0 and rows[1]["learned"] == F
+    assert all(np.isnan(m["policy_plans"]) for m in trained[4])  # acting with the actor
+    # the chunk's actor state is the planner's warm start: [H, A]
+    assert state.envs.actor.mean.shape == (1, 4, 1)
+
+
+def test_the_actors_candidate_without_noise_is_its_mean_rollout_through_the_elites(planning):
+    mbpo, state, _ = planning
+    quiet = MBPO(bounded_point_mass(), dataclasses.replace(PLAN, policy_noise=0.0))
+    obs = jnp.asarray([0.3, -0.2])
+    extra = jax.jit(quiet.plan.candidates)(state.params, state.elites, state.sac.actor,
+                                           jax.random.PRNGKey(5), obs)  # fmt: skip
+    assert extra.shape == (4, 4, 1)
+    sub = jax.tree.map(lambda x: x[state.elites], state.params)
+
+    def step(o, _):
+        a = nets.squashed_mode(state.sac.actor(o)[:1], (-1.0,), (1.0,))
+        nxt = jax.vmap(lambda p: mbpo.model.predict(p, o, a).mean)(sub).mean(0)
+        return nxt, a
+
+    want = jax.jit(lambda o: jax.lax.scan(step, o, None, length=4)[1])(obs)
+    for row in np.asarray(extra):
+        np.testing.assert_allclose(row, np.asarray(want), rtol=1e-4, atol=1e-5)
+
+
+def test_a_new_actor_and_critic_compile_nothing(planning):
+    mbpo, state, _ = planning
+    fresh = mbpo.sac.init(jax.random.PRNGKey(9))
+    state = state._replace(sac=state.sac._replace(actor=fresh.actor, critic=fresh.critic))
+    with count_compiles() as compiles:
+        state, m = mbpo.train_chunk(state)
+        jax.block_until_ready(m)
+    assert compiles == [] and mbpo.train_chunk._cache_size() == 1
+    assert 0.0 <= float(m["policy_plans"]) <= 1.0
+
+
+def test_bad_planning_settings_are_refused():
+    with pytest.raises(ValueError, match="needs act plan"):
+        MBPOConfig(policy_share=0.25)
+    with pytest.raises(ValueError, match=re.escape("policy share must be in [0, 1)")):
+        MBPOConfig(act="plan", policy_share=1.0)
+    with pytest.raises(ValueError, match="sampling planner"):
+        MBPOConfig(act="plan", policy_share=0.2, planner=PlannerConfig(name="random"))
+    with pytest.raises(ValueError, match="unknown act 'mpc'"):
+        MBPOConfig(act="mpc")
+
+
 # -- the command ------------------------------------------------------------------------------
 
 CLI = ["--task", "point-mass", "--sac.hidden", "16", "--sac.batch-size", "32",
@@ -293,6 +370,10 @@ def test_resume_to_fewer_steps_is_refused(tmp_path, reference, capsys):
         (["--task", "Pendulum-v1"], "train mbpo supports the built-in tasks"),
         (["--updates-per-step", "x"], "--updates-per-step"),
         (["--obs", "pixels"], "unknown obs 'pixels'; choose one of: state"),
+        (["--policy-share", "0.25"], "a policy share seeds the planner: it needs act plan"),
+        (["--act", "plan", "--policy-share", "1"], "policy share must be in [0, 1)"),
+        (["--act", "plan", "--policy-share", "0.001"], "gives no candidate of the population"),
+        (["--act", "mpc"], "unknown act 'mpc'"),
     ],
 )
 def test_a_bad_value_is_one_line_and_status_2(tmp_path, capsys, argv, fragment):

@@ -17,7 +17,11 @@ SAC updates (:meth:`mbrax.policies.sac.SAC.updates`) on minibatches of ``n_real`
 ``batch_size - n_real`` model transitions. k follows the schedule linear in the epoch
 (``MBPOConfig.rollout_length``), epochs counted from the first fit.
 
-Everything that changes is :class:`MBPOState`, one pytree value (checkpointed by key path).
+With ``act="plan"`` MBPO acts by MPC through its own ensemble instead of its actor, the SAC
+actor proposing a share of the planner's population and the critic closing its returns
+(:mod:`mbrax.algos.mbpo_plan`); the chunk's ``policy_plans`` is the policy's mean share of the
+plans. Everything that changes is :class:`MBPOState`, one pytree value (checkpointed by key
+path); with a planner, the environment's actor state is the planner's warm start.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import numpy as np
 
 from mbrax import acting
 from mbrax.algos.mbpo_config import PRESETS, MBPOConfig
+from mbrax.algos.mbpo_plan import PlanActing
 from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init, sample_transitions
 from mbrax.models.build import build_model
 from mbrax.models.ensemble import EnsembleParams
@@ -94,6 +99,7 @@ class MBPO:
         self.model, _ = build_model(task, "ensemble", cfg.ensemble, jax.random.PRNGKey(0))
         self.n_elites = (cfg.ensemble.members if cfg.fitting.elites is None
                          else min(cfg.fitting.elites, cfg.ensemble.members))  # fmt: skip
+        self.plan = PlanActing(self) if cfg.act == "plan" else None
         self.rollout = jax.jit(self._rollout)
         self.train_chunk = jax.jit(self._train_chunk)
 
@@ -109,7 +115,7 @@ class MBPO:
             params=self.model.init(k_model),
             elites=jnp.arange(self.n_elites, dtype=jnp.int32),
             model_buffer=buffer_init(cfg.model_capacity, spec.obs_dim, spec.act_dim),
-            envs=self.sac.envs_init(k_envs),
+            envs=self.sac.envs_init(k_envs) if self.plan is None else self.plan.envs_init(k_envs),
             key=key,
             refits=jnp.zeros((), jnp.int32),
             rollout_length=jnp.zeros((), jnp.int32),
@@ -208,21 +214,30 @@ class MBPO:
 
         def step(state, _):
             s = state.sac
-            actor = sac.explore_actor(s.actor, s.env_steps < cfg.init_steps)
-            envs, trs, _ = acting.run_steps(self.task, actor, state.envs, 1)
+            warm = s.env_steps < cfg.init_steps
+            if self.plan is None:
+                actor = sac.explore_actor(s.actor, warm)
+            else:
+                actor = self.plan.actor(state, warm)
+            envs, trs, share = acting.run_steps(self.task, actor, state.envs, 1)
             trs = jax.tree.map(lambda x: x[0], trs)  # [1, ...]: the one environment
+            share = jnp.nan if self.plan is None else share[0, 0]
             s = s._replace(buffer=buffer_add(s.buffer, trs), env_steps=s.env_steps + 1)
             state = state._replace(sac=s, envs=envs)
             on = state.model_buffer.size > 0
             state, metrics = jax.lax.cond(on, learn, lambda s: (s, no_metrics), state)
-            return state, (metrics, on, jnp.mean(trs.reward))
+            return state, (metrics, on, jnp.mean(trs.reward), share, ~warm)
 
-        state, (metrics, learned, reward) = jax.lax.scan(step, state, None,
-                                                         length=cfg.model_train_freq)  # fmt: skip
+        state, (metrics, learned, reward, share, planned) = jax.lax.scan(
+            step, state, None, length=cfg.model_train_freq)  # fmt: skip
         n = jnp.maximum(jnp.sum(learned), 1)
         out = {k: jnp.sum(jnp.where(learned, v, 0.0)) / n for k, v in metrics.items()}
+        n_planned = jnp.sum(planned)
+        counted = (self.plan is not None and self.plan.n_policy > 0) & (n_planned > 0)
+        plans = jnp.sum(jnp.where(planned, share, 0.0)) / jnp.maximum(n_planned, 1)
         out.update(reward=jnp.mean(reward), env_steps=state.sac.env_steps,
-                   updates=state.sac.updates, learned=jnp.sum(learned))  # fmt: skip
+                   updates=state.sac.updates, learned=jnp.sum(learned),
+                   policy_plans=jnp.where(counted, plans, jnp.nan))  # fmt: skip
         return state, out
 
     # -- the loop -----------------------------------------------------------------------------
@@ -242,7 +257,10 @@ class MBPO:
         return state, {**jax.device_get(metrics), **fit_info}
 
     def evaluate(self, state: MBPOState, key: PRNGKey, episodes: int) -> Array:
-        """Returns ``[episodes]`` of the deterministic (mean) policy."""
+        """Returns ``[episodes]`` of the deterministic (mean) policy, or with ``act="plan"`` of
+        MPC through the state's ensemble (the agent as it acts)."""
+        if self.plan is not None:
+            return self.plan.evaluate(state, key, int(episodes))
         return evaluate(state.sac, self.task, key, episodes)
 
 

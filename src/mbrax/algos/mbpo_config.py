@@ -19,7 +19,9 @@ from typing import Literal
 
 from mbrax.models.ensemble import ModelConfig
 from mbrax.models.fit import FitConfig
+from mbrax.planners.config import PlannerConfig
 from mbrax.policies.sac import SACConfig
+from mbrax.policy_prior import check_share
 
 PAPER_ENSEMBLE = ModelConfig(kind="gaussian", members=7, hidden=(200, 200, 200, 200))
 PAPER_FITTING = FitConfig(elites=5, holdout=0.2, patience=5)
@@ -29,6 +31,10 @@ DEFAULT_FITTING = FitConfig(elites=5, max_epochs=30, patience=5)
 CPU_ENSEMBLE = ModelConfig(kind="gaussian", members=5, hidden=(128, 128, 128))
 CPU_FITTING = FitConfig(elites=4, max_epochs=5, patience=5)
 DEFAULT_SAC = SACConfig(buffer_capacity=100_000, warmup_steps=0, chunk_steps=250)
+# act="plan": iCEM through the ensemble, short (the SAC critic closes the return), executing the
+# best candidate evaluated, so a plan is the policy's exactly when it is one of its candidates
+PLAN_PLANNER = PlannerConfig(name="icem", horizon=10, population=100, elites=10, iterations=2)
+ACTS = ("policy", "plan")
 
 
 @dataclass(frozen=True)
@@ -74,6 +80,22 @@ class MBPOConfig:
     init_steps: int = 5000
     """env steps of uniformly random actions before the first fit; no SAC update before it
     (paper: 5000; 500 for InvertedPendulum); a multiple of model_train_freq"""
+    act: Literal["policy", "plan"] = "policy"
+    """how MBPO acts in the environment and is evaluated: its SAC actor (the paper), or MPC
+    through its own ensemble with the planner below (SAC still learns as before, from the
+    planner's real transitions and the model rollouts)"""
+    planner: PlannerConfig = field(default_factory=lambda: PLAN_PLANNER)
+    """act plan: the sampling planner (random, cem, icem, mppi), its candidates propagated by
+    TS-inf with one particle per elite"""
+    policy_share: float = 0.0
+    """act plan: this share of the planner's population follows the SAC actor closed loop
+    through the ensemble's mean, at equal total population (mbrax.policy_prior); 0: none"""
+    policy_noise: float = 1.0
+    """the SAC actor's own noise on its candidates, scaled: 1 samples its stochastic policy,
+    0 follows its mean"""
+    plan_value: bool = True
+    """act plan: the SAC critic Q(s, a) closes every candidate's return at the horizon,
+    discounted by sac.discount (as LOOP); false: the plain H-step return"""
 
     def __post_init__(self):
         for name in ("epoch_length", "model_train_freq", "rollout_batch_size",
@@ -98,6 +120,13 @@ class MBPOConfig:
         if self.termination == "model" and not self.ensemble.learn_termination:
             raise ValueError("termination 'model' needs an ensemble with a termination head "
                              "(--ensemble.learn-termination)")  # fmt: skip
+        if self.act not in ACTS:
+            raise ValueError(f"unknown act '{self.act}'; choose one of: {', '.join(ACTS)}")
+        check_share(self.policy_share, self.planner.population, self.planner.name)
+        if self.policy_share and self.act != "plan":
+            raise ValueError("a policy share seeds the planner: it needs act plan")
+        if self.policy_noise < 0:
+            raise ValueError(f"policy noise must be >= 0, got {self.policy_noise}")
         if self.model_capacity < self.rollout_batch_size * self.max_length:
             raise ValueError(f"the model buffer ({self.model_capacity}) must hold one batch of "
                              f"rollouts ({self.rollout_batch_size} x {self.max_length}): "

@@ -8,7 +8,10 @@ holds the whole :class:`~mbrax.algos.mbpo.MBPOState` (policy, critics, optimiser
 buffers, the ensemble and its elites, the environment, keys), so a resumed run continues with
 the numbers an uninterrupted one gives; ``--resume DIR --steps N`` extends a finished run.
 ``--preset NAME`` starts from the paper's values for a task (``algos.mbpo_config.PRESETS``);
-every other flag overrides a field of it.
+every other flag overrides a field of it. ``--act plan`` acts (and evaluates) by MPC through
+MBPO's own ensemble (``--planner.name``, ``--planner.horizon``, ...), the SAC critic as its
+terminal value (``--plan-value``) and ``--policy-share s`` of its population from the SAC
+actor's closed-loop rollouts; ``policy_plans`` is then the policy's mean share of the plans.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from mbrax.cli.sac import SACRecorder, _identity, eval_points, stored_run_args
 from mbrax.cli.sac import _write_metrics as write_metrics
 from mbrax.models.ensemble import ModelConfig
 from mbrax.models.fit import FitConfig
+from mbrax.planners.config import PlannerConfig
 from mbrax.policies.sac import SACConfig
 
 DEFAULT_STEPS = 10_000
@@ -44,7 +48,7 @@ EVAL_EPISODES = 10  # episodes of the deterministic policy at every evaluation
 LOSSES = ("critic_loss", "actor_loss", "alpha", "entropy", "q")  # chunk metrics kept per row
 # metrics.csv: one row per evaluation ("episode" is the evaluation's number)
 FIELDS = ("episode", "env_steps", "return", "return_std", "model_loss", "rollout_length",
-          "model_buffer_size", "refits", *LOSSES, "train_reward", "updates",
+          "model_buffer_size", "refits", *LOSSES, "train_reward", "updates", "policy_plans",
           "wall_s")  # fmt: skip
 PRESET_NAMES = tuple(PRESETS)
 
@@ -83,7 +87,8 @@ class MBPOArgs:
 
 
 MBPOArgs.registry = config_registry({MBPOArgs: {}, MBPOConfig: {}, SACConfig: {},
-                                     ModelConfig: {}, FitConfig: {}})  # fmt: skip
+                                     ModelConfig: {}, FitConfig: {},
+                                     PlannerConfig: {}})  # fmt: skip
 
 RUN_OPTIONS = tuple(f.name for f in dataclasses.fields(MBPOArgs)
                     if f.name not in ("mbpo", "out", "resume", "quiet"))  # fmt: skip
@@ -178,7 +183,7 @@ def make_iterate(mbpo, *, steps: int, every: int, eval_key, recorder: MBPORecord
 
     def iterate(state):
         target = eval_points(int(state.sac.env_steps), steps, every)[0]
-        sums, learned, rewards = dict.fromkeys(LOSSES, 0.0), 0, []
+        sums, learned, rewards, plans = dict.fromkeys(LOSSES, 0.0), 0, [], []
         while int(state.sac.env_steps) < target:
             before = int(state.sac.updates)
             state, m = mbpo.iterate(state)
@@ -187,6 +192,8 @@ def make_iterate(mbpo, *, steps: int, every: int, eval_key, recorder: MBPORecord
                 sums[k] += n * float(m[k])
             learned += n
             rewards.append(float(m["reward"]))
+            if np.isfinite(m["policy_plans"]):
+                plans.append(float(m["policy_plans"]))
         rets = np.asarray(mbpo.evaluate(state, eval_key, EVAL_EPISODES), np.float64)
         row = {"episode": len(recorder.rows) + 1, "env_steps": int(state.sac.env_steps),
                "return": float(rets.mean()), "return_std": float(rets.std()),
@@ -195,7 +202,8 @@ def make_iterate(mbpo, *, steps: int, every: int, eval_key, recorder: MBPORecord
                "model_buffer_size": int(state.model_buffer.size), "refits": int(state.refits),
                **{k: sums[k] / learned if learned else math.nan for k in LOSSES},
                "train_reward": float(np.mean(rewards)),
-               "updates": int(state.sac.updates)}  # fmt: skip
+               "updates": int(state.sac.updates),
+               "policy_plans": float(np.mean(plans)) if plans else math.nan}  # fmt: skip
         return state, row
 
     return iterate

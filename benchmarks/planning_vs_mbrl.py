@@ -91,7 +91,10 @@ def configs():
     }
 
 
-def mbrax_planner(c):
+def mbrax_act(c):
+    """The mbrax side of configuration ``c``, not yet jitted: ``(act, params, state, obs)``
+    with ``act(params, state, key, obs) -> (action[A], state)`` one planning call from the
+    planner's warm start ``state`` (also measured on a GPU by ``gpu_speed.py``)."""
     cfg = ModelConfig(kind="gaussian", members=c["members"], hidden=(c["hidden"],) * c["layers"])
     model = make_model(cfg, c["obs_dim"], c["act_dim"])
     params = model.init(jax.random.PRNGKey(0))
@@ -103,15 +106,19 @@ def mbrax_planner(c):
     else:
         planner = cem(**kw)
 
-    @jax.jit
     def act(params, state, key, obs):
         objective = model_objective(model, params, obs, reward_fn=reward, method="tsinf",
                                     particles=c["particles"])  # fmt: skip
         seq, state, _ = planner.plan(state, key, obs, objective)
         return seq[0], state
 
-    obs = jnp.zeros(c["obs_dim"], jnp.float32)
-    box = {"state": planner.init(), "key": jax.random.PRNGKey(1)}
+    return act, params, planner.init(), jnp.zeros(c["obs_dim"], jnp.float32)
+
+
+def mbrax_planner(c):
+    act, params, state, obs = mbrax_act(c)
+    act = jax.jit(act)
+    box = {"state": state, "key": jax.random.PRNGKey(1)}
 
     def call():
         box["key"], k = jax.random.split(box["key"])

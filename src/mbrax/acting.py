@@ -48,12 +48,14 @@ def actor(act: Callable, init: Callable | None = None) -> Actor:
 
 
 def uniform_actor(low, high) -> Actor:
-    """Actions drawn uniformly within ``[low, high]`` (the seed episodes of model learning)."""
+    """Actions drawn uniformly within ``[low, high]`` (the seed episodes of model learning),
+    float32 whatever the x64 setting."""
     low = jnp.asarray(low, jnp.float32)
     high = jnp.asarray(high, jnp.float32)
 
     def act(state, key, obs, task_state):
-        return jax.random.uniform(key, low.shape, minval=low, maxval=high), state, ()
+        a = jax.random.uniform(key, low.shape, jnp.float32, minval=low, maxval=high)
+        return a, state, ()
 
     return actor(act)
 

@@ -115,15 +115,16 @@ def fit_prior(prior: PolicyPrior, buffer, key: PRNGKey, steps: int,
               first_episode: int) -> PolicyPrior:  # fmt: skip
     """``prior`` after ``steps`` Adam steps of behaviour cloning on the buffer's transitions of
     episodes ``>= first_episode`` (the planned ones: its observations and the actions taken),
-    padded to a power of two so the fit compiles once per size bucket."""
+    padded to a power of two so the fit compiles once per size bucket. Only the episode ids
+    come to the host (the rows' count sets the bucket); the rows are gathered where they are."""
     d, n = buffer.data, int(buffer.size)
     keep = np.flatnonzero((np.arange(buffer.capacity) < n)
                           & (np.asarray(d.episode) >= first_episode))  # fmt: skip
     if keep.size == 0:
         return prior
     pad = size_bucket(keep.size)
-    idx = np.concatenate([keep, np.full(pad - keep.size, keep[0])])
-    obs, act = jnp.asarray(np.asarray(d.obs)[idx]), jnp.asarray(np.asarray(d.action)[idx])
+    idx = jnp.asarray(np.concatenate([keep, np.full(pad - keep.size, keep[0])]), jnp.int32)
+    obs, act = d.obs[idx], d.action[idx]
     return _fit(prior, obs, act, jnp.asarray(keep.size), key, steps)
 
 

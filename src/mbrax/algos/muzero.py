@@ -222,6 +222,7 @@ class MuZero:
         for _ in range(spec.episode_len):
             key, k = jax.random.split(key)
             a, policy, value = plan(nets, unit, k, jnp.asarray(obs), explore)
+            a, policy, value = jax.device_get((a, policy, value))  # one transfer per step
             action = np.asarray(a, np.float32).reshape(1)
             reward, term, trunc = 0.0, False, False
             for _ in range(self.cfg.action_repeat):

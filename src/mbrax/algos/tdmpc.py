@@ -464,6 +464,7 @@ class TDMPC:
                 action, value = rng.uniform(low, high).astype(np.float32), np.nan
             else:
                 a, mean, value = plan(world, pi, k, jnp.asarray(obs), mean, explore)
+                a, value = jax.device_get((a, value))  # one transfer for the step's results
                 action, value = np.asarray(a, np.float32), float(value)
             reward, term, trunc = 0.0, False, False
             for _ in range(self.cfg.action_repeat):

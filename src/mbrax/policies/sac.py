@@ -211,7 +211,7 @@ class SAC:
 
         def act(astate, key, obs, task_state):
             k_rand, k_pi = jax.random.split(key)
-            a = jax.random.uniform(k_rand, low.shape, minval=low, maxval=high)
+            a = jax.random.uniform(k_rand, low.shape, jnp.float32, minval=low, maxval=high)
             if net is not None:
                 a = jnp.where(warm, a, self.sample(net, k_pi, obs)[0])
             return a, astate, ()

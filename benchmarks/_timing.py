@@ -103,7 +103,8 @@ def matmul_precision(setting: str | None, platform: str | None = None) -> str:
     ``jax_default_matmul_precision``) on ``platform`` (the default device's)."""
     platform = platform or jax.devices()[0].platform
     if setting is not None:
-        return f"jax_default_matmul_precision={setting!r}"
+        full = " (full float32)" if str(setting).lower() in ("float32", "highest") else ""
+        return f"jax_default_matmul_precision={setting!r}{full}"
     if platform == "gpu":
         cc = getattr(jax.devices()[0], "compute_capability", None)
         try:

@@ -135,7 +135,7 @@ def main(argv=None) -> int:
         wm_rows.append(guarded("RSSM gaussian", parts.wm_updates, "gaussian", wm_buf, quick=quick))
 
     # the optional parts, while the budget allows them
-    if full and budget.allows("RSSM categorical", 100):
+    if full and wm_buf is not None and budget.allows("RSSM categorical", 100):
         wm_rows.append(guarded("RSSM categorical", parts.wm_updates, "categorical", wm_buf,
                                quick=quick))  # fmt: skip
     if full and budget.allows("SAC batch 1024", 30):

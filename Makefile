@@ -125,11 +125,12 @@ clean:
 
 # The speed benchmarks on a GPU (benchmarks/gpu_speed.py: MPPI, PETS-size planning, SAC and
 # world-model updates; compile times; at most 8 minutes, no training runs). Where nvidia-smi
-# sees a GPU, JAX's CUDA wheels (the `cuda` extra) go into the venv first and the script writes
-# its sections of BENCHMARKS.md, named by the device; elsewhere it refuses in one line (status 2).
+# sees a GPU, JAX's CUDA wheels (the `cuda` extra) go into the venv first, unless they are there,
+# and the script writes its sections of BENCHMARKS.md, named by the device; elsewhere it refuses
+# in one line (status 2).
 .PHONY: bench-gpu
 bench-gpu: $(STAMP)
-	@if nvidia-smi -L >/dev/null 2>&1; then \
+	@if nvidia-smi -L >/dev/null 2>&1 && ! $(PY) -m pip show -q jax-cuda12-plugin 2>/dev/null; then \
 	  $(PY) -m pip install --quiet -c constraints.txt -e ".[dev,cuda]" || exit 1; \
 	fi
 	$(PY) benchmarks/gpu_speed.py --write

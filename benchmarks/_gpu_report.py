@@ -76,7 +76,7 @@ def mppi_md(rows, episode, refs) -> str:
         ratio = best["traj_per_s"] / MPPI_GENERIC_4090
         lines.append(f"Best at horizon 100: {best['traj_per_s'] / 1e6:.1f} M trajectories/s "
                      f"({best['samples']:,} samples), {ratio:.2f}x the "
-                     "about 42 M/s MPPI-Generic reports on an RTX 4090 (its own dynamics, "
+                     "roughly 42 M/s MPPI-Generic reports on an RTX 4090 (its own dynamics, "
                      "sizes and GPU; a scale, not a side-by-side).")  # fmt: skip
     if episode:
         ref = refs.get("rally_episode")

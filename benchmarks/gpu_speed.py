@@ -1,6 +1,6 @@
 """Speed on the device JAX runs on (a GPU): MPPI, PETS-size planning, SAC and RSSM updates.
 
-    .venv/bin/python benchmarks/gpu_speed.py [--quick] [--write] [--budget-s 450] [--allow-cpu]
+    .venv/bin/python benchmarks/gpu_speed.py [--quick] [--write] [--budget-s 420] [--allow-cpu]
 
 ``make bench-gpu`` installs the ``cuda`` extra where ``nvidia-smi`` sees a GPU and runs this
 with ``--write``. No training run: every figure is a jitted program timed after its compile,
@@ -59,7 +59,7 @@ def parse(argv=None):
     ap.add_argument("--quick", action="store_true", help="fewer sizes and calls (about 2 min)")
     ap.add_argument("--write", action="store_true", help="write BENCHMARKS.md and results/")
     ap.add_argument("--allow-cpu", action="store_true", help="run on a CPU too (never writes)")
-    ap.add_argument("--budget-s", type=float, default=450.0, help="wall-clock bound of the run")
+    ap.add_argument("--budget-s", type=float, default=420.0, help="wall-clock bound of the run")
     return ap.parse_args(argv)
 
 
@@ -93,6 +93,8 @@ def cpu_reference(name: str, figure: str) -> dict | None:
 def main(argv=None) -> int:
     args = parse(argv)
     budget = Budget(args.budget_s)
+    # compile times are a cold compile's: no executable loaded from a persistent cache
+    jax.config.update("jax_enable_compilation_cache", False)
     backend = check_backend(args)
     # imported once the backend is known: mppi_rally.py asks for two host devices through
     # XLA_FLAGS at import, which does nothing once JAX has started (one device, as on a GPU)

@@ -449,6 +449,49 @@ def test_oracle_objective_matches_a_loop_over_the_true_dynamics():
     assert 0 < max(ref_viol) < 8  # the constraint is active for some steps only
 
 
+def slot_order_reference(model, params, key, obs, actions, particles, method):
+    """Sampled TS1 / random TS-inf written slot by slot, as the module docstring states it:
+    the assignment ``perm`` (group g computes the slots ``perm[g M : (g + 1) M]``), one key per
+    step from a split chain (its noise key and its assignment key), noise per particle and
+    step; every slot steps through its own member's prediction, in slot order."""
+    n, h, _ = actions.shape
+    k, s = params.max_logvar.shape[0], n * particles
+    m = s // k
+    if method == "tsinf":
+        key, k_assign = jax.random.split(key)
+        fixed = jax.random.permutation(k_assign, s)
+    predict = jax.vmap(model.predict, (0, 0, 0))
+    o = jnp.broadcast_to(obs, (s, D))
+    ret = jnp.zeros(s)
+    for t in range(h):
+        key, k_step = jax.random.split(key)
+        k_noise, k_perm = jax.random.split(k_step)
+        perm = fixed if method == "tsinf" else jax.random.permutation(k_perm, s)
+        group_of_slot = jnp.argsort(perm) // m  # slot perm[j] is computed by group j // m
+        slot_params = jax.tree.map(lambda x: x[group_of_slot], params)
+        a = jnp.repeat(actions[:, t], particles, 0)
+        z = jax.random.normal(k_noise, (particles, D))[jnp.arange(s) % particles]
+        pred = predict(slot_params, o, a)
+        o2 = pred.mean + jnp.sqrt(pred.var) * z
+        ret = ret + jax.vmap(reward_fn)(o, a, o2)
+        o = o2
+    return ret.reshape(n, particles).mean(1)
+
+
+@pytest.mark.parametrize("method", ["tsinf", "ts1"])
+def test_sampled_rollout_matches_a_slot_by_slot_reference(method):
+    """The scan keeps TS-inf's rows in member-group order (and draws every step's noise before
+    the loop); the returns are those of every slot stepped on its own, in slot order."""
+    model, params = gaussian()
+    obs, actions = inputs()
+    key = jax.random.PRNGKey(3)
+    ref = slot_order_reference(model, params, key, obs, actions, 4, method)
+    got = prop(model, params, key, obs, actions, reward_fn=reward_fn, method=method, particles=4)
+    # float32 sums of six rewards of order one: agreement to rounding
+    np.testing.assert_allclose(got.returns, ref, rtol=1e-5, atol=1e-5)
+    assert np.ptp(np.asarray(ref)) > 1e-2  # candidates differ, so a mix-up would show
+
+
 def test_model_objective_is_propagate():
     model, params = gaussian()
     obs, actions = inputs()

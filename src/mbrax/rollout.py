@@ -186,37 +186,37 @@ def propagate(
     # Trajectory sampling works on S = N * P slots, slot i = (candidate i // P, particle i % P).
     # An assignment is a permutation ``perm[S]``: group g (member members[g]) computes the
     # slots perm[g * M : (g + 1) * M], M = S / K, so every member computes the same number of
-    # states and a step stays one batched matmul per layer.
+    # states and a step stays one batched matmul per layer. With an assignment fixed for the
+    # horizon (tsinf, all) the scan keeps its rows in group order (row r is slot perm[r]) and
+    # only the returns go back to slot order at the end: nothing is gathered inside the loop.
     s = n * particles
     m = s // k
-    # stratified: particle p of every candidate goes to group p % K
-    stratified = None
-    if method != "mean":
-        slots = jnp.arange(s).reshape(n, particles // k, k)
-        stratified = jnp.moveaxis(slots, 2, 0).reshape(-1)
+    d = obs.shape[-1]
+    group = lambda x: x.reshape(k, m, *x.shape[1:])
+    fixed_perm = None  # the assignment kept for the whole horizon (tsinf, all)
+    if method in ("tsinf", "all"):
+        if assignment == "random":
+            key, k_assign = jax.random.split(key)
+            fixed_perm = jax.random.permutation(k_assign, s)
+        else:  # particle p of every candidate goes to group p % K
+            slots = jnp.arange(s).reshape(n, particles // k, k)
+            fixed_perm = jnp.moveaxis(slots, 2, 0).reshape(-1)
 
-    def ts_step(o, a_s, key):
-        """One step of every slot: o [S, D], a_s [S, A] -> next obs, reward head, term head."""
-        k_noise, k_perm = jax.random.split(key)
-        if method == "ts1":
-            perm = jax.random.permutation(k_perm, s)
-        else:
-            perm = fixed_perm
-        # aleatoric noise per particle and step, common to all candidates
-        z = jax.random.normal(k_noise, (particles, o.shape[-1]), o.dtype)
-        gather = lambda x: x.reshape(k, m, *x.shape[1:])
-        o_g = gather(o[perm])
-        a_g = gather(a_s[perm])
-        z_g = gather(z[perm % particles])
-        outs = groups_step(o_g, a_g, z_g)
-        inv = jnp.argsort(perm) if method == "ts1" else fixed_inv
+    def ts_step(o, a_s, z, k_perm):
+        """One step of every row: o [S, D], a_s [S, A], the step's noise z (rows [S, D] for a
+        fixed assignment, else per particle [P, D]) -> next obs, reward head, term head."""
+        if fixed_perm is not None:
+            outs = groups_step(group(o), group(a_s), group(z))
+            return jax.tree.map(lambda x: x.reshape(s, *x.shape[2:]), outs)  # row order
+        perm = jax.random.permutation(k_perm, s)  # ts1: a new assignment every step
+        outs = groups_step(group(o[perm]), group(a_s[perm]), group(z[perm % particles]))
+        inv = jnp.argsort(perm)
         return jax.tree.map(lambda x: x.reshape(s, *x.shape[2:])[inv], outs)  # slot order
 
     def scan_step(carry, xs):
-        o, alive, ret, viol, key, disc, _ = carry  # o [S, D] (or [N, D] for mean)
-        a_t = xs  # [N, A]
-        key, k_step = jax.random.split(key)
-        a_use = a_t if method == "mean" else jnp.repeat(a_t, particles, axis=0)
+        o, alive, ret, viol, disc, _ = carry  # o [S, D] (or [N, D] for mean)
+        a_t, z_t, k_perm = xs  # a_t [N, A] (mean, ts1) or [S, A] in row order (tsinf, all)
+        a_use = a_t if method == "mean" or fixed_perm is not None else jnp.repeat(a_t, particles, 0)
         if policy is not None:  # a_t is noise; every row acts on its own state
             a_use = jax.vmap(policy, (None, 0, 0))(policy_params, o, a_use)
         if method == "mean":
@@ -226,36 +226,41 @@ def propagate(
             o_next = outs.mean.mean(0)
             rew_head, term_head = outs.reward.mean(0), outs.term_logit.mean(0)
         else:
-            o_next, rew_head, term_head = ts_step(o, a_use, k_step)
+            o_next, rew_head, term_head = ts_step(o, a_use, z_t, k_perm)
         r, done, v = jax.vmap(step_terms)(o, a_use, o_next, rew_head, term_head)
         r, alive_next = _alive_reward(r, done, alive)
         last = (o, a_use, alive, ret, disc)  # what a Q at the last step needs
-        carry = (o_next, alive_next, ret + disc * r, viol + v * alive, key, disc * discount, last)
+        carry = (o_next, alive_next, ret + disc * r, viol + v * alive, disc * discount, last)
         return carry, (o_next, a_use)
 
-    # the assignment kept for the whole horizon (tsinf, all); ts1 draws one per step
-    fixed_perm = fixed_inv = None
-    if method in ("tsinf", "all"):
-        if assignment == "random":
-            key, k_assign = jax.random.split(key)
-            fixed_perm = jax.random.permutation(k_assign, s)
-        else:
-            fixed_perm = stratified
-        fixed_inv = jnp.argsort(fixed_perm)
     rows = n if method == "mean" else s
-    o0 = jnp.broadcast_to(obs, (rows, obs.shape[-1]))
+    o0 = jnp.broadcast_to(obs, (rows, d))
     a0 = jnp.zeros((rows, actions.shape[-1]), actions.dtype)
     if policy is not None:
         a0 = jax.vmap(policy, (None, 0, 0))(policy_params, o0, a0)
     last0 = (o0, a0, jnp.ones(rows), jnp.zeros(rows), jnp.ones(rows))
-    init = (o0, jnp.ones(rows), jnp.zeros(rows), jnp.zeros(rows), key, jnp.ones(rows), last0)
-    (o_h, alive_h, ret, viol, _, disc_h, last), (traj, acts) = jax.lax.scan(
-        scan_step, init, jnp.swapaxes(actions, 0, 1)
-    )
+    init = (o0, jnp.ones(rows), jnp.zeros(rows), jnp.zeros(rows), jnp.ones(rows), last0)
+    # Every step's keys drawn before the loop, one split chain as a step would split them, and
+    # all the aleatoric noise in one draw: random numbers inside the loop body cost more than
+    # the rest of a small model's step (the normal's inverse error function was fused into the
+    # noise's gather, once per row instead of once per particle).
+    k_noise, k_perm = _step_keys(key, h)
+    z = jax.vmap(lambda kk: jax.random.normal(kk, (particles, d), o0.dtype))(k_noise)  # [H, P, D]
+    xs_a = jnp.swapaxes(actions, 0, 1)  # [H, N, A]
+    if fixed_perm is not None:  # every row's own actions and noise, once for the horizon
+        xs_a = xs_a[:, fixed_perm // particles]  # [H, S, A]
+        z = z[:, fixed_perm % particles]  # [H, S, D]
+    xs = (xs_a, z if sample else jnp.zeros((*z.shape[:2], 0), z.dtype), k_perm)
+    (o_h, alive_h, ret, viol, disc_h, last), (traj, acts) = jax.lax.scan(scan_step, init, xs)
     if terminal_value is not None:
         ret = ret + close_return(
             terminal_value, value_params, value_kind, (o_h, alive_h, ret, disc_h), last
         )
+    if fixed_perm is not None:  # rows back to slot order
+        inv = jnp.argsort(fixed_perm)
+        ret, viol = ret[inv], viol[inv]
+        if return_obs:
+            o0, traj, acts = o0[inv], traj[:, inv], acts[:, inv]
     p_out = 1 if method == "mean" else particles
     returns = ret.reshape(n, p_out).mean(1)
     violations = viol.reshape(n, p_out).mean(1)
@@ -265,6 +270,18 @@ def propagate(
         traj_obs = jnp.moveaxis(traj_obs.reshape(h + 1, n, p_out, -1), 0, 2)  # [N, P, H+1, D]
         acts = jnp.moveaxis(acts.reshape(h, n, p_out, -1), 0, 2)  # [N, P, H, A]
     return Rollout(returns, violations, traj_obs, acts if return_obs else None)
+
+
+def _step_keys(key: PRNGKey, horizon: int) -> tuple[Array, Array]:
+    """The keys of every step of a rollout, ``(noise[H], assignment[H])``: step t splits the
+    running key into the next running key and its own, and its own into the two."""
+
+    def body(key, _):
+        key, k_step = jax.random.split(key)
+        k_noise, k_perm = jax.random.split(k_step)
+        return key, (k_noise, k_perm)
+
+    return jax.lax.scan(body, key, None, length=horizon)[1]
 
 
 def check_value(value_kind: str, discount: float) -> None:

@@ -2,6 +2,7 @@
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -73,6 +74,31 @@ def test_ensemble_is_one_pytree_with_member_axis():
     sample = jax.jit(lambda p, o, a, k: model.predict(member(p, 0), o, a, key=k).mean)
     s = sample(params, jnp.ones(3), jnp.ones(2), jax.random.PRNGKey(1))
     assert not np.allclose(s, mean[0])
+
+
+def test_gaussian_variance_is_the_soft_bounded_log_variance():
+    """``var`` (what sampling reads) is ``out_std**2 exp(logvar_norm)`` (what the losses
+    read): PETS's soft bounds in closed form, from far below to far above them."""
+    model = make_model(ModelConfig(kind="gaussian", members=2, hidden=(8,)), 3, 1)
+    p = member(model.init(jax.random.PRNGKey(0)), 0)
+    p = p.replace(max_logvar=jnp.array([0.5, -1.0, 2.0]), min_logvar=jnp.array([-10.0, -6.0, -3.0]),
+                  out_norm=p.out_norm._replace(std=jnp.array([0.5, 1.0, 3.0])))  # fmt: skip
+
+    @jax.jit
+    def both(r):  # the raw log-variance output set to r: last layer's weights 0, bias r
+        last = p.net.layers[-1]
+        bias = jnp.concatenate([jnp.zeros(3), jnp.full(3, r)])
+        q = eqx.tree_at(lambda q: (q.net.layers[-1].weight, q.net.layers[-1].bias), p,
+                        (jnp.zeros_like(last.weight), bias))  # fmt: skip
+        out = model.forward(q, jnp.zeros(3), jnp.zeros(1))
+        return out.var, q.out_norm.std**2 * jnp.exp(out.logvar_norm)
+
+    var, ref = jax.vmap(both)(jnp.linspace(-30.0, 30.0, 121))
+    # float32: a few ulp of relative error from the exp and the logistic
+    np.testing.assert_allclose(var, ref, rtol=1e-5)
+    scaled = np.asarray(var / p.out_norm.std**2)
+    assert np.all(scaled >= np.exp(p.min_logvar) * (1 - 1e-6))  # the bounds hold
+    assert np.all(scaled <= (np.exp(p.max_logvar) + np.exp(p.min_logvar)) * (1 + 1e-6))
 
 
 def test_deterministic_mlp_fits_a_smooth_map():

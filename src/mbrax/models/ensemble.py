@@ -178,10 +178,18 @@ def make_model(config: ModelConfig, obs_dim: int, act_dim: int) -> DynamicsModel
         if gaussian:
             lv = p.max_logvar - jax.nn.softplus(p.max_logvar - raw[g : 2 * g])
             lv = p.min_logvar + jax.nn.softplus(lv - p.min_logvar)
+            # exp(lv) in closed form, without the two softplus (each an exp and a log1p, which
+            # cost a small model's rollout more than a hidden layer): exp(min + softplus(u))
+            # = e^min + e^u and exp(max - softplus(max - raw)) = e^max sigmoid(raw - max).
+            # The losses read lv; sampling reads var, so each computes only its own.
+            var_norm = jnp.exp(p.min_logvar) + jnp.exp(p.max_logvar) * jax.nn.sigmoid(
+                raw[g : 2 * g] - p.max_logvar
+            )
         else:
             lv = jax.lax.stop_gradient(p.noise_logvar)
+            var_norm = jnp.exp(lv)
         delta = out_norm.mean + out_norm.std * mu
-        var = out_norm.std**2 * jnp.exp(lv)
+        var = out_norm.std**2 * var_norm
         if config.learn_reward:
             reward, reward_var = delta[obs_dim], var[obs_dim]
         else:

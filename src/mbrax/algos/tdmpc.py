@@ -45,6 +45,9 @@ seed episodes G times their agent steps, then one episode of the planner (one co
 ``lax.scan``, :func:`mbrax.acting.episode`). Everything that changes is :class:`TDMPCState`,
 one pytree value (checkpointed by key path); the networks are arguments of the compiled
 functions, so nothing recompiles after the first call of each.
+
+The networks and the two-hot bins are in :mod:`mbrax.algos.tdmpc_nets`, the planner, its actor
+and the episodes in :mod:`mbrax.algos.tdmpc_plan` (:class:`LatentPlanning`, mixed in here).
 """
 
 from __future__ import annotations
@@ -62,117 +65,12 @@ import optax
 
 from mbrax import acting
 from mbrax.algos.tdmpc_config import PAPER, TDMPCConfig, discount_for
+from mbrax.algos.tdmpc_nets import Bins, Net, WorldNets, init_nets, make_net, simnorm
+from mbrax.algos.tdmpc_plan import LatentPlanning
 from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_grow, buffer_init, sequence_starts
-from mbrax.models.latent.networks import symexp, symlog
 from mbrax.tasks.base import Task
 from mbrax.tasks.repeat import action_repeat
 from mbrax.types import Array, PRNGKey, Transition
-
-# -- networks -------------------------------------------------------------------------------
-
-
-def simnorm(x: Array, group: int) -> Array:
-    """SimNorm: a softmax over each consecutive group of ``group`` entries of the last axis."""
-    g = x.reshape(*x.shape[:-1], x.shape[-1] // group, group)
-    return jax.nn.softmax(g, axis=-1).reshape(x.shape)
-
-
-def mish(x: Array) -> Array:
-    return x * jnp.tanh(jax.nn.softplus(x))
-
-
-class Net(eqx.Module):
-    """Hidden layers of linear, LayerNorm, Mish, then a linear output (SimNorm'd after a
-    LayerNorm when ``out_norm`` holds one); dropout after the first hidden layer's linear map
-    when called with a key."""
-
-    hidden: tuple[eqx.nn.Linear, ...]
-    norms: tuple[eqx.nn.LayerNorm, ...]
-    out: eqx.nn.Linear
-    out_norm: tuple[eqx.nn.LayerNorm, ...]  # () or (LayerNorm,): then SimNorm
-    simnorm: int = eqx.field(static=True)
-    dropout: float = eqx.field(static=True)
-
-    def __call__(self, x: Array, key: PRNGKey | None = None) -> Array:
-        for i, (lin, ln) in enumerate(zip(self.hidden, self.norms, strict=True)):
-            x = lin(x)
-            if i == 0 and self.dropout > 0 and key is not None:
-                keep = jax.random.bernoulli(key, 1.0 - self.dropout, x.shape)
-                x = jnp.where(keep, x / (1.0 - self.dropout), 0.0)
-            x = mish(ln(x))
-        x = self.out(x)
-        if self.out_norm:
-            x = simnorm(self.out_norm[0](x), self.simnorm)
-        return x
-
-
-def make_net(key: PRNGKey, sizes, *, simnorm_group: int = 0, dropout: float = 0.0,
-             zero_out: bool = False) -> Net:  # fmt: skip
-    """A :class:`Net` of layer sizes ``sizes`` (input first, output last)."""
-    keys = jax.random.split(key, len(sizes) - 1)
-    lin = [eqx.nn.Linear(i, o, key=k, dtype=jnp.float32)
-           for k, i, o in zip(keys, sizes[:-1], sizes[1:], strict=True)]  # fmt: skip
-    out = lin[-1]
-    if zero_out:
-        out = eqx.tree_at(lambda m: (m.weight, m.bias), out,
-                          (jnp.zeros_like(out.weight), jnp.zeros_like(out.bias)))  # fmt: skip
-    norms = tuple(eqx.nn.LayerNorm(o) for o in sizes[1:-1])
-    out_norm = (eqx.nn.LayerNorm(sizes[-1]),) if simnorm_group else ()
-    return Net(tuple(lin[:-1]), norms, out, out_norm, simnorm_group, float(dropout))
-
-
-class WorldNets(eqx.Module):
-    """The model: encoder, latent dynamics, reward head and the Q ensemble (a member axis on
-    every leaf of ``qs``)."""
-
-    encoder: Net  # s[D] -> z[L]
-    dynamics: Net  # [z, a][L + A] -> z'[L]
-    reward: Net  # [z, a] -> logits[bins]
-    qs: Net  # [z, a] -> logits[bins], member axis [num_q]
-
-
-def init_nets(key: PRNGKey, obs_dim: int, act_dim: int, cfg: TDMPCConfig):
-    """``(world, pi)``: the model and the policy prior (``z -> [mu[A], log_std[A]]``)."""
-    k_e, k_d, k_r, k_q, k_p = jax.random.split(key, 5)
-    L, h = cfg.latent, cfg.hidden
-    enc = make_net(k_e, (obs_dim, cfg.enc_hidden, L), simnorm_group=cfg.simnorm)
-    dyn = make_net(k_d, (L + act_dim, h, h, L), simnorm_group=cfg.simnorm)
-    rew = make_net(k_r, (L + act_dim, h, h, cfg.bins), zero_out=True)
-    qs = eqx.filter_vmap(lambda k: make_net(k, (L + act_dim, h, h, cfg.bins),
-                                            dropout=cfg.q_dropout, zero_out=True))(
-        jax.random.split(k_q, cfg.num_q))  # fmt: skip
-    pi = make_net(k_p, (L, h, h, 2 * act_dim))
-    return WorldNets(enc, dyn, rew, qs), pi
-
-
-# -- two-hot regression -----------------------------------------------------------------------
-
-
-class Bins(NamedTuple):
-    vmin: float
-    vmax: float
-    n: int
-
-    @property
-    def centres(self) -> Array:
-        return jnp.linspace(self.vmin, self.vmax, self.n)
-
-    def two_hot(self, y: Array) -> Array:
-        """``[..., n]``: the weights on the two bins around ``symlog(y)`` that average to it."""
-        delta = (self.vmax - self.vmin) / (self.n - 1)
-        pos = (jnp.clip(symlog(y), self.vmin, self.vmax) - self.vmin) / delta
-        i = jnp.clip(jnp.floor(pos), 0, self.n - 2)
-        w = (pos - i)[..., None]
-        i = i.astype(jnp.int32)
-        return jax.nn.one_hot(i, self.n) * (1.0 - w) + jax.nn.one_hot(i + 1, self.n) * w
-
-    def value(self, logits: Array) -> Array:
-        """The distribution's mean in symlog space, mapped back."""
-        return symexp(jnp.sum(jax.nn.softmax(logits, axis=-1) * self.centres, axis=-1))
-
-    def ce(self, logits: Array, y: Array) -> Array:
-        return -jnp.sum(self.two_hot(y) * jax.nn.log_softmax(logits, axis=-1), axis=-1)
-
 
 # -- the agent's state ------------------------------------------------------------------------
 
@@ -202,7 +100,7 @@ LOSSES = ("loss", "consistency", "reward_loss", "value_loss", "pi_loss", "pi_ent
           "grad_norm")  # fmt: skip
 
 
-class TDMPC:
+class TDMPC(LatentPlanning):
     """A TD-MPC2-style run on one continuous-action task (pure-JAX, or Python-stepped);
     :meth:`iterate` is the loop, ``self.state`` the state between iterations."""
 
@@ -326,165 +224,6 @@ class TDMPC:
         log_prob = jnp.sum(-0.5 * eps**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
         log_prob = log_prob - jnp.sum(jnp.log(jnp.maximum(1.0 - a**2, 0.0) + 1e-6), axis=-1)
         return a, log_prob
-
-    # -- planning ------------------------------------------------------------------------------
-
-    def trajectory_value(self, world: WorldNets, pi: Net, z: Array, actions: Array,
-                         key: PRNGKey) -> Array:  # fmt: skip
-        """``[N]``: ``sum_(t<H) gamma^t R(z_t, a_t) + gamma^H Q(z_H, pi(z_H))`` of every
-        sequence ``actions[N, H, A]`` from ``z[L]`` through the latent dynamics."""
-        n = actions.shape[0]
-
-        def step(carry, a):
-            zz, ret, disc = carry
-            ret = ret + disc * self.reward(world, zz, a)
-            return (self.next(world, zz, a), ret, disc * self.gamma), None
-
-        carry = (jnp.broadcast_to(z, (n, z.shape[-1])), jnp.zeros(n), jnp.ones(()))
-        (z_h, ret, disc), _ = jax.lax.scan(step, carry, jnp.swapaxes(actions, 0, 1))
-        k_pi, k_q = jax.random.split(key)
-        a_h, _ = self.pi_sample(pi, z_h, k_pi)
-        return ret + disc * self.q_value(world.qs, z_h, a_h, k_q, "avg")
-
-    def policy_rollout(self, world: WorldNets, pi: Net, z: Array, key: PRNGKey, n: int) -> Array:
-        """``[n, H, A]``: the policy's draws along ``n`` latent rollouts from ``z[L]``."""
-
-        def step(zz, k):
-            a, _ = self.pi_sample(pi, zz, k)
-            return self.next(world, zz, a), a
-
-        zs = jnp.broadcast_to(z, (n, z.shape[-1]))
-        _, acts = jax.lax.scan(step, zs, jax.random.split(key, self.cfg.horizon))
-        return jnp.swapaxes(acts, 0, 1)
-
-    def plan(self, world: WorldNets, pi: Net, key: PRNGKey, obs: Array, mean: Array,
-             explore: Array) -> tuple[Array, Array, dict]:  # fmt: skip
-        """One MPPI call at ``obs``: ``(action[A] in [-1, 1], the next warm start[H, A], info)``
-        with ``mean`` the warm start; ``explore`` (0 or 1) scales the exploration noise. The
-        info holds the executed elite sequence ``plan[H, A]``, its ``value`` and the first
-        step's ``std``."""
-        cfg = self.cfg
-        H, A, N, P, K = cfg.horizon, self.A, cfg.samples, cfg.policy_trajs, cfg.elites
-        k_pi, k_it, k_sel, k_ex = jax.random.split(key, 4)
-        z = self.encode(world, obs)
-        pi_actions = (self.policy_rollout(world, pi, z, k_pi, P) if P
-                      else jnp.zeros((0, H, A), jnp.float32))  # fmt: skip
-
-        def iteration(carry, k):
-            mean, std, _, _, _ = carry
-            k_n, k_v = jax.random.split(k)
-            noise = jax.random.normal(k_n, (N, H, A), jnp.float32)
-            samples = jnp.clip(mean + std * noise, -1.0, 1.0)
-            acts = jnp.concatenate([pi_actions, samples], axis=0)
-            values = jnp.nan_to_num(self.trajectory_value(world, pi, z, acts, k_v), nan=0.0)
-            e_val, e_idx = jax.lax.top_k(values, K)
-            e_act = acts[e_idx]
-            score = jnp.exp(cfg.temperature * (e_val - jnp.max(e_val)))
-            score = score / jnp.sum(score)
-            mean = jnp.einsum("k,kha->ha", score, e_act)
-            var = jnp.einsum("k,kha->ha", score, (e_act - mean) ** 2)
-            std = jnp.clip(jnp.sqrt(var), cfg.min_std, cfg.max_std)
-            return (mean, std, e_act, e_val, score), None
-
-        init = (jnp.asarray(mean, jnp.float32), jnp.full((H, A), cfg.max_std, jnp.float32),
-                jnp.zeros((K, H, A)), jnp.zeros(K), jnp.full(K, 1.0 / K))  # fmt: skip
-        (mean, std, e_act, e_val, score), _ = jax.lax.scan(
-            iteration, init, jax.random.split(k_it, cfg.iterations)
-        )
-        i = jax.random.categorical(k_sel, jnp.log(score))
-        seq = e_act[i]
-        a = seq[0] + explore * std[0] * jax.random.normal(k_ex, (A,), jnp.float32)
-        warm = jnp.concatenate([mean[1:], jnp.zeros((1, A))], axis=0)
-        return jnp.clip(a, -1.0, 1.0), warm, {"plan": seq, "value": e_val[i], "std": std[0]}
-
-    def actor(self, world: WorldNets, pi: Net, explore) -> acting.Actor:
-        """The planner as an actor; its state is the warm start, its extras the plan's value."""
-        cfg = self.cfg
-
-        def init(key, obs):
-            return jnp.zeros((cfg.horizon, self.A), jnp.float32)
-
-        def act(mean, key, obs, task_state):
-            a, warm, info = self.plan(world, pi, key, obs, mean, explore)
-            return self.mid + self.half * a, warm, info["value"]
-
-        return acting.Actor(init, act)
-
-    def episode_fn(self, kind: str) -> Callable:
-        """A compiled episode: ``random`` ``(key, episode_id) -> Episode``; ``plan``
-        ``(world, pi, key, episode_id, explore) -> Episode``; ``eval`` ``(world, pi, keys[E])
-        -> returns[E]`` (the planner without exploration noise)."""
-        if kind not in self._compiled:
-            task = self.task
-            if kind == "random":
-                uni = acting.uniform_actor(self.spec.act_low, self.spec.act_high)
-                fn = jax.jit(lambda key, eid: acting.episode(task, uni, key, episode_id=eid))
-            elif kind == "plan":
-
-                @jax.jit
-                def fn(world, pi, key, eid, explore):
-                    return acting.episode(task, self.actor(world, pi, explore), key,
-                                          episode_id=eid)  # fmt: skip
-            else:
-
-                @jax.jit
-                def fn(world, pi, keys):
-                    one = lambda k: acting.episode(task, self.actor(world, pi, 0.0), k,
-                                                   episode_id=-1).ret  # fmt: skip
-                    return jax.vmap(one)(keys)
-
-            self._compiled[kind] = fn
-        return self._compiled[kind]
-
-    def env_episode(self, world: WorldNets, pi: Net, key: PRNGKey, episode_id: int,
-                    explore: float, random: bool = False):  # fmt: skip
-        """One episode of a Python-stepped task: ``(transitions (numpy), the plans' values,
-        env steps)``, the planner (one jitted call a step, its warm start carried) or uniform
-        actions (``random``), each action held for ``action_repeat`` of the environment's steps
-        (their rewards summed, cut short by a termination or the time limit)."""
-        if "env_plan" not in self._compiled:
-
-            def one(world, pi, key, obs, mean, explore):
-                a, warm, info = self.plan(world, pi, key, obs, mean, explore)
-                return self.mid + self.half * a, warm, info["value"]
-
-            self._compiled["env_plan"] = jax.jit(one)
-        plan, env, spec = self._compiled["env_plan"], self.env, self.spec
-        k_reset, k_rand, key = jax.random.split(key, 3)
-        rng = np.random.default_rng(int(jax.random.randint(k_rand, (), 0, 2**31 - 1)))
-        low, high = np.asarray(spec.act_low, np.float32), np.asarray(spec.act_high, np.float32)
-        obs = np.asarray(env.reset(int(jax.random.randint(k_reset, (), 0, 2**31 - 1))),
-                         np.float32)  # fmt: skip
-        mean = jnp.zeros((self.cfg.horizon, self.A), jnp.float32)
-        rows, values, real = [], [], 0
-        explore = jnp.float32(explore)
-        for _ in range(spec.episode_len):
-            key, k = jax.random.split(key)
-            if random:
-                action, value = rng.uniform(low, high).astype(np.float32), np.nan
-            else:
-                a, mean, value = plan(world, pi, k, jnp.asarray(obs), mean, explore)
-                a, value = jax.device_get((a, value))  # one transfer for the step's results
-                action, value = np.asarray(a, np.float32), float(value)
-            reward, term, trunc = 0.0, False, False
-            for _ in range(self.cfg.action_repeat):
-                obs2, r, term, trunc = env.step(action)
-                reward, real = reward + float(r), real + 1
-                if term or trunc:
-                    break
-            obs2 = np.asarray(obs2, np.float32)
-            rows.append((obs, action, reward, obs2, bool(term), bool(trunc)))
-            values.append(value)
-            obs = obs2
-            if term or trunc:
-                break
-        col = lambda i, dtype: np.asarray([r[i] for r in rows], dtype)  # noqa: E731
-        n = len(rows)
-        trs = Transition(col(0, np.float32).reshape(n, -1), col(1, np.float32).reshape(n, -1),
-                         col(2, np.float32), col(3, np.float32).reshape(n, -1), col(4, bool),
-                         col(5, bool) | (np.arange(n) == n - 1),
-                         np.full((n,), int(episode_id), np.int32))  # fmt: skip
-        return trs, np.asarray(values, np.float32), real
 
     # -- learning ------------------------------------------------------------------------------
 
@@ -646,17 +385,5 @@ class TDMPC:
         return state, row
 
 
-__all__ = [
-    "LOSSES",
-    "PAPER",
-    "Bins",
-    "Net",
-    "TDMPC",
-    "TDMPCConfig",
-    "TDMPCState",
-    "WorldNets",
-    "capacity_episodes",
-    "init_nets",
-    "make_net",
-    "simnorm",
-]
+__all__ = ["LOSSES", "PAPER", "Bins", "Net", "TDMPC", "TDMPCConfig", "TDMPCState", "WorldNets",
+           "capacity_episodes", "init_nets", "make_net", "simnorm"]  # fmt: skip

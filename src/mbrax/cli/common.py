@@ -1,5 +1,6 @@
 """What every command shares: the one-line user error, tyro parsing (with the config
-dataclasses as nested flags), the progress bar."""
+dataclasses as nested flags), the progress bar, and the run directory and loop of the stepped
+`train` commands (:func:`open_run`, :func:`run_stepped`)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import io
 import itertools
 import re
 import sys
+import time
 import typing
 from typing import Annotated, Literal
 
@@ -207,3 +209,37 @@ def print_stepped_summary(out, rows: list[dict], seconds: float) -> None:
     for name in ("config.json", "metrics.csv", "learning_curve.png", "checkpoint.npz"):
         if (out / name).exists():
             print(f"  {out / name}")
+
+
+def run_stepped(iterate, state, recorder, *, done: int, total: int, quiet: bool, label: str,
+                title: str, bar_total: int, bar_done: int, loss_key: str, loss_name: str,
+                unit: str = "env steps", digits: int = 4, per_iteration: bool = False):  # fmt: skip
+    """The loop of a stepped `train` command after :func:`open_run`: iterations ``done`` to
+    ``total`` through the runner (``recorder`` holds the rows so far; the wall time goes on from
+    the last one's), a progress bar of ``bar_total`` (env steps by each row's ``env_steps``, or
+    one a row with ``per_iteration``) showing the return and ``row[loss_key]``, then the learning
+    curve (``title``) and the summary lines. Returns the last state."""
+    from mbrax.runs.rundir import plot_learning_curve
+    from mbrax.runs.runner import run_iterations
+
+    rows = recorder.rows
+    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
+    progress = _progress(quiet, unit=unit, loss_name=loss_name)
+    with progress:
+        bar = progress.add_task(label, total=bar_total, completed=bar_done, ret="-", loss="-")
+
+        def on_row(row: dict) -> None:
+            loss = row[loss_key]
+            where = {"advance": 1} if per_iteration else {"completed": row["env_steps"]}
+            progress.update(bar, **where, ret=f"{row['return']:.1f}",
+                            loss="-" if loss != loss else f"{loss:.{digits}f}")  # fmt: skip
+
+        wall = lambda: time.perf_counter() - t_start  # noqa: E731
+        try:
+            state = run_iterations(iterate, state, done=done, total=total, recorder=recorder,
+                                   on_row=on_row, wall=wall)  # fmt: skip
+        finally:
+            recorder.close()
+    plot_learning_curve(recorder.out, title)
+    print_stepped_summary(recorder.out, recorder.rows, time.perf_counter() - t_start)
+    return state

@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -27,7 +26,12 @@ import tyro
 from tyro.constructors import ConstructorRegistry
 
 from mbrax.algos.finetune import FINETUNE_SAC, FinetuneConfig
-from mbrax.cli.common import UsageError, _progress, config_registry, open_run, print_stepped_summary
+from mbrax.cli.common import (
+    UsageError,
+    config_registry,
+    open_run,
+    run_stepped,
+)
 from mbrax.cli.sac import (
     EVAL_EPISODES,
     RunState,
@@ -180,8 +184,7 @@ def train_finetune(args: FinetuneArgs) -> Path:
     from mbrax import tasks
     from mbrax.algos.finetune import FinetuneSAC
     from mbrax.policies.imitation import student_init
-    from mbrax.runs.rundir import plot_learning_curve, to_jsonable
-    from mbrax.runs.runner import run_iterations
+    from mbrax.runs.rundir import to_jsonable
 
     resume_dir, quiet = args.resume, args.quiet
     student = None
@@ -236,29 +239,14 @@ def train_finetune(args: FinetuneArgs) -> Path:
                            recorder=recorder)  # fmt: skip
     done = len(rows)
     total = done + len(eval_points(int(run.sac.env_steps), steps, args.eval_every))
-    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
     if not rows and not quiet and info.get("return") is not None:
         print(f"the student of {info['run']} returned {info['return']:.1f} at its last "
               "evaluation")  # fmt: skip
-    progress = _progress(quiet, unit="env steps", loss_name="critic loss")
-    with progress:
-        bar = progress.add_task(f"finetune on {info['task']}", total=steps,
-                                completed=int(run.sac.env_steps), ret="-", loss="-")  # fmt: skip
-
-        def on_row(row: dict) -> None:
-            loss = row["critic_loss"]
-            progress.update(bar, completed=row["env_steps"], ret=f"{row['return']:.1f}",
-                            loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
-
-        try:
-            run_iterations(iterate, run, done=done, total=total, recorder=recorder,
-                           on_row=on_row, wall=lambda: time.perf_counter() - t_start)  # fmt: skip
-        finally:
-            recorder.close()
-    rows = recorder.rows
-    plot_learning_curve(out, f"finetune (sac from a distilled student) on {info['task']}, seed "
-                             f"{args.seed}")  # fmt: skip
-    print_stepped_summary(out, rows, time.perf_counter() - t_start)
+    run_stepped(iterate, run, recorder, done=done, total=total, quiet=quiet,
+                label=f"finetune on {info['task']}", bar_total=steps,
+                bar_done=int(run.sac.env_steps), loss_key="critic_loss", loss_name="critic loss",
+                title=f"finetune (sac from a distilled student) on {info['task']}, seed "
+                      f"{args.seed}")  # fmt: skip
     return out
 
 

@@ -31,7 +31,12 @@ from tyro.constructors import ConstructorRegistry
 
 from mbrax.algos.dreamer_config import DreamerConfig
 from mbrax.algos.planet_config import PlaNetConfig
-from mbrax.cli.common import UsageError, _progress, config_registry, open_run, print_stepped_summary
+from mbrax.cli.common import (
+    UsageError,
+    config_registry,
+    open_run,
+    run_stepped,
+)
 from mbrax.planners.config import PlannerConfig
 
 DEFAULT_STEPS = 12_000
@@ -156,8 +161,8 @@ def _identity(resolved: dict) -> dict:
 def train_latent(args) -> Path:
     """Run one PlaNet or Dreamer experiment (``PlaNetArgs`` or ``DreamerArgs``; or continue
     one with ``--resume``); returns the run directory."""
-    from mbrax.runs.rundir import plot_learning_curve, rewrite_metrics, to_jsonable
-    from mbrax.runs.runner import RunRecorder, run_iterations
+    from mbrax.runs.rundir import rewrite_metrics, to_jsonable
+    from mbrax.runs.runner import RunRecorder
 
     algo = _algo(args)
     resume_dir, quiet, started_with = args.resume, args.quiet, None
@@ -192,29 +197,13 @@ def train_latent(args) -> Path:
     if restored is not None:
         agent.state = restored
     recorder = RunRecorder(out, run_hash, args.task, rows)
-    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
-    progress = _progress(quiet, unit="env steps", loss_name="-ELBO")
     done = int(agent.state.episode)
-    with progress:
-        bar = progress.add_task(f"{algo} on {args.task} ({args.obs})", total=steps,
-                                completed=done * task.spec.episode_len, ret="-",
-                                loss="-")  # fmt: skip
-
-        def on_row(row: dict) -> None:
-            loss = row["nelbo"]
-            progress.update(bar, completed=row["env_steps"], ret=f"{row['return']:.1f}",
-                            loss="-" if loss != loss else f"{loss:.3f}")  # fmt: skip
-
-        try:
-            agent.state = run_iterations(agent.iterate, agent.state, done=done,
-                                         total=cfg.episodes, recorder=recorder, on_row=on_row,
-                                         wall=lambda: time.perf_counter() - t_start)  # fmt: skip
-        finally:
-            recorder.close()
-    rows = recorder.rows
-    plot_learning_curve(out, f"{algo} ({args.obs}, action repeat {cfg.action_repeat}) on "
-                             f"{args.task}, seed {args.seed}")  # fmt: skip
-    print_stepped_summary(out, rows, time.perf_counter() - t_start)
+    agent.state = run_stepped(
+        agent.iterate, agent.state, recorder, done=done, total=cfg.episodes, quiet=quiet,
+        label=f"{algo} on {args.task} ({args.obs})", bar_total=steps,
+        bar_done=done * task.spec.episode_len, loss_key="nelbo", loss_name="-ELBO", digits=3,
+        title=f"{algo} ({args.obs}, action repeat {cfg.action_repeat}) on {args.task}, seed "
+              f"{args.seed}")  # fmt: skip
     return out
 
 

@@ -12,7 +12,6 @@ uninterrupted one gives; ``--resume DIR --steps N`` extends a finished run.
 from __future__ import annotations
 
 import dataclasses
-import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -25,10 +24,9 @@ from mbrax.algos.metrpo_config import METRPOConfig
 from mbrax.cli.common import (
     UsageError,
     _parse,
-    _progress,
     config_registry,
     open_run,
-    print_stepped_summary,
+    run_stepped,
 )
 from mbrax.cli.sac import SACRecorder, _identity, stored_run_args
 from mbrax.cli.sac import _write_metrics as write_metrics
@@ -159,8 +157,7 @@ def train_metrpo(args: METRPOArgs) -> Path:
     import jax
 
     from mbrax.algos.metrpo import METRPO
-    from mbrax.runs.rundir import plot_learning_curve, to_jsonable
-    from mbrax.runs.runner import run_iterations
+    from mbrax.runs.rundir import to_jsonable
 
     resume_dir, quiet = args.resume, args.quiet
     if resume_dir is not None:
@@ -199,25 +196,12 @@ def train_metrpo(args: METRPOArgs) -> Path:
     recorder = METRPORecorder(out, run_hash, args.task, rows)
     iterate = make_iterate(metrpo, eval_key=eval_key, recorder=recorder)
     done = int(state.iterations)
-    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
-    progress = _progress(quiet, unit="outer iterations", loss_name="improve ratio")
-    with progress:
-        bar = progress.add_task(f"metrpo on {args.task}", total=total, completed=done,
-                                ret="-", loss="-")  # fmt: skip
-
-        def on_row(row: dict) -> None:
-            progress.update(bar, advance=1, ret=f"{row['return']:.1f}",
-                            loss=f"{row['improve_ratio']:.2f}")  # fmt: skip
-
-        try:
-            run_iterations(iterate, state, done=done, total=total, recorder=recorder,
-                           on_row=on_row, wall=lambda: time.perf_counter() - t_start)  # fmt: skip
-        finally:
-            recorder.close()
-    rows = recorder.rows
-    plot_learning_curve(out, f"metrpo on {args.task}, seed {args.seed} (evaluation after every "
-                             "outer iteration)")  # fmt: skip
-    print_stepped_summary(out, rows, time.perf_counter() - t_start)
+    run_stepped(iterate, state, recorder, done=done, total=total, quiet=quiet,
+                label=f"metrpo on {args.task}", bar_total=total, bar_done=done,
+                loss_key="improve_ratio", loss_name="improve ratio", unit="outer iterations",
+                digits=2, per_iteration=True,
+                title=f"metrpo on {args.task}, seed {args.seed} (evaluation after every outer "
+                      "iteration)")  # fmt: skip
     return out
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -29,7 +28,12 @@ import tyro
 from tyro.constructors import ConstructorRegistry
 
 from mbrax.algos.muzero_config import MuZeroConfig
-from mbrax.cli.common import UsageError, _progress, config_registry, open_run, print_stepped_summary
+from mbrax.cli.common import (
+    UsageError,
+    config_registry,
+    open_run,
+    run_stepped,
+)
 
 DEFAULT_TASK = "cartpole-swingup-discrete"
 DEFAULT_STEPS = 50_000
@@ -122,8 +126,8 @@ def train_muzero(args: MuZeroArgs) -> Path:
     """Run one MuZero experiment (or continue one with ``--resume``); returns the run
     directory."""
     from mbrax.algos.muzero import MuZero, replay_init
-    from mbrax.runs.rundir import plot_learning_curve, rewrite_metrics, to_jsonable
-    from mbrax.runs.runner import RunRecorder, run_iterations
+    from mbrax.runs.rundir import rewrite_metrics, to_jsonable
+    from mbrax.runs.runner import RunRecorder
 
     resume_dir, quiet, started_with = args.resume, args.quiet, None
     if resume_dir is not None:
@@ -159,28 +163,12 @@ def train_muzero(args: MuZeroArgs) -> Path:
     if restored is not None:
         mz.state = restored
     recorder = RunRecorder(out, run_hash, args.task, rows)
-    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
-    progress = _progress(quiet, unit="env steps", loss_name="loss")
-    with progress:
-        bar = progress.add_task(f"muzero on {args.task}", total=steps,
-                                completed=int(mz.state.env_steps), ret="-",
-                                loss="-")  # fmt: skip
-
-        def on_row(row: dict) -> None:
-            loss = row["loss"]
-            progress.update(bar, completed=row["env_steps"], ret=f"{row['return']:.1f}",
-                            loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
-
-        try:
-            mz.state = run_iterations(mz.iterate, mz.state, done=int(mz.state.episode),
-                                      total=cfg.episodes, recorder=recorder, on_row=on_row,
-                                      wall=lambda: time.perf_counter() - t_start)  # fmt: skip
-        finally:
-            recorder.close()
-    rows = recorder.rows
-    plot_learning_curve(out, f"muzero ({cfg.search}, {cfg.simulations} simulations) on "
-                             f"{args.task}, seed {args.seed}")  # fmt: skip
-    print_stepped_summary(out, rows, time.perf_counter() - t_start)
+    mz.state = run_stepped(
+        mz.iterate, mz.state, recorder, done=int(mz.state.episode), total=cfg.episodes,
+        quiet=quiet, label=f"muzero on {args.task}", bar_total=steps,
+        bar_done=int(mz.state.env_steps), loss_key="loss", loss_name="loss",
+        title=f"muzero ({cfg.search}, {cfg.simulations} simulations) on {args.task}, seed "
+              f"{args.seed}")  # fmt: skip
     return out
 
 

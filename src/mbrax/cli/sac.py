@@ -15,7 +15,6 @@ import dataclasses
 import io
 import json
 import math
-import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -25,7 +24,12 @@ import tyro
 from tyro.constructors import ConstructorRegistry
 
 from mbrax.acting import EnvsState
-from mbrax.cli.common import UsageError, _progress, config_registry, open_run, print_stepped_summary
+from mbrax.cli.common import (
+    UsageError,
+    config_registry,
+    open_run,
+    run_stepped,
+)
 from mbrax.policies.sac import SACConfig, SACState
 from mbrax.runs.runner import RunRecorder
 
@@ -222,8 +226,7 @@ def train_sac(args: SACArgs) -> Path:
     import jax
 
     from mbrax.policies.sac import SAC
-    from mbrax.runs.rundir import plot_learning_curve, to_jsonable
-    from mbrax.runs.runner import run_iterations
+    from mbrax.runs.rundir import to_jsonable
 
     resume_dir, quiet = args.resume, args.quiet
     if resume_dir is not None:
@@ -261,26 +264,11 @@ def train_sac(args: SACArgs) -> Path:
                            recorder=recorder)  # fmt: skip
     done = len(rows)
     total = done + len(eval_points(int(run.sac.env_steps), steps, args.eval_every))
-    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
-    progress = _progress(quiet, unit="env steps", loss_name="critic loss")
-    with progress:
-        bar = progress.add_task(f"sac on {args.task}", total=steps,
-                                completed=int(run.sac.env_steps), ret="-", loss="-")  # fmt: skip
-
-        def on_row(row: dict) -> None:
-            loss = row["critic_loss"]
-            progress.update(bar, completed=row["env_steps"], ret=f"{row['return']:.1f}",
-                            loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
-
-        try:
-            run_iterations(iterate, run, done=done, total=total, recorder=recorder,
-                           on_row=on_row, wall=lambda: time.perf_counter() - t_start)  # fmt: skip
-        finally:
-            recorder.close()
-    rows = recorder.rows
-    plot_learning_curve(out, f"sac on {args.task}, seed {args.seed} (evaluation every "
-                             f"{args.eval_every} env steps)")  # fmt: skip
-    print_stepped_summary(out, rows, time.perf_counter() - t_start)
+    run_stepped(iterate, run, recorder, done=done, total=total, quiet=quiet,
+                label=f"sac on {args.task}", bar_total=steps, bar_done=int(run.sac.env_steps),
+                loss_key="critic_loss", loss_name="critic loss",
+                title=f"sac on {args.task}, seed {args.seed} (evaluation every "
+                      f"{args.eval_every} env steps)")  # fmt: skip
     return out
 
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -35,10 +34,9 @@ from mbrax.algos.tdmpc_config import CPU, PAPER, TDMPCConfig
 from mbrax.cli.common import (
     UsageError,
     _parse,
-    _progress,
     config_registry,
     open_run,
-    print_stepped_summary,
+    run_stepped,
 )
 
 DEFAULT_TASK = "cartpole-swingup"
@@ -169,8 +167,8 @@ def train_tdmpc(args: TDMPCArgs) -> Path:
 
 def _train(args: TDMPCArgs, task, resume_dir, quiet: bool, started_with) -> Path:
     from mbrax.algos.tdmpc import TDMPC
-    from mbrax.runs.rundir import plot_learning_curve, rewrite_metrics, to_jsonable
-    from mbrax.runs.runner import RunRecorder, run_iterations
+    from mbrax.runs.rundir import rewrite_metrics, to_jsonable
+    from mbrax.runs.runner import RunRecorder
 
     spec = task.spec
     steps, cfg = _config(args, spec.episode_len)
@@ -198,29 +196,12 @@ def _train(args: TDMPCArgs, task, resume_dir, quiet: bool, started_with) -> Path
     if restored is not None:
         agent.state = restored
     recorder = RunRecorder(out, run_hash, args.task, rows)
-    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
-    progress = _progress(quiet, unit="env steps", loss_name="loss")
-    with progress:
-        bar = progress.add_task(f"tdmpc on {args.task}", total=steps,
-                                completed=int(agent.state.env_steps), ret="-",
-                                loss="-")  # fmt: skip
-
-        def on_row(row: dict) -> None:
-            loss = row["loss"]
-            progress.update(bar, completed=row["env_steps"], ret=f"{row['return']:.1f}",
-                            loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
-
-        try:
-            agent.state = run_iterations(agent.iterate, agent.state,
-                                         done=int(agent.state.episode), total=cfg.episodes,
-                                         recorder=recorder, on_row=on_row,
-                                         wall=lambda: time.perf_counter() - t_start)  # fmt: skip
-        finally:
-            recorder.close()
-    rows = recorder.rows
-    plot_learning_curve(out, f"tdmpc (latent {cfg.latent}, {cfg.samples}+{cfg.policy_trajs} "
-                             f"trajectories) on {args.task}, seed {args.seed}")  # fmt: skip
-    print_stepped_summary(out, rows, time.perf_counter() - t_start)
+    agent.state = run_stepped(
+        agent.iterate, agent.state, recorder, done=int(agent.state.episode), total=cfg.episodes,
+        quiet=quiet, label=f"tdmpc on {args.task}", bar_total=steps,
+        bar_done=int(agent.state.env_steps), loss_key="loss", loss_name="loss",
+        title=f"tdmpc (latent {cfg.latent}, {cfg.samples}+{cfg.policy_trajs} trajectories) on "
+              f"{args.task}, seed {args.seed}")  # fmt: skip
     return out
 
 

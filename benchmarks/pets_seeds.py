@@ -28,7 +28,6 @@ import os
 import shutil
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -36,45 +35,17 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _pets_short import SHORT, TASK, Loads  # noqa: E402
+from _pets_short import flags as short_flags  # noqa: E402
 from _report import ROOT, loaded, machine, update_section, write_results  # noqa: E402
 
-TASK = "cartpole-swingup"
-FIXED = {"episodes": 3, "particles": 6, "planner.population": 100, "planner.iterations": 3,
-         "planner.horizon": 15, "planner.elites": 10, "ensemble.members": 3,
-         "ensemble.hidden": [64, 64], "fitting.max_epochs": 10}  # fmt: skip
+FIXED = {"episodes": 3, **SHORT}
 TOLERANCE = 1e-5  # the first planned action, batched against single
 EPS32 = float(np.finfo(np.float32).eps)
 
 
 def flags() -> list[str]:
-    out = ["--task", TASK]
-    for k, v in FIXED.items():
-        name = "--" + k.replace("_", "-")
-        out += [name, *map(str, v)] if isinstance(v, list) else [name, str(v)]
-    return out
-
-
-class Loads:
-    """The 1-minute load average, sampled every 10 s while a phase runs."""
-
-    def __init__(self):
-        self.samples: list[float] = []
-        self._stop = threading.Event()
-
-    def __enter__(self):
-        def sample():
-            while not self._stop.wait(10):
-                self.samples.append(os.getloadavg()[0])
-
-        self.samples.append(os.getloadavg()[0])
-        self._thread = threading.Thread(target=sample, daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        self.samples.append(os.getloadavg()[0])
+    return short_flags(FIXED)
 
 
 def column(run: Path, name: str = "return") -> list[float]:

@@ -28,28 +28,21 @@ import resource
 import shutil
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _pets_short import SHORT, TASK, Loads  # noqa: E402
+from _pets_short import flags as short_flags  # noqa: E402
 from _report import ROOT, loaded, machine, update_section, write_results  # noqa: E402
 from mbrax.cli.sweep import trial_env  # noqa: E402
 
-TASK = "cartpole-swingup"
-FIXED = {"episodes": 4, "particles": 6, "planner.population": 100, "planner.iterations": 3,
-         "planner.horizon": 15, "planner.elites": 10, "ensemble.members": 3,
-         "ensemble.hidden": [64, 64], "fitting.max_epochs": 10}  # fmt: skip
+FIXED = {"episodes": 4, **SHORT}
 
 
 def flags() -> list[str]:
-    from mbrax.cli.sweep_spec import flag
-
-    out = ["--task", TASK]
-    for k, v in FIXED.items():
-        out += flag(k, v)
-    return out
+    return short_flags(FIXED)
 
 
 def spec_text(seeds: list[int]) -> str:
@@ -92,29 +85,6 @@ def parallelism(seconds: float = 4.0) -> float:
         return (children_cpu() - cpu0) / (time.perf_counter() - t0)
 
     return share(2) / share(1)
-
-
-class Loads:
-    """The 1-minute load average, sampled every 10 s while a phase runs."""
-
-    def __init__(self):
-        self.samples: list[float] = []
-        self._stop = threading.Event()
-
-    def __enter__(self):
-        def sample():
-            while not self._stop.wait(10):
-                self.samples.append(os.getloadavg()[0])
-
-        self.samples.append(os.getloadavg()[0])
-        self._thread = threading.Thread(target=sample, daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        self.samples.append(os.getloadavg()[0])
 
 
 def main() -> None:

@@ -29,6 +29,9 @@ _CACHE = (
 )
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+# the tests run on the CPU even where the CUDA plugin is installed (`make bench-gpu`): their
+# tolerances are derived for float32 on a CPU, not for TF32 matmuls on a GPU
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

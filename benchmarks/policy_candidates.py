@@ -11,12 +11,14 @@ cartpole-swingup (200 steps an episode), seeds 0 and 1, a budget sized for a sha
   100)` of MPPI's candidates follow the student behaviour-cloned on the executed actions
   (`MPQConfig.policy_share`, noise std 0.2), MPPI sampling as many fewer. The share of plans
   from the policy is MPPI's weight on the policy's candidates in its last iteration.
-- MBPO(plan): `mbrax train mbpo --preset cartpole-swingup --act plan`: iCEM (horizon 10,
-  population 100, 10 elites, 2 iterations) through MBPO's ensemble, closed by the SAC critic,
-  SAC learning as in MBPO; two random episodes, then one planned episode per 200-step chunk.
-  With `--share s`, `round(s * 100)` candidates follow the SAC actor (its own noise) through the
-  ensemble's mean. iCEM executes its best candidate: the share is the steps whose plan was one
-  of the actor's. At the end the SAC actor alone is evaluated on 10 episodes.
+- MBPO(plan), two configurations: `mbrax train mbpo --preset cartpole-swingup --act plan`
+  (`preset`: iCEM with horizon 10, population 100, 10 elites, 2 iterations, through MBPO's
+  ensemble refitted for at most 5 epochs every 200 steps, closed by the SAC critic), and
+  `fitted`, the same with horizon 25 and refits of up to 50 epochs (patience 10, as PETS's and
+  MPQ's). SAC learns as in MBPO; two random episodes, then one planned episode per 200-step
+  chunk. With `--share s`, `round(s * 100)` candidates follow the SAC actor (its own noise)
+  through the ensemble's mean. iCEM executes its best candidate: the share is the steps whose
+  plan was one of the actor's. At the end the SAC actor alone is evaluated on 10 episodes.
 
 Both variants of a seed start from the same seed. Per episode: the return and the share of plans
 from the policy. Resumable per (algorithm, variant, seed) cell: each finished cell is kept in
@@ -47,6 +49,9 @@ CELLS = Path(__file__).parent / "out" / "policy_candidates.json"
 TASK = "cartpole-swingup"
 MPQ_POPULATION, MPQ_Q_ROUNDS = 100, 2
 EVAL_EPISODES = 10
+FITTED_HORIZON = 25
+ALGOS = ("mpq", "mbpo", "mbpo-fitted")  # the cells' names: MPQ, MBPO(plan) preset, fitted
+LABELS = {"mpq": "MPQ", "mbpo": "MBPO(plan), preset", "mbpo-fitted": "MBPO(plan), fitted"}
 
 
 def mpq_cell(share: float, episodes: int, seed: int) -> dict:
@@ -64,8 +69,19 @@ def mpq_cell(share: float, episodes: int, seed: int) -> dict:
     return {"returns": returns, "policy_plans": plans, "plan_ms": ms}
 
 
-def mbpo_cell(share: float, steps: int, seed: int) -> dict:
+def mbpo_config(kind: str, share: float):
     cfg = dataclasses.replace(PRESETS[TASK], act="plan", policy_share=share)
+    if kind == "fitted":  # a longer horizon through a model refitted to convergence
+        cfg = dataclasses.replace(
+            cfg,
+            planner=dataclasses.replace(cfg.planner, horizon=FITTED_HORIZON),
+            fitting=dataclasses.replace(cfg.fitting, max_epochs=50, patience=10),
+        )
+    return cfg
+
+
+def mbpo_cell(share: float, steps: int, seed: int, kind: str) -> dict:
+    cfg = mbpo_config(kind, share)
     task = tasks.make(TASK)
     mbpo = MBPO(task, cfg)
     k_init, k_eval = jax.random.split(jax.random.PRNGKey(seed))
@@ -79,7 +95,7 @@ def mbpo_cell(share: float, steps: int, seed: int) -> dict:
         plans.append(float(m["policy_plans"]))
         if len(rewards) % per_episode == 0:
             returns.append(float(np.sum(rewards[-per_episode:])))
-            print(f"mbpo share {share} seed {seed} steps {int(state.sac.env_steps)}: "
+            print(f"{kind} share {share} seed {seed} steps {int(state.sac.env_steps)}: "
                   f"{returns[-1]:.1f} policy plans {plans[-1]:.3f}", flush=True)  # fmt: skip
     actor = np.asarray(sac_evaluate(state.sac, task, k_eval, EVAL_EPISODES), np.float64)
     return {"returns": returns, "policy_plans": plans, "actor_eval": float(actor.mean()),
@@ -95,17 +111,21 @@ def main() -> None:
     ap.add_argument("--last", type=int, default=3, help="episodes averaged at the end")
     args = ap.parse_args()
     cells = json.loads(CELLS.read_text()) if CELLS.exists() else {}
-    budget = {"mpq": f"episodes={args.mpq_episodes}", "mbpo": f"steps={args.mbpo_steps}"}
+    budget = {"mpq": f"episodes={args.mpq_episodes}", "mbpo": f"steps={args.mbpo_steps}",
+              "mbpo-fitted": f"steps={args.mbpo_steps}"}  # fmt: skip
     name = lambda algo, share, seed: f"{algo} share={share} seed={seed} {budget[algo]}"  # noqa: E731
-    for algo in ("mpq", "mbpo"):
+    for algo in ALGOS:
         for seed in args.seeds:
             for share in (0.0, args.share):
                 key = name(algo, share, seed)
                 if key in cells:
                     continue
                 load0, t0 = os.getloadavg()[0], time.perf_counter()
-                run = mpq_cell if algo == "mpq" else mbpo_cell
-                cell = run(share, args.mpq_episodes if algo == "mpq" else args.mbpo_steps, seed)
+                if algo == "mpq":
+                    cell = mpq_cell(share, args.mpq_episodes, seed)
+                else:
+                    kind = "fitted" if algo == "mbpo-fitted" else "preset"
+                    cell = mbpo_cell(share, args.mbpo_steps, seed, kind)
                 cell |= {"wall_s": time.perf_counter() - t0,
                          "load": [load0, os.getloadavg()[0]]}  # fmt: skip
                 cells[key] = cell
@@ -126,64 +146,74 @@ def report(cells: dict, args, name) -> None:
         return float(np.nanmean(vals))
 
     figures = []
-    for algo in ("mpq", "mbpo"):
+    for algo in ALGOS:
+        tag = algo.replace("-", "_")
         figures += [
-            {"name": f"{algo}_last{n}_return", "value": last(algo, 0.0), "unit": "return"},
+            {"name": f"{tag}_last{n}_return", "value": last(algo, 0.0), "unit": "return"},
             {
-                "name": f"{algo}_policy_last{n}_return",
+                "name": f"{tag}_policy_last{n}_return",
                 "value": last(algo, args.share),
                 "unit": "return",
             },  # fmt: skip
-            {"name": f"{algo}_policy_share_of_plans", "value": used(algo), "unit": "fraction"},
+            {"name": f"{tag}_policy_share_of_plans", "value": used(algo), "unit": "fraction"},
         ]
-    write_results("policy_candidates", figures, {"cells": cells, "args": vars(args)})
-    loads = [x for c in cells.values() for x in c["load"]]
-    wall = sum(c["wall_s"] for c in cells.values())
+    used_cells = {name(a, sh, s): get(a, sh, s) for a in ALGOS for s in args.seeds
+                  for sh in (0.0, args.share)}  # fmt: skip
+    write_results("policy_candidates", figures, {"cells": used_cells, "args": vars(args)})
+    loads = [x for c in used_cells.values() for x in c["load"]]
+    wall = {a: sum(c["wall_s"] for k, c in used_cells.items() if k.split()[0] == a)
+            for a in ALGOS}  # fmt: skip
     cmd = (f".venv/bin/python benchmarks/policy_candidates.py --mpq-episodes {args.mpq_episodes} "
            f"--mbpo-steps {args.mbpo_steps} --seeds {' '.join(map(str, args.seeds))} "
            f"--share {args.share}")  # fmt: skip
     busy = " (other jobs shared the cores: times are inflated)" if loaded(loads) else ""
+    minutes = ", ".join(f"{LABELS[a]} {wall[a] / 60:.0f}" for a in ALGOS)
     lines = [
         "## MPQ and MBPO(plan) with a policy's candidates in the planner's population",
         "",
-        f"Machine: {machine()}. Date: {time.strftime('%Y-%m-%d')}. Command: `{cmd}`. 1-minute "
-        f"load average {min(loads):.1f} to {max(loads):.1f} at the cells' starts and ends"
-        f"{busy}; {wall / 60:.0f} min of wall time in all. cartpole-swingup. **MPQ**: "
-        f"MPQConfig's defaults but MPPI's population {MPQ_POPULATION} and {MPQ_Q_ROUNDS} Q "
-        "rounds per episode, one random seed episode; with the policy, "
-        f"{args.share:.0%} of MPPI's candidates in each iteration follow the student "
-        "behaviour-cloned on the executed actions, closed loop through the ensemble's mean "
-        "(noise std 0.2), the sampled population as many fewer; its share of a plan is MPPI's "
-        "weight on its candidates in the last iteration. **MBPO(plan)**: the cartpole-swingup "
-        "preset with `--act plan` (iCEM through the ensemble, horizon 10, population 100, 2 "
-        "iterations, the SAC critic as terminal Q; two random episodes); with the policy, "
-        f"{args.share:.0%} of iCEM's candidates follow the SAC actor (its own noise) through the "
-        "ensemble's mean; iCEM executes its best candidate, so a plan is the actor's or not.",
+        f"Machine: {machine()}. Date: {time.strftime('%Y-%m-%d')}. Command: `{cmd}` (`nice -n "
+        "5`, single-threaded XLA and BLAS). 1-minute load average "
+        f"{min(loads):.1f} to {max(loads):.1f} at the cells' starts and ends{busy}; wall time "
+        f"in minutes: {minutes}. cartpole-swingup, 200 steps an episode, both variants of a "
+        "seed from the same seed, at equal population. **MPQ**: MPQConfig's defaults (MPPI, "
+        f"horizon 8, 2 iterations) but MPPI's population {MPQ_POPULATION} (of 200) and "
+        f"{MPQ_Q_ROUNDS} Q rounds (of 8) per episode, one random seed episode; with the "
+        f"policy, {args.share:.0%} of MPPI's candidates in each iteration follow the student "
+        "behaviour-cloned on the executed actions (`--policy-share`), closed loop through the "
+        "ensemble's mean (noise std 0.2), the sampled population as many fewer; its share of "
+        "a plan is MPPI's weight on its candidates in the last iteration. **MBPO(plan)**: "
+        "`--preset cartpole-swingup --act plan`, iCEM (population 100, 10 elites, 2 "
+        "iterations, executing its best candidate) through MBPO's ensemble, the SAC critic as "
+        "terminal Q, SAC learning as in MBPO, two random episodes; *preset*: horizon 10, the "
+        "preset's refits of at most 5 epochs; *fitted*: horizon "
+        f"{FITTED_HORIZON} and refits of up to 50 epochs (patience 10). With the policy, "
+        f"{args.share:.0%} of iCEM's candidates follow the SAC actor (its own noise) through "
+        "the ensemble's mean; a plan is the actor's when iCEM executed one of its candidates.",
         "",
         "| algorithm | variant | seed | returns per episode | share of plans from the policy "
         "| wall s |",
         "|---|---|---|---|---|---|",
     ]
-    for algo in ("mpq", "mbpo"):
+    for algo in ALGOS:
         for seed in args.seeds:
             for share in (0.0, args.share):
                 c = get(algo, share, seed)
                 pol = ", ".join("-" if np.isnan(p) else f"{p:.2f}" for p in c["policy_plans"])
                 variant = f"policy {share}" if share else "sampled only"
-                lines.append(f"| {'MPQ' if algo == 'mpq' else 'MBPO(plan)'} | {variant} | {seed} "
+                lines.append(f"| {LABELS[algo]} | {variant} | {seed} "
                              f"| {', '.join(f'{r:.1f}' for r in c['returns'])} | "
                              f"{pol if share else '-'} | {c['wall_s']:.0f} |")  # fmt: skip
-    actor = {s: float(np.mean([get("mbpo", s, k)["actor_eval"] for k in args.seeds]))
-             for s in (0.0, args.share)}  # fmt: skip
-    lines += [
-        "",
-        f"Mean of the last {n} episodes over the seeds: MPQ sampled only {last('mpq', 0.0):.1f}, "
-        f"with the policy {last('mpq', args.share):.1f} (the policy's weight in the plans "
-        f"{used('mpq'):.0%} on average); MBPO(plan) sampled only {last('mbpo', 0.0):.1f}, with "
-        f"the policy {last('mbpo', args.share):.1f} (the actor's candidate executed on "
-        f"{used('mbpo'):.0%} of the planned steps). The SAC actor alone at the end (10 "
-        f"episodes): {actor[0.0]:.1f} and {actor[args.share]:.1f}.",
-    ]
+    lines += ["", f"Mean of the last {n} episodes over the seeds (sampled only / with the "
+              "policy), the policy's share of the plans, and for MBPO the SAC actor alone at the "
+              "end (10 episodes, sampled only / with the policy):", ""]  # fmt: skip
+    for algo in ALGOS:
+        line = (f"- {LABELS[algo]}: {last(algo, 0.0):.1f} / {last(algo, args.share):.1f}; "
+                f"share {used(algo):.0%}")  # fmt: skip
+        if algo != "mpq":
+            actor = [np.mean([get(algo, sh, k)["actor_eval"] for k in args.seeds])
+                     for sh in (0.0, args.share)]  # fmt: skip
+            line += f"; the actor alone {actor[0]:.1f} / {actor[1]:.1f}"
+        lines.append(line + ".")
     update_section("policy_candidates", "\n".join(lines))
     print("\n".join(lines))
 

@@ -53,12 +53,19 @@ import jax.numpy as jnp
 
 from mbrax.exploration import with_bonus
 from mbrax.models.base import Model, n_members
+from mbrax.rollout_returns import alive_reward, check_value, close_return
+from mbrax.rollout_returns import oracle_objective as oracle_objective  # re-exported
 from mbrax.types import Array, Objective, PRNGKey, PyTree, RewardFn, TerminationFn
 
 Method = Literal["ts1", "tsinf", "mean", "all"]
 METHODS = ("ts1", "tsinf", "mean", "all")
 Assignment = Literal["random", "stratified"]
 ASSIGNMENTS = ("random", "stratified")
+PER_MEMBER_MAX = 8
+"""Up to this many members, a rollout step runs one matmul per member and layer rather than
+one batched over the members: XLA's CPU batched matmul took 9-14% longer at the PETS and
+``make run`` sizes (``benchmarks/profile_planning.py``); beyond it the unrolled members would
+grow the program."""
 
 
 class Rollout(NamedTuple):
@@ -66,11 +73,6 @@ class Rollout(NamedTuple):
     violations: Array  # [N]
     obs: Array | None  # [N, P, H + 1, D] predicted observations, when asked for
     actions: Array | None = None  # [N, P, H, A] the actions taken, when asked for
-
-
-def _alive_reward(reward, done, alive):
-    """Reward counted only while no termination has been predicted before this step."""
-    return reward * alive, alive * (1.0 - done.astype(reward.dtype))
 
 
 def propagate(
@@ -177,11 +179,16 @@ def propagate(
         return mean, reward, term_logit
 
     def groups_step(o_g, a_g, z_g):
-        """All groups' next states for [K, M, ...] inputs: one batched matmul per layer."""
+        """All groups' next states for [K, M, ...] inputs: one matmul per member and layer
+        (up to ``PER_MEMBER_MAX`` members; one batched matmul over the members beyond)."""
         f = lambda p, oo, aa, zz: jax.vmap(lambda o1, a1, z1: member_step(p, o1, a1, z1))(
             oo, aa, zz
         )
-        return jax.vmap(f)(group_params, o_g, a_g, z_g)
+        if k > PER_MEMBER_MAX:
+            return jax.vmap(f)(group_params, o_g, a_g, z_g)
+        outs = [f(jax.tree.map(lambda x: x[g], group_params), o_g[g], a_g[g], z_g[g])
+                for g in range(k)]  # fmt: skip
+        return jax.tree.map(lambda *x: jnp.stack(x), *outs)
 
     # Trajectory sampling works on S = N * P slots, slot i = (candidate i // P, particle i % P).
     # An assignment is a permutation ``perm[S]``: group g (member members[g]) computes the
@@ -228,7 +235,7 @@ def propagate(
         else:
             o_next, rew_head, term_head = ts_step(o, a_use, z_t, k_perm)
         r, done, v = jax.vmap(step_terms)(o, a_use, o_next, rew_head, term_head)
-        r, alive_next = _alive_reward(r, done, alive)
+        r, alive_next = alive_reward(r, done, alive)
         last = (o, a_use, alive, ret, disc)  # what a Q at the last step needs
         carry = (o_next, alive_next, ret + disc * r, viol + v * alive, disc * discount, last)
         return carry, (o_next, a_use)
@@ -257,7 +264,7 @@ def propagate(
             terminal_value, value_params, value_kind, (o_h, alive_h, ret, disc_h), last
         )
     if fixed_perm is not None:  # rows back to slot order
-        inv = jnp.argsort(fixed_perm)
+        inv = jnp.zeros_like(fixed_perm).at[fixed_perm].set(jnp.arange(s, dtype=fixed_perm.dtype))
         ret, viol = ret[inv], viol[inv]
         if return_obs:
             o0, traj, acts = o0[inv], traj[:, inv], acts[:, inv]
@@ -282,27 +289,6 @@ def _step_keys(key: PRNGKey, horizon: int) -> tuple[Array, Array]:
         return key, (k_noise, k_perm)
 
     return jax.lax.scan(body, key, None, length=horizon)[1]
-
-
-def check_value(value_kind: str, discount: float) -> None:
-    if value_kind not in ("v", "q"):
-        raise ValueError(f"unknown terminal value kind '{value_kind}'; choose v or q")
-    if not 0.0 < discount <= 1.0:
-        raise ValueError(f"discount must be in (0, 1], got {discount}")
-
-
-def close_return(value_fn, value_params, value_kind, end, last) -> Array:
-    """What the terminal value adds to each row's return: ``disc_H alive_H V(s_H)`` (``'v'``),
-    or ``disc_(H-1) alive_(H-1) Q(s_(H-1), a_(H-1))`` less the last step's reward (``'q'``).
-    ``end = (obs, alive, ret, disc)`` after the horizon, ``last`` the same before its last step
-    with its action: ``(obs, action, alive, ret, disc)``."""
-    o_h, alive_h, ret_h, disc_h = end
-    if value_kind == "v":
-        v = jax.vmap(value_fn, (None, 0))(value_params, o_h)
-        return disc_h * jnp.where(alive_h > 0, v, 0.0)
-    o, a, alive, ret, disc = last
-    q = jax.vmap(value_fn, (None, 0, 0))(value_params, o, a)
-    return ret - ret_h + disc * jnp.where(alive > 0, q, 0.0)
 
 
 def data_support(obs: Array, next_obs: Array, valid: Array) -> Array:
@@ -353,63 +339,3 @@ def policy_objective(model, params, obs, policy, policy_params, **kwargs) -> Obj
     own particles' rollout (:func:`propagate`'s other keyword arguments)."""
     return model_objective(model, params, obs, policy=policy, policy_params=policy_params,
                            **kwargs)  # fmt: skip
-
-
-def oracle_objective(
-    dynamics: Callable[[Array, Array], Array],
-    observe: Callable[[Array], Array],
-    x: Array,
-    *,
-    reward_fn: RewardFn,
-    terminated_fn: TerminationFn | None = None,
-    constraints_fn: Callable[[Array], Array] | None = None,
-    terminal_value: Callable | None = None,
-    value_params: PyTree = None,
-    value_kind: Literal["v", "q"] = "v",
-    discount: float = 1.0,
-    policy: Callable | None = None,
-    policy_params: PyTree = None,
-) -> Objective:
-    """The objective with the true, noise-free dynamics from the true state ``x[S]``: the
-    oracle every learned model is measured against. The terminal value and the closed-loop
-    ``policy`` are those of :func:`propagate`, on observations."""
-    check_value(value_kind, discount)
-
-    def objective(key, actions):
-        del key
-
-        def one(seq):
-            def step(carry, a):
-                x, alive, ret, viol, disc, _ = carry
-                o = observe(x)
-                if policy is not None:
-                    a = policy(policy_params, o, a)
-                x2 = dynamics(x, a)
-                o2 = observe(x2)
-                r = reward_fn(o, a, o2)
-                done = terminated_fn(o2) if terminated_fn is not None else jnp.zeros((), bool)
-                v = (
-                    jnp.any(constraints_fn(o2) < 0.0).astype(jnp.float32)
-                    if constraints_fn is not None
-                    else 0.0
-                )
-                r, alive2 = _alive_reward(r, done, alive)
-                last = (o[None], a[None], alive[None], ret[None], disc[None])
-                return (x2, alive2, ret + disc * r, viol + v * alive, disc * discount, last), None
-
-            a0 = jnp.zeros_like(seq[0])
-            if policy is not None:
-                a0 = policy(policy_params, observe(x), a0)
-            one_ = jnp.ones(())
-            zero = jnp.zeros(())
-            last0 = (observe(x)[None], a0[None], one_[None], zero[None], one_[None])
-            init = (x, one_, zero, zero, one_, last0)
-            (x_h, alive, ret, viol, disc, last), _ = jax.lax.scan(step, init, seq)
-            if terminal_value is not None:
-                end = (observe(x_h)[None], alive[None], ret[None], disc[None])
-                ret = ret + close_return(terminal_value, value_params, value_kind, end, last)[0]
-            return ret, viol
-
-        return jax.vmap(one)(actions)
-
-    return objective

@@ -47,9 +47,9 @@ def poison_epoch(monkeypatch, at: int, what: str):
     def fitter(*args):
         model, opt, prepare, epoch, score, keep_best = real(*args)
 
-        def bad_epoch(params, opt_state, data, key):
+        def bad_epoch(params, opt_state, data, key, width=None):
             calls[0] += 1
-            new, new_opt, loss = epoch(params, opt_state, data, key)
+            new, new_opt, loss = epoch(params, opt_state, data, key, width)
             if calls[0] == at:
                 if what == "loss":
                     loss = jnp.asarray(jnp.nan)

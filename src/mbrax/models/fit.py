@@ -6,7 +6,10 @@ params of its best holdout epoch. Training stops when no member has improved its
 error by more than ``min_improvement`` (relative) for ``patience`` epochs.
 
 One epoch is one compiled call (a ``fori_loop`` over minibatches whose count follows the data
-size), and the buffer has a fixed capacity, so a fit compiles once for the whole run.
+size), and the buffer has a fixed capacity, so a fit compiles once for the whole run. Its
+shuffle sorts only the first ``window_width`` positions (the training windows and some room): a
+buffer of millions of slots holding a few thousand transitions shuffles thousands, at the cost
+of one compile for each power of two the data grows through beyond 65536 windows.
 
 The multi-step loss (``horizon > 1``) rolls each member out on its own mean predictions for
 ``horizon`` steps along real trajectories and scores every step against the real states, with
@@ -94,6 +97,7 @@ class FitData(NamedTuple):
     holdout: Array  # [C] bool
     boot: Array  # [E, C] per-member bootstrap resample (indices into the window axis)
     dropped: Array  # int: valid transitions left out for a non-finite number
+    hold_order: Array  # [C + B] window indices, holdout windows first (B the batch size)
 
 
 class FitResult(NamedTuple):
@@ -196,8 +200,10 @@ def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
         else:
             pos = jnp.broadcast_to(jnp.arange(c), (n_members, c))
         boot = order[pos]
+        hold_order = jnp.argsort(jnp.where(holdout, 0, 1), stable=True)
+        hold_order = jnp.concatenate([hold_order, jnp.zeros((bsz,), hold_order.dtype)])
         data = FitData(obs, d.action[idx], d.reward[idx], d.terminated[idx], order, n_train,
-                       holdout, boot, dropped)  # fmt: skip
+                       holdout, boot, dropped, hold_order)  # fmt: skip
         return params, data
 
     tied = config.dropout > 0  # MC dropout: the members share one network
@@ -209,11 +215,14 @@ def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
         member = lambda p, m, *b: _member_loss(model, cfg, p, b, weight, m)  # noqa: E731
         return jnp.sum(jax.vmap(member)(params, masks, *batch))
 
-    @jax.jit
-    def epoch(params, opt_state, data: FitData, key: PRNGKey):
+    @functools.partial(jax.jit, static_argnames="width")
+    def epoch(params, opt_state, data: FitData, key: PRNGKey, width: int | None = None):
+        # ``width`` >= n_train (default: the capacity): only that many positions are sorted;
+        # the draws are the capacity's whatever the width, and the training positions come
+        # first in the same order, so the epoch is the same for every width
         c = data.order.shape[0]
-        u = jax.random.uniform(key, (n_members, c))
-        u = jnp.where(jnp.arange(c)[None, :] < data.n_train, u, 2.0)
+        u = jax.random.uniform(key, (n_members, c))[:, : c if width is None else width]
+        u = jnp.where(jnp.arange(u.shape[1])[None, :] < data.n_train, u, 2.0)
         perm = jnp.argsort(u, axis=1)
         # room for the last (masked) slice, even when the capacity is below one batch
         perm = jnp.concatenate([perm, jnp.zeros((n_members, bsz), perm.dtype)], axis=1)
@@ -250,8 +259,7 @@ def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
         reward) outputs, plus the termination head's cross-entropy. It loops over the holdout
         windows only: their count varies, the compiled shapes do not.
         """
-        hold_order = jnp.argsort(jnp.where(data.holdout, 0, 1), stable=True)
-        hold_order = jnp.concatenate([hold_order, jnp.zeros((bsz,), hold_order.dtype)])
+        hold_order = data.hold_order  # sorted once, in prepare
         n_hold = data.holdout.sum()
 
         def member_err(p, obs, act, rew, term):
@@ -288,6 +296,15 @@ def _fitter(config: ModelConfig, obs_dim: int, act_dim: int, cfg: FitConfig):
         )
 
     return model, opt, prepare, epoch, score, keep_best
+
+
+def window_width(n_train: int, capacity: int, floor: int = 1 << 16) -> int:
+    """How many window positions an epoch shuffles: the capacity up to ``floor`` (every run of
+    at most that many slots compiles one epoch), else the power of two at or above ``n_train``
+    (at least ``floor``, at most the capacity)."""
+    if capacity <= floor:
+        return capacity
+    return min(capacity, max(floor, 1 << max(n_train - 1, 0).bit_length()))
 
 
 def fit(
@@ -328,13 +345,14 @@ def fit(
             f"no training windows of length {cfg.horizon} in the buffer (episodes too short?)"
         )
     opt_state = opt.init(params)
+    width = window_width(int(data.n_train), int(data.order.shape[0]))
     best_mse, best_dim = score(params, data)
     best_mse, best = np.asarray(best_mse), params
     best_dim = np.asarray(best_dim)
     since, epochs, train_loss, diverged = 0, 0, float("nan"), False
     for ep in range(cfg.max_epochs):
         key, k_ep = jax.random.split(key)
-        new, new_opt, loss = epoch(params, opt_state, data, k_ep)
+        new, new_opt, loss = epoch(params, opt_state, data, k_ep, width)
         loss = float(loss)
         if not np.isfinite(loss):
             diverged = True

@@ -102,7 +102,7 @@ def test_cartpole_transitions_csv_identify_the_simulator(tmp_path, capsys):
     assert tuple(summary["names"]) == CARTPOLE.free_params  # the task's identifiable set
     assert "true" not in summary and summary["converged"] and summary["warnings"] == []
     assert_within_bound(summary, task_params(CARTPOLE), 0.05, dataset)
-    # the file drives the physics model of the task: the estimates, the rest true values
+    # the file drives the physics model of the task: the estimates, the rest the fit's values
     params = read_params(out, CARTPOLE)
     for name in CARTPOLE.free_params:
         assert getattr(params, name) == summary["estimates"][name]
@@ -117,6 +117,9 @@ def test_cartpole_transitions_csv_identify_the_simulator(tmp_path, capsys):
     true = task_params(CARTPOLE)
     double = {k: 2 * getattr(true, k) for k in ("cart_mass", "pole_mass", "cart_friction", "gear")}
     assert_within_bound(summary, true._replace(**double), 0.05, dataset)
+    # the physics model it drives has the fixed gear, not the task's
+    params = read_params(out, CARTPOLE)
+    assert params.gear == 20.0 and params.cart_mass == summary["estimates"]["cart_mass"]
 
 
 def test_cartpole_trajectories_npz_with_its_time_step_and_multiple_shooting(tmp_path, capsys):

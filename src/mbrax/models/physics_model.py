@@ -76,7 +76,9 @@ def physics_dynamics(task: Task, *, substeps: int = 2) -> PhysicsDynamics:
 
 def read_params(path: str | Path, task: Task) -> NamedTuple:
     """The physical parameters a ``mbrax sysid --out FILE`` run saved for ``task``: its
-    estimates, and the task's true values for the parameters it did not identify."""
+    estimates, then the values the fit held (its ``params``: ``--fixed`` ones and the defaults
+    of a fit from data) for the parameters it did not identify, and the task's own values for
+    any the file does not name."""
     path = Path(path)
     try:
         saved = json.loads(path.read_text())
@@ -90,10 +92,17 @@ def read_params(path: str | Path, task: Task) -> NamedTuple:
     if saved.get("system", task.system) != task.system:
         raise ValueError(f"{path} identifies a {saved['system']}, not the {task.system} of "
                          f"'{task.spec.name}'")  # fmt: skip
-    unknown = [k for k in saved["estimates"] if k not in template._fields]
+    held = saved.get("params", {})
+    if not isinstance(held, dict):
+        raise ValueError(f"{path}: 'params' is not a table of parameter values")
+    values = {**held, **saved["estimates"]}
+    unknown = [k for k in values if k not in template._fields]
     if unknown:
         raise ValueError(f"{path}: unknown parameter(s) {', '.join(unknown)} for {task.system}")
-    return template._replace(**{k: float(v) for k, v in saved["estimates"].items()})
+    try:
+        return template._replace(**{k: float(v) for k, v in values.items()})
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: a parameter value is not a number") from None
 
 
 __all__ = ["SYSTEM_PARAMS", "PhysicsDynamics", "physics_dynamics", "read_params", "task_params"]

@@ -18,7 +18,8 @@ previous call's warm start (as in MPC). Configurations:
   Target: mbrax at least 2x faster.
 * ``make run`` default: ``PETSConfig()`` sizes on cart-pole (obs 5, action 1): iCEM on both
   sides (mbrl-lib's ``ICEMOptimizer`` with the same population, decay, colored-noise exponent,
-  kept elites and alpha), its ensemble and particles. Target: mbrax at least 10x faster.
+  kept elites and alpha), its ensemble and particles. Target: mbrax at least 1.8x faster (issue
+  21; at equal work the lead is bounded by the ratio of XLA's to torch's matmul rate).
 
 Threads: torch uses ``torch.set_num_threads(2)``; both processes are pinned to the same 2 cores
 (``os.sched_setaffinity``), which on the 2-core benchmark machine are all of them.
@@ -200,9 +201,18 @@ def main() -> None:
     ap.add_argument("--only", choices=["pets_size", "make_run_default"], default=None)
     ap.add_argument("--peer-threads", type=int, default=2, help="torch threads of mbrl-lib")
     ap.add_argument("--write", action="store_true")
+    ap.add_argument("--report-only", action="store_true",
+                    help="rewrite the BENCHMARKS.md section from the saved results")  # fmt: skip
     args = ap.parse_args()
     # the 2-thread comparison is the main one; another thread count is recorded beside it
     tag = "planning_vs_mbrl" + ("" if args.peer_threads == 2 else f"_t{args.peer_threads}")
+    if args.report_only:
+        saved = json.loads((ROOT / "benchmarks" / "results" / f"{tag}.json").read_text())
+        rounds = saved.get("rounds", len(next(iter(saved["runs"].values()))["peer_ms"]))
+        update_section(tag, section(saved["runs"], args.peer_threads, rounds, saved["machine"],
+                                    saved["date"], saved["load_avg_before"],
+                                    saved["load_avg_after"]))  # fmt: skip
+        return
     if not PEER_PY.exists():
         raise SystemExit(f"{PEER_PY} not found: run `make bench-peers` first")
     os.sched_setaffinity(0, CORES)
@@ -218,31 +228,40 @@ def main() -> None:
     load1 = os.getloadavg()
     if not args.write:
         return
-    targets = {"pets_size": 2.0, "make_run_default": 10.0}
     figures = []
     for name, r in res.items():
         figures += [
             {"name": f"{name}_mbrl_lib_ms_per_action", "value": r["peer_ms_median"], "unit": "ms"},
             {"name": f"{name}_mbrax_ms_per_action", "value": r["mbrax_ms_median"], "unit": "ms"},
             {"name": f"{name}_speedup_vs_mbrl_lib", "value": r["ratio"], "unit": "x",
-             "target": {"min": targets[name]}},
+             "target": {"min": TARGETS[name]}},
         ]  # fmt: skip
-    write_results(tag, figures, {"runs": res, "load_avg_before": load0,
-                                                "load_avg_after": load1})  # fmt: skip
+    write_results(tag, figures, {"runs": res, "rounds": args.rounds, "load_avg_before": load0,
+                                 "load_avg_after": load1})  # fmt: skip
+    update_section(tag, section(res, args.peer_threads, args.rounds, machine(),
+                                time.strftime("%Y-%m-%d"), load0, load1))  # fmt: skip
+
+
+TARGETS = {"pets_size": 2.0, "make_run_default": 1.8}
+
+
+def section(res, threads, rounds, machine_line, day, load0, load1) -> str:
+    """The BENCHMARKS.md section of one run's results ``res`` (``measure``'s, by config)."""
+    busy = loaded([load0[0], load1[0]])
     lines = [
         "## Planning latency against mbrl-lib 0.2.0"
-        + ("" if args.peer_threads == 2 else f" (mbrl-lib on {args.peer_threads} thread(s))"),
+        + ("" if threads == 2 else f" (mbrl-lib on {threads} thread(s))"),
         "",
-        f"Machine: {machine()}. Date: {time.strftime('%Y-%m-%d')}. Command: "
-        f"`.venv/bin/python benchmarks/planning_vs_mbrl.py --rounds {args.rounds} "
-        f"{'' if args.peer_threads == 2 else f'--peer-threads {args.peer_threads} '}--write` "
+        f"Machine: {machine_line}. Date: {day}. Command: "
+        f"`.venv/bin/python benchmarks/planning_vs_mbrl.py --rounds {rounds} "
+        f"{'' if threads == 2 else f'--peer-threads {threads} '}--write` "
         "(needs `.venv-peers` from `make bench-peers`). mbrl-lib "
         f"0.2.0 on torch {next(iter(res.values()))['torch']} with "
-        f"`torch.set_num_threads({args.peer_threads})`; "
+        f"`torch.set_num_threads({threads})`; "
         "both processes pinned to the same 2 cores. Load average (1, 5, 15 min) before: "
         f"{', '.join(f'{x:.2f}' for x in load0)}; after: "
         f"{', '.join(f'{x:.2f}' for x in load1)}"
-        + ("; other jobs shared the 2 cores." if loaded([load0[0], load1[0]]) else "."),
+        + ("; other jobs shared the 2 cores." if busy else "."),
         "",
         "Same random-weight Gaussian ensemble, TS-infinity, particles, optimizer settings and "
         "reward on both sides; each round times N calls of mbrl-lib's "
@@ -259,16 +278,52 @@ def main() -> None:
         "5x3x128, obs 5, act 1",
     }
     for name, r in res.items():
-        t = targets[name]
+        t = TARGETS[name]
         lines.append(f"| {desc[name]} | {r['peer_ms_median']:.1f} | {r['mbrax_ms_median']:.1f} "
-                     f"| {r['ratio']:.1f}x | >= {t:.0f}x "
+                     f"| {r['ratio']:.1f}x | >= {t:g}x "
                      f"({'met' if r['ratio'] >= t else 'not met'}) |")  # fmt: skip
     lines.append("")
     lines.append("Per-round ms/action (mbrl-lib / mbrax): " + "; ".join(
         f"{n}: " + ", ".join(f"{a:.0f}/{b:.1f}" for a, b in zip(r["peer_ms"], r["mbrax_ms"],
                                                                strict=True))
         for n, r in res.items()) + ".")  # fmt: skip
-    update_section(tag, "\n".join(lines))
+    if busy and threads > 1:
+        lines += ["", LOADED_NOTE.strip()]
+    lines += ["", (NOTES if threads == 2 else OTHER_THREADS_NOTE).strip()]
+    return "\n".join(lines)
+
+
+LOADED_NOTE = """
+On shared cores torch's OpenMP threads wait for each other: with other jobs running, mbrl-lib's
+2-thread latency grows far beyond its idle figure (87.9 ms per action for the `make run`
+default on an idle 2-core Xeon, 2026-12-16), so a ratio measured then says more about the load
+than about either library. Read the 1-thread run beside it (`--peer-threads 1`, the next
+section), which degrades with the load about as mbrax does.
+"""
+
+OTHER_THREADS_NOTE = """
+mbrax as in the 2-thread section (XLA's default threads); only mbrl-lib's torch threads differ.
+What moved mbrax's side is said there and in `benchmarks/profile_planning.py`'s section.
+"""
+
+
+NOTES = """
+What moved mbrax's side of the `make run` default (`benchmarks/profile_planning.py`, which times
+one planning call piece by piece and side by side against an older commit): the objective was
+about 30% bookkeeping around the networks. In `rollout.propagate` the rows of TS-infinity stay
+in member-group order for the whole horizon (the assignment is fixed, so only the returns go
+back to slot order at the end; before, every step gathered the states, actions and noise into
+group order and scattered the predictions back) and every step's keys and noise are drawn
+before the loop (XLA had fused the normal's inverse error function into the noise's gather,
+once per row); the Gaussian head's variance is PETS's soft-bounded log-variance in closed
+form, `e^min + e^max sigmoid(raw - max)`, instead of two softplus (each an exp and a log1p,
+which XLA's CPU code ran at about 40 ns per element, about what a hidden layer of the small
+model cost); a step is one matmul per member and layer instead of one batched over the members
+(XLA's batched CPU matmul took 9-14% longer at these sizes). The plans are unchanged (the
+same actions; returns within float32 rounding). What is left is the networks themselves: the
+objective on 165 candidates costs what 25 steps of the five MLPs alone cost, about 80% of it
+in the matmuls and 17% in the SiLU activations.
+"""
 
 
 if __name__ == "__main__":

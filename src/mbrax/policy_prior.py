@@ -171,7 +171,9 @@ def marked(objective: Objective, count: int, penalty: float) -> Objective:
     of every batch of more rows are the policy's candidates: the returns become the scores
     ``returns - penalty * violations`` the planner would have ranked by, and the violations
     mark those rows (1) and the others (0). ``PlanInfo.violations`` is then the policy's share
-    of the plan (see the module docstring); the ranking is unchanged."""
+    of the plan (see the module docstring); the ranking is unchanged. Under it the plan's
+    ``violations`` and returns in ``PlanInfo`` are the marks and the penalised scores, not the
+    objective's: use it only where nothing reads those (no constraints, no safety filter)."""
 
     def wrapped(key, actions):
         returns, violations = objective(key, actions)

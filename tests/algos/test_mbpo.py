@@ -292,6 +292,8 @@ def test_bad_planning_settings_are_refused():
         MBPOConfig(act="plan", policy_share=0.2, planner=PlannerConfig(name="random"))
     with pytest.raises(ValueError, match="unknown act 'mpc'"):
         MBPOConfig(act="mpc")
+    with pytest.raises(ValueError, match="execute best"):
+        MBPOConfig(act="plan", policy_share=0.2, planner=PlannerConfig(execute="mean"))
 
 
 # -- the command ------------------------------------------------------------------------------

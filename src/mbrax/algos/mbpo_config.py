@@ -125,6 +125,9 @@ class MBPOConfig:
         check_share(self.policy_share, self.planner.population, self.planner.name)
         if self.policy_share and self.act != "plan":
             raise ValueError("a policy share seeds the planner: it needs act plan")
+        if self.policy_share and self.planner.name != "mppi" and self.planner.execute != "best":
+            raise ValueError("a policy share with --planner.execute mean cannot tell the "
+                             "policy's plans: execute best")  # fmt: skip
         if self.policy_noise < 0:
             raise ValueError(f"policy noise must be >= 0, got {self.policy_noise}")
         if self.model_capacity < self.rollout_batch_size * self.max_length:

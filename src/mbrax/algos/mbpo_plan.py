@@ -8,10 +8,12 @@ learned head, termination as the rollouts have it), closed with the SAC critic's
 al. 2021, closes its planner with its SAC critic). With ``policy_share`` a share of the
 population follows the SAC actor closed loop through the ensemble's mean, its
 reparameterisation noise scaled by ``policy_noise`` (:mod:`mbrax.policy_prior`), and the
-sampled population shrinks by as many. The policy's share of each plan (1 or 0 for CEM / iCEM
-executing the best candidate, MPPI's weight on its candidates) is read through
-:func:`mbrax.policy_prior.marked`. The actor, the critic, the ensemble and its elites are
-arguments of the compiled chunk (they come with the state), so a new policy compiles nothing.
+sampled population shrinks by as many. The policy's share of each plan is, for CEM / iCEM
+(executing the best candidate), 1 when the executed sequence is one of the actor's candidates
+(:func:`mbrax.policy_prior.from_policy`, which also counts iCEM's kept copies of them), and for
+MPPI its weight on the actor's candidates (:func:`mbrax.policy_prior.marked`). The actor, the
+critic, the ensemble and its elites are arguments of the compiled chunk (they come with the
+state), so a new policy compiles nothing.
 SAC learns as in MBPO, from the real transitions the planner collects and the branched
 rollouts; the uniform steps before ``init_steps`` stay uniform.
 """
@@ -81,6 +83,10 @@ class PlanActing:
             seq, pstate, _ = self.planner.plan(pstate, key, obs, objective)
             return seq[0], pstate, jnp.full((), jnp.nan, jnp.float32)
         extra = self.candidates(params, elites, sac.actor, key, obs)
+        if self.cfg.planner.name != "mppi":  # one executed candidate: is it the actor's?
+            seq, pstate, _ = self.planner.plan(pstate, key, obs, objective, extra=extra)
+            share = prior.from_policy(seq, extra, self.low, self.high)
+            return seq[0], pstate, share.astype(jnp.float32)
         objective = prior.marked(objective, self.n_policy, self.cfg.planner.violation_penalty)
         seq, pstate, info = self.planner.plan(pstate, key, obs, objective, extra=extra)
         return seq[0], pstate, jnp.asarray(info.violations, jnp.float32)
@@ -94,7 +100,8 @@ class PlanActing:
 
         def act(pstate, key, obs, task_state):
             def uniform(_):
-                return jax.random.uniform(key, low.shape, minval=low, maxval=high), pstate, nan
+                a = jax.random.uniform(key, low.shape, jnp.float32, minval=low, maxval=high)
+                return a, pstate, nan
 
             def planned(_):
                 return self.plan_step(state.params, state.elites, state.sac, pstate, key, obs)

@@ -111,8 +111,9 @@ def time_compute(run: Path, seed: int) -> dict:
     pets_run = pets._jax_episode_fn(False)
 
     def one_mpq(k):
-        ep = mpq_run(state.params, state.elites, state.critic, jnp.float32(lam), k, 0,
-                     state.policy)  # a run with a policy share plans with its candidates
+        ep = mpq_run(
+            state.params, state.elites, state.critic, jnp.float32(lam), k, 0, state.policy
+        )  # a run with a policy share plans with its candidates
         return jax.block_until_ready(ep.transitions.reward)
 
     def one_pets(k):

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from _report import ROOT, loaded, machine, update_section, write_results
+from _report import ROOT, git_rev, loaded, machine, update_section, write_results
 from mbrax.algos.pets import PETSConfig
 from mbrax.models.ensemble import ModelConfig, make_model
 from mbrax.planners import cem, icem
@@ -211,7 +211,7 @@ def main() -> None:
         rounds = saved.get("rounds", len(next(iter(saved["runs"].values()))["peer_ms"]))
         update_section(tag, section(saved["runs"], args.peer_threads, rounds, saved["machine"],
                                     saved["date"], saved["load_avg_before"],
-                                    saved["load_avg_after"]))  # fmt: skip
+                                    saved["load_avg_after"], saved["commit"]))  # fmt: skip
         return
     if not PEER_PY.exists():
         raise SystemExit(f"{PEER_PY} not found: run `make bench-peers` first")
@@ -239,20 +239,20 @@ def main() -> None:
     write_results(tag, figures, {"runs": res, "rounds": args.rounds, "load_avg_before": load0,
                                  "load_avg_after": load1})  # fmt: skip
     update_section(tag, section(res, args.peer_threads, args.rounds, machine(),
-                                time.strftime("%Y-%m-%d"), load0, load1))  # fmt: skip
+                                time.strftime("%Y-%m-%d"), load0, load1, git_rev()))  # fmt: skip
 
 
 TARGETS = {"pets_size": 2.0, "make_run_default": 1.8}
 
 
-def section(res, threads, rounds, machine_line, day, load0, load1) -> str:
+def section(res, threads, rounds, machine_line, day, load0, load1, commit) -> str:
     """The BENCHMARKS.md section of one run's results ``res`` (``measure``'s, by config)."""
     busy = loaded([load0[0], load1[0]])
     lines = [
         "## Planning latency against mbrl-lib 0.2.0"
         + ("" if threads == 2 else f" (mbrl-lib on {threads} thread(s))"),
         "",
-        f"Machine: {machine_line}. Date: {day}. Command: "
+        f"Machine: {machine_line}. Date: {day}, commit {commit}. Command: "
         f"`.venv/bin/python benchmarks/planning_vs_mbrl.py --rounds {rounds} "
         f"{'' if threads == 2 else f'--peer-threads {threads} '}--write` "
         "(needs `.venv-peers` from `make bench-peers`). mbrl-lib "
@@ -318,8 +318,9 @@ before the loop (XLA had fused the normal's inverse error function into the nois
 once per row); the Gaussian head's variance is PETS's soft-bounded log-variance in closed
 form, `e^min + e^max sigmoid(raw - max)`, instead of two softplus (each an exp and a log1p,
 which XLA's CPU code ran at about 40 ns per element, about what a hidden layer of the small
-model cost); a step is one matmul per member and layer instead of one batched over the members
-(XLA's batched CPU matmul took 9-14% longer at these sizes). The plans are unchanged (the
+model cost); on a CPU a step runs the members' networks one after the other in a `lax.map`
+instead of one matmul batched over the members (9-12% faster: each member's activations stay
+in cache). The plans are unchanged (the
 same actions; returns within float32 rounding). What is left is the networks themselves: the
 objective on 165 candidates costs what 25 steps of the five MLPs alone cost, about 80% of it
 in the matmuls and 17% in the SiLU activations.

@@ -61,11 +61,6 @@ Method = Literal["ts1", "tsinf", "mean", "all"]
 METHODS = ("ts1", "tsinf", "mean", "all")
 Assignment = Literal["random", "stratified"]
 ASSIGNMENTS = ("random", "stratified")
-PER_MEMBER_MAX = 8
-"""Up to this many members, a rollout step runs one matmul per member and layer rather than
-one batched over the members: XLA's CPU batched matmul took 9-14% longer at the PETS and
-``make run`` sizes (``benchmarks/profile_planning.py``); beyond it the unrolled members would
-grow the program."""
 
 
 class Rollout(NamedTuple):
@@ -179,16 +174,16 @@ def propagate(
         return mean, reward, term_logit
 
     def groups_step(o_g, a_g, z_g):
-        """All groups' next states for [K, M, ...] inputs: one matmul per member and layer
-        (up to ``PER_MEMBER_MAX`` members; one batched matmul over the members beyond)."""
+        """All groups' next states for [K, M, ...] inputs. On a CPU a loop over the members,
+        each member's whole network in turn (its activations stay in cache): 9-12% faster
+        than one batched matmul per layer over the members, and as quick to compile as it
+        (the members unrolled took 40% longer); elsewhere the batched matmuls."""
         f = lambda p, oo, aa, zz: jax.vmap(lambda o1, a1, z1: member_step(p, o1, a1, z1))(
             oo, aa, zz
         )
-        if k > PER_MEMBER_MAX:
-            return jax.vmap(f)(group_params, o_g, a_g, z_g)
-        outs = [f(jax.tree.map(lambda x: x[g], group_params), o_g[g], a_g[g], z_g[g])
-                for g in range(k)]  # fmt: skip
-        return jax.tree.map(lambda *x: jnp.stack(x), *outs)
+        if jax.default_backend() == "cpu":
+            return jax.lax.map(lambda x: f(*x), (group_params, o_g, a_g, z_g))
+        return jax.vmap(f)(group_params, o_g, a_g, z_g)
 
     # Trajectory sampling works on S = N * P slots, slot i = (candidate i // P, particle i % P).
     # An assignment is a permutation ``perm[S]``: group g (member members[g]) computes the

@@ -300,8 +300,8 @@ def test_a_pets_fit_that_turns_nan_is_rolled_back_and_recorded(tmp_path, monkeyp
     def fitter(*args):
         model, opt, prepare, epoch, score, keep_best = real(*args)
 
-        def bad_epoch(params, opt_state, data, key):
-            new, new_opt, loss = epoch(params, opt_state, data, key)
+        def bad_epoch(params, opt_state, data, key, width=None):
+            new, new_opt, loss = epoch(params, opt_state, data, key, width)
             epochs.append(1)
             # the first fit takes its 3 epochs, the second turns NaN in its second
             return new, new_opt, loss * np.nan if len(epochs) == 3 + 2 else loss

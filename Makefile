@@ -124,7 +124,7 @@ clean:
 	rm -rf $(VENV) $(PEERS) .pytest_cache .ruff_cache
 
 # The speed benchmarks on a GPU (benchmarks/gpu_speed.py: MPPI, PETS-size planning, SAC and
-# world-model updates; compile times; at most 8 minutes, no training runs). Where nvidia-smi
+# world-model updates; compile times; sized for about 8 minutes, untimed on a GPU so far; no training runs). Where nvidia-smi
 # sees a GPU, JAX's CUDA wheels (the `cuda` extra) go into the venv first, unless they are there,
 # and the script writes its sections of BENCHMARKS.md, named by the device; elsewhere it refuses
 # in one line (status 2).

@@ -255,3 +255,20 @@ def test_cli_on_a_gymnasium_task_and_a_continuous_one_refused(tmp_path, capsys):
     assert main([*CLI, "--task", "Pendulum-v1", "--out", str(tmp_path / "p")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "discrete actions" in err[0] and not (tmp_path / "p").exists()
+
+
+def test_the_reward_unit_is_the_std_or_for_constant_rewards_their_scale():
+    """Rewards of varied size: their standard deviation over the valid steps (padding and
+    unstored episodes left out). CartPole's 1 a step: std 0 says nothing of the scale, the unit
+    is their root mean square, 1 (it was the 1e-4 floor, which made the targets 10^4)."""
+    from mbrax.algos.muzero_replay import replay_init, reward_unit
+
+    rep = replay_init(3, 4, 2, 2)
+    varied = jnp.asarray([[0.0, 2.0, 4.0, 99.0], [1.0, 3.0, 99.0, 99.0], [99.0] * 4])
+    rep = rep._replace(reward=varied, length=jnp.asarray([3, 2, 4], jnp.int32),
+                       count=jnp.asarray(2, jnp.int32))  # fmt: skip
+    np.testing.assert_allclose(float(reward_unit(rep)), np.std([0.0, 2.0, 4.0, 1.0, 3.0]),
+                               rtol=1e-6)  # fmt: skip
+    ones = rep._replace(reward=jnp.where(varied == 99.0, 99.0, 1.0))
+    np.testing.assert_allclose(float(reward_unit(ones)), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(float(reward_unit(rep._replace(reward=jnp.zeros((3, 4))))), 1e-4)

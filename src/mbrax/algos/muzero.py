@@ -4,8 +4,9 @@ with a learned model") on a pure-JAX task with discrete actions.
 Three networks (Equinox MLPs, :class:`MuZeroNets`): the representation ``h(obs) -> s``, the
 dynamics ``g(s, a) -> (s', r)`` (``a`` one-hot) and the prediction ``f(s) -> (policy logits,
 value)``; latents are min-max normalised to ``[0, 1]``. Rewards are learned in units of ``u``,
-the standard deviation of the rewards in the replay (``MuZeroState.unit``, set before every
-round of updates), values in units of ``u / (1 - gamma)``: the targets are then of order 1
+the standard deviation of the rewards in the replay (their root mean square where they are
+constant, as CartPole's; ``MuZeroState.unit``, set before every round of updates), values in
+units of ``u / (1 - gamma)``: the targets are then of order 1
 whatever the task's reward scale (the swing-up's reward moves by a few thousandths while the
 pole hangs), so the value and reward losses are not drowned by the policy's. Every step of an
 episode runs the tree search of :mod:`mbrax.algos.muzero_search` (``mctx``: Gumbel MuZero or

@@ -63,13 +63,16 @@ _replay_add = jax.jit(replay_add)
 
 
 def reward_unit(rep: EpisodeReplay) -> Array:
-    """The standard deviation of the rewards of the replay's valid steps (at least 1e-4)."""
+    """The standard deviation of the rewards of the replay's valid steps; where the rewards are
+    (nearly) constant, as CartPole's 1 a step, the standard deviation says nothing of their scale
+    and their root mean square is the unit instead (at least 1e-4 either way)."""
     stored = jnp.arange(rep.length.shape[0]) < rep.count
     mask = (jnp.arange(rep.reward.shape[1])[None] < rep.length[:, None]) & stored[:, None]
     n = jnp.maximum(jnp.sum(mask), 1)
     mean = jnp.sum(rep.reward * mask) / n
-    var = jnp.sum(((rep.reward - mean) * mask) ** 2) / n
-    return jnp.maximum(jnp.sqrt(var), 1e-4)
+    std = jnp.sqrt(jnp.sum(((rep.reward - mean) * mask) ** 2) / n)
+    rms = jnp.sqrt(jnp.sum((rep.reward * mask) ** 2) / n)
+    return jnp.maximum(jnp.where(std > 1e-3 * rms, std, rms), 1e-4)
 
 
 __all__ = ["EpisodeReplay", "replay_add", "replay_grow", "replay_init", "reward_unit"]

@@ -6,6 +6,7 @@ Shared by ``gpu_speed.py``; kept apart so that the measurement itself reads in o
 from __future__ import annotations
 
 import re
+import resource
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -83,6 +84,31 @@ class Budget:
         print(f"skipped (budget: {self.left():.0f} s left, needs about {needs_s:.0f} s): {what}",
               flush=True)  # fmt: skip
         return False
+
+
+def cpu_s() -> float:
+    """This process's CPU seconds so far (user and system, all its threads)."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def interleaved(fns: dict[str, Callable], rounds: int, reps: int = 5):
+    """``(wall, cpu)``: for each of ``fns`` (zero-argument calls, each run twice first to compile
+    and warm up), the milliseconds per call of every round, wall clock and CPU, the functions
+    taking turns within each round of ``reps`` calls apiece."""
+    for f in fns.values():
+        jax.block_until_ready(f())
+        jax.block_until_ready(f())
+    wall: dict[str, list[float]] = {k: [] for k in fns}
+    cpu: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, f in fns.items():
+            t0, c0 = time.perf_counter(), cpu_s()
+            for _ in range(reps):
+                jax.block_until_ready(f())
+            wall[k].append(1e3 * (time.perf_counter() - t0) / reps)
+            cpu[k].append(1e3 * (cpu_s() - c0) / reps)
+    return wall, cpu
 
 
 def device_facts() -> dict:

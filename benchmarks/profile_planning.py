@@ -36,7 +36,6 @@ import dataclasses
 import glob
 import importlib.util
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -49,6 +48,7 @@ import numpy as np
 import mbrax.models.ensemble as ensemble_now
 import mbrax.rollout as rollout_now
 from _report import ROOT, loaded, machine, update_section, write_results
+from _timing import interleaved
 from mbrax.planners._common import refit_elites
 from planning_vs_mbrl import configs, reward
 
@@ -56,11 +56,6 @@ icem_now = importlib.import_module("mbrax.planners.icem")  # the package exports
 
 C = configs()["make_run_default"]
 SIZES = (165, 133, 108, 1)  # candidates evaluated per iteration and the re-evaluated plan
-
-
-def cpu_s() -> float:
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
 
 
 def modules_at(commit: str):
@@ -183,22 +178,6 @@ def planner_units():
             "refit": lambda: refit(cands, scores, mean, std)}  # fmt: skip
 
 
-def bench(units, rounds, reps=5):
-    for u in units.values():
-        jax.block_until_ready(u())
-        jax.block_until_ready(u())
-    wall = {k: [] for k in units}
-    cpu = {k: [] for k in units}
-    for _ in range(rounds):
-        for k, u in units.items():
-            t0, c0 = time.perf_counter(), cpu_s()
-            for _ in range(reps):
-                jax.block_until_ready(u())
-            wall[k].append(1e3 * (time.perf_counter() - t0) / reps)
-            cpu[k].append(1e3 * (cpu_s() - c0) / reps)
-    return wall, cpu
-
-
 def op_profile(calls=4, top=14):
     """XLA's per-operation times of the objective on 165 candidates, ms per call."""
     f = objective_unit(SIZES[0])
@@ -244,7 +223,7 @@ def main() -> None:
     for n in SIZES:
         units[f"objective {n}"] = objective_unit(n)
     units |= model_units() | planner_units()
-    wall, cpu = bench(units, args.rounds)
+    wall, cpu = interleaved(units, args.rounds)
     load1 = os.getloadavg()
     med = {k: (float(np.median(wall[k])), float(np.median(cpu[k]))) for k in units}
     for k, (w, c) in med.items():

@@ -23,20 +23,14 @@ from __future__ import annotations
 import argparse
 import collections
 import glob
-import resource
 import tempfile
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import mppi_rally as mr  # first: it makes the two cores two JAX devices before JAX starts
-
-
-def cpu_s() -> float:
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
+from _timing import interleaved
 
 
 def random_net() -> mr.Net:
@@ -82,18 +76,8 @@ def units(net):
 
 
 def bench(fns, rounds, reps=5):
-    for f in fns.values():
-        jax.block_until_ready(f())
-        jax.block_until_ready(f())
-    wall = {k: [] for k in fns}
-    cpu = {k: [] for k in fns}
-    for _ in range(rounds):
-        for k, f in fns.items():
-            t0, c0 = time.perf_counter(), cpu_s()
-            for _ in range(reps):
-                jax.block_until_ready(f())
-            wall[k].append(1e3 * (time.perf_counter() - t0) / reps)
-            cpu[k].append(1e3 * (cpu_s() - c0) / reps)
+    """``{name: (median wall ms, median CPU ms)}`` per call, the functions taking turns."""
+    wall, cpu = interleaved(fns, rounds, reps)
     return {k: (float(np.median(wall[k])), float(np.median(cpu[k]))) for k in fns}
 
 

@@ -85,6 +85,10 @@ class PlanInfo(NamedTuple):
     violations: Array  # predicted constraint violations of the returned plan, in its ranking draw
     plan_return: Array  # the returned plan evaluated once more, with a key of its own (unbiased)
     plan_violations: Array  # its predicted violations in that evaluation
+    policy_weight: Array  # float32 share of the returned plan owed to the caller's ``extra``
+    # candidates: 1 or 0 for a plan that is one candidate (was it, or an elite kept from one,
+    # an extra row?), the extra rows' share of the final elites (CEM/iCEM execute='mean'), their
+    # summed final weights (MPPI); 0 without extra candidates
 
 
 class Planner(NamedTuple):
@@ -96,7 +100,8 @@ class Planner(NamedTuple):
     ``obs`` is passed through for planners that want it; the objective already knows it.
     The sampling planners take an optional ``extra[M, H, A]`` (keyword) of the caller's own
     candidates, e.g. a learned policy's actions along a model rollout, ranked with their
-    population in every iteration; without it nothing changes.
+    population in every iteration; without it nothing changes. ``PlanInfo.policy_weight``
+    says how much of the returned plan came from them.
     """
 
     init: Callable[[], PyTree]

@@ -111,6 +111,9 @@ def test_interior_optimum(name):
         np.testing.assert_allclose(info.best_return, ret[0], rtol=1e-5, atol=1e-6)
     assert float(info.mean_return) <= float(info.best_return)
     assert float(info.violations) == 0.0
+    # no extra candidates: nothing of the plan is owed to them
+    assert info.policy_weight.dtype == jnp.float32 and info.policy_weight.shape == ()
+    assert float(info.policy_weight) == 0.0
     # The new state holds the plan shifted one step, last action repeated.
     seq = warm_seq(state)
     np.testing.assert_array_equal(seq[:-1], actions[1:])
@@ -352,8 +355,143 @@ def test_execute_mean_returns_the_final_sampling_mean(name):
     np.testing.assert_array_equal(warm_seq(state)[:-1], actions[1:])
     ret, _ = objective(problem)(jax.random.key(0), actions[None])
     np.testing.assert_allclose(info.plan_return, ret[0], rtol=1e-5, atol=1e-6)
+    assert float(info.policy_weight) == 0.0  # no extra candidates
     # the mean is not one of the ranked candidates: the best of them differs from it
     best, _, _ = build(name)[1](planner.init(), jax.random.key(0), problem)
     assert float(jnp.max(jnp.abs(best - actions))) > 0.0
     with pytest.raises(ValueError, match="execute"):
         make_planner(name, horizon=3, low=LOW, high=HIGH, execute="last")
+
+
+# -- extra candidates and PlanInfo.policy_weight ----------------------------------------------
+
+M_EXTRA = 2  # the caller's candidates per call in these tests
+
+
+class Spike(NamedTuple):
+    """return = -sum((a - target)^2) + height * [a is exactly ``spike``], traced through jit.
+
+    No sampled candidate hits ``spike`` exactly, so with ``spike`` an extra row its score is
+    ``height`` above the smooth part, which lies in ``[-D_MAX(h), 0]`` over the action box."""
+
+    target: jax.Array  # [H, A]
+    spike: jax.Array  # [H, A]
+    height: jax.Array
+
+
+def d_max(h: int) -> float:
+    """The largest ``sum((a - target)^2)`` of two sequences in the action box."""
+    return h * float(np.sum(np.subtract(HIGH, LOW) ** 2))
+
+
+def spike_objective(p: Spike):
+    def fn(key, actions):
+        smooth = -jnp.sum((actions - p.target) ** 2, axis=(1, 2))
+        hit = jnp.all(actions == p.spike, axis=(1, 2))
+        return smooth + p.height * hit, jnp.zeros(actions.shape[0])
+
+    return fn
+
+
+@functools.cache
+def build_extra(name: str, **overrides):
+    """(planner, jitted plan(state, key, spike, extra), horizon), compiled once per config."""
+    horizon, kwargs = CONFIGS[name]
+    planner = make_planner(name, horizon=horizon, low=LOW, high=HIGH, **{**kwargs, **overrides})
+    fn = jax.jit(lambda s, k, p, e: planner.plan(s, k, None, spike_objective(p), extra=e))
+    return planner, fn, horizon
+
+
+def extra_rows(h: int) -> np.ndarray:
+    """``M_EXTRA`` identical rows at ``target_at(0, h)`` (inside the bounds: unchanged by the
+    clipping), away from the planners' first sampling centre, the bounds' midpoint."""
+    return np.broadcast_to(target_at(0, h), (M_EXTRA, h, A)).astype(np.float32)
+
+
+def spike(h, height, target=None):
+    target = target_at(0, h) if target is None else target
+    f = lambda x: jnp.asarray(x, jnp.float32)
+    return Spike(f(target), f(target_at(0, h)), f(height))
+
+
+def population_size(name: str) -> int:
+    return CONFIGS[name][1]["population"]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_policy_weight_is_one_when_an_extra_candidate_is_far_better(name):
+    """The extra rows score ``gap`` above every sampled candidate (the smooth part is <= 0 for
+    those, 0 at the extra rows). Planners that return one candidate return an extra row and
+    report 1; MPPI's weight on the samples, each at most ``exp(-gap / temperature)`` of the
+    extra rows', is at most ``N exp(-gap / temperature)`` in all."""
+    gap = 2.0
+    planner, plan, h = build_extra(name)
+    extra = extra_rows(h)
+    actions, _, info = plan(planner.init(), jax.random.key(10), spike(h, gap), extra)
+    assert info.policy_weight.dtype == jnp.float32 and info.policy_weight.shape == ()
+    if name == "mppi":
+        temperature = CONFIGS[name][1]["temperature"]
+        tol = population_size(name) * np.exp(-gap / temperature) + 1e-6  # float32 rounding
+        assert float(info.policy_weight) == pytest.approx(1.0, abs=tol)
+    else:
+        np.testing.assert_array_equal(actions, extra[0])
+        assert float(info.policy_weight) == 1.0
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_policy_weight_is_zero_when_the_extra_candidates_are_far_worse(name):
+    """The extra rows sit ``D_MAX + gap`` below the spike-free objective, so every sampled
+    candidate outscores them by at least ``gap``: never returned, and under MPPI each weighs at
+    most ``exp(-gap / temperature)`` (the best sample weighs at most 1), so ``M`` of them at most
+    ``M exp(-gap / temperature)``."""
+    gap = 2.0
+    planner, plan, h = build_extra(name)
+    problem = spike(h, -(d_max(h) + gap), target=np.zeros((h, A)))
+    actions, _, info = plan(planner.init(), jax.random.key(11), problem, extra_rows(h))
+    if name == "mppi":
+        temperature = CONFIGS[name][1]["temperature"]
+        assert 0.0 <= float(info.policy_weight) <= M_EXTRA * np.exp(-gap / temperature) + 1e-7
+    else:
+        assert float(info.policy_weight) == 0.0
+        assert not np.array_equal(actions, extra_rows(h)[0])
+
+
+@pytest.mark.parametrize("name", ["cem", "icem"])
+def test_policy_weight_of_the_mean_is_the_extra_share_of_the_final_elites(name):
+    """With ``execute='mean'`` the weight is the share of the last refit's elites that came from
+    extra rows. The extra rows outscore every sample: CEM's final elites hold the ``M`` of them;
+    iCEM's also hold the kept elites copied from them, ``M`` more per iteration up to
+    ``n_keep`` (8 iterations are enough here), so ``(M + n_keep) / K``."""
+    planner, plan, h = build_extra(name, execute="mean")
+    _, state, info = plan(planner.init(), jax.random.key(12), spike(h, 2.0), extra_rows(h))
+    k = CONFIGS[name][1]["elites"]
+    from_extra = M_EXTRA
+    if name == "icem":
+        n_keep = state.elites.shape[0]
+        assert n_keep == round(0.3 * k) and CONFIGS[name][1]["iterations"] * M_EXTRA >= n_keep
+        from_extra += n_keep
+        assert bool(jnp.all(state.elites_extra))  # the kept elites all came from extra rows
+    assert float(info.policy_weight) == pytest.approx(from_extra / k, abs=1e-6)
+    # and without the extra rows' help: none
+    _, _, info = plan(planner.init(), jax.random.key(12), spike(h, -(d_max(h) + 2.0)),
+                      extra_rows(h))  # fmt: skip
+    assert float(info.policy_weight) == 0.0
+
+
+def test_icem_elites_kept_from_extra_rows_count_in_the_next_call():
+    """iCEM carries the origin of its kept elites: after a call whose extra rows won, the next
+    call (with no extra candidates) returns the shifted kept copy of them, and that plan is
+    still owed to the extra rows; a fresh state owes them nothing."""
+    planner, plan_extra, h = build_extra("icem")
+    extra = extra_rows(h)
+    _, state, info = plan_extra(planner.init(), jax.random.key(13), spike(h, 2.0), extra)
+    assert float(info.policy_weight) == 1.0 and bool(jnp.all(state.elites_extra))
+    shifted = shift(jnp.asarray(extra[0]))
+    f = lambda x: jnp.asarray(x, jnp.float32)
+    problem = Spike(f(shifted), f(shifted), f(2.0))  # the shifted extra row is the optimum
+    plan = jax.jit(lambda s, k, p: planner.plan(s, k, None, spike_objective(p)))
+    actions, next_state, info = plan(state, jax.random.key(14), problem)
+    np.testing.assert_array_equal(actions, shifted)
+    assert float(info.policy_weight) == 1.0
+    _, _, info = plan(planner.init(), jax.random.key(14), problem)
+    assert float(info.policy_weight) == 0.0

@@ -151,6 +151,13 @@ def with_extra(candidates: Array, extra: Array | None, lo, hi) -> Array:
     return jnp.concatenate([candidates, extra], axis=0)
 
 
+def extra_origin(n: int, extra: Array | None) -> Array:
+    """bool[N + M]: which rows of ``with_extra(candidates[N], extra[M])`` are the caller's
+    (the last ``M``; none without ``extra``). Shapes are static, so this is a constant."""
+    m = 0 if extra is None else extra.shape[0]
+    return jnp.concatenate([jnp.zeros((n,), bool), jnp.ones((m,), bool)])
+
+
 def reevaluate(objective: Objective, key: PRNGKey, seq: Array) -> tuple[Array, Array]:
     """``(return, violations)`` of one plan ``seq[H, A]`` under its own draw of the model's
     randomness: an unbiased estimate of the returned plan's predicted return, unlike the best
@@ -173,18 +180,25 @@ def elite_plan(
     execute: str,
     lo: np.ndarray,
     hi: np.ndarray,
+    elite_share: Array,
 ) -> tuple[Array, PlanInfo]:
     """The plan a cross-entropy planner (CEM, iCEM) returns and its ``PlanInfo``: the best
     candidate evaluated (``execute='best'``) or the final sampling mean (``'mean'``, whose
-    violations are then those of its re-evaluation), re-evaluated under a key of its own."""
+    violations are then those of its re-evaluation), re-evaluated under a key of its own.
+
+    ``policy_weight`` is, for ``'best'``, 1 when the best candidate came from the caller's
+    extra rows (``best.extra``), else 0; for ``'mean'``, ``elite_share``, the share of the last
+    refit's elites that came from them."""
     seq = best.seq if execute == "best" else jnp.clip(mean, lo, hi)
     plan_ret, plan_viol = reevaluate(objective, key, seq)
+    weight = best.extra if execute == "best" else elite_share
     info = PlanInfo(
         best_return=best.ret,
         mean_return=mean_return,
         violations=best.violations if execute == "best" else plan_viol,
         plan_return=plan_ret,
         plan_violations=plan_viol,
+        policy_weight=jnp.asarray(weight, jnp.float32),
     )
     return seq, info
 
@@ -197,18 +211,19 @@ def refit_elites(
     std: Array,
     momentum: float,
     std_min: Array,
-) -> tuple[Array, Array, Array]:
+) -> tuple[Array, Array, Array, Array]:
     """The cross-entropy refit shared by CEM and iCEM: the top ``n_elites`` candidates[N, H, A]
     by score (best first), and the sampling Gaussian smoothed towards their mean and std,
     ``momentum * old + (1 - momentum) * new``, the std floored at ``std_min``.
 
-    Returns ``(elites[K, H, A], mean[H, A], std[H, A])``.
+    Returns ``(elites[K, H, A], mean[H, A], std[H, A], idx[K])``, ``idx`` the elites' rows in
+    ``candidates`` (to carry per-candidate flags along with them).
     """
     _, idx = lax.top_k(scores, n_elites)  # sorted, best first
     elite = candidates[idx]
     mean = momentum * mean + (1 - momentum) * jnp.mean(elite, axis=0)
     std = momentum * std + (1 - momentum) * jnp.std(elite, axis=0)
-    return elite, mean, jnp.maximum(std, std_min)
+    return elite, mean, jnp.maximum(std, std_min), idx
 
 
 class Best(NamedTuple):
@@ -218,25 +233,34 @@ class Best(NamedTuple):
     score: Array  # [] penalised return used for ranking
     ret: Array  # [] raw predicted return
     violations: Array  # [] predicted violations
+    extra: Array  # [] bool: it came from the caller's extra candidates
 
 
 def init_best(seq: Array) -> Best:
     """A tracker holding ``seq`` with score -inf, so the first evaluated candidate replaces it."""
     ninf = jnp.array(-jnp.inf, jnp.float32)
-    return Best(seq, ninf, ninf, jnp.zeros((), jnp.float32))
+    return Best(seq, ninf, ninf, jnp.zeros((), jnp.float32), jnp.zeros((), bool))
 
 
 def update_best(
-    best: Best, candidates: Array, scores: Array, returns: Array, violations: Array
+    best: Best,
+    candidates: Array,
+    scores: Array,
+    returns: Array,
+    violations: Array,
+    origin: Array | None = None,
 ) -> Best:
-    """Keep the better of ``best`` and the top-scoring row of ``candidates[N, H, A]``."""
+    """Keep the better of ``best`` and the top-scoring row of ``candidates[N, H, A]``;
+    ``origin`` (bool[N], default all False) marks the rows that came from extra candidates."""
     i = jnp.argmax(scores)
     better = scores[i] > best.score
+    extra = jnp.zeros((), bool) if origin is None else origin[i]
     return Best(
         seq=jnp.where(better, candidates[i], best.seq),
         score=jnp.where(better, scores[i], best.score),
         ret=jnp.where(better, returns[i], best.ret),
         violations=jnp.where(better, violations[i], best.violations),
+        extra=jnp.where(better, extra, best.extra),
     )
 
 

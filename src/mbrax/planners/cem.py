@@ -39,6 +39,7 @@ from mbrax.planners._common import (
     check_std,
     elite_plan,
     evaluate,
+    extra_origin,
     init_best,
     refit_elites,
     shift,
@@ -90,7 +91,9 @@ def cem(
       ``plan(state, key, obs, objective) -> (actions[H, A], state, PlanInfo)``. ``actions`` is
       the best candidate seen in any iteration (or the final mean); the new state's mean is it
       shifted one step (last action repeated). The std is reset to ``init_std`` on every call.
-      ``plan(..., extra=E[M, H, A])`` adds the caller's candidates to every iteration.
+      ``plan(..., extra=E[M, H, A])`` adds the caller's candidates to every iteration;
+      ``PlanInfo.policy_weight`` is then 1 when the returned best candidate is one of them (0
+      otherwise), or with ``execute='mean'`` their share of the last refit's elites.
     """
     horizon = check_int("horizon", horizon)
     population = check_int("population", population)
@@ -117,6 +120,7 @@ def cem(
         sample_key, eval_key = jax.random.split(key)
         mean0 = jnp.clip(jnp.asarray(state.mean, jnp.float32), lo, hi)
         std = jnp.broadcast_to(jnp.asarray(std0), (horizon, act_dim))
+        origin = extra_origin(population, extra)  # which candidates are the caller's
 
         def step(carry, k):
             mean, std, best = carry
@@ -125,13 +129,19 @@ def cem(
             candidates = jnp.concatenate([jnp.clip(mean, lo, hi)[None], samples], axis=0)
             candidates = with_extra(candidates, extra, lo, hi)
             scores, returns, violations = evaluate(objective, eval_key, candidates, penalty)
-            best = update_best(best, candidates, scores, returns, violations)
-            _, mean, std = refit_elites(candidates, scores, elites, mean, std, momentum, std_min)
-            return (mean, std, best), jnp.mean(returns)
+            best = update_best(best, candidates, scores, returns, violations, origin)
+            _, mean, std, idx = refit_elites(
+                candidates, scores, elites, mean, std, momentum, std_min
+            )
+            return (mean, std, best), (jnp.mean(returns), jnp.mean(origin[idx]))
 
         keys = jax.random.split(sample_key, iterations)
-        (mean, _, best), mean_returns = lax.scan(step, (mean0, std, init_best(mean0)), keys)
-        seq, info = elite_plan(objective, key, best, mean, mean_returns[-1], execute, lo, hi)
+        (mean, _, best), (mean_returns, shares) = lax.scan(
+            step, (mean0, std, init_best(mean0)), keys
+        )
+        seq, info = elite_plan(
+            objective, key, best, mean, mean_returns[-1], execute, lo, hi, shares[-1]
+        )
         return seq, CEMState(mean=shift(seq)), info
 
     return Planner(init=init, plan=plan)

@@ -37,6 +37,7 @@ from mbrax.planners._common import (
     check_std,
     elite_plan,
     evaluate,
+    extra_origin,
     init_best,
     refit_elites,
     shift,
@@ -52,10 +53,13 @@ class ICEMState(NamedTuple):
     mean[H, A]: mean of the first sampling distribution (the previous plan, shifted).
     elites[M, H, A]: the kept elites of the previous call, shifted (``M = round(keep_elites *
     elites)``; copies of the midpoint before the first call).
+    elites_extra[M]: bool, which of them came from the caller's ``extra`` candidates (in that
+    call or, kept again, in an earlier one); all False before the first call.
     """
 
     mean: Array
     elites: Array
+    elites_extra: Array
 
 
 def colored_noise(key: PRNGKey, beta: float, shape: tuple[int, ...], axis: int = -2) -> Array:
@@ -150,7 +154,10 @@ def icem(
       the best candidate seen in any iteration (or the final mean); the new state holds it and
       the kept elites, shifted one step (last action repeated). The std is reset to ``init_std``
       on every call. ``plan(..., extra=E[M, H, A])`` adds the caller's candidates (clipped) to
-      every iteration's population.
+      every iteration's population; ``PlanInfo.policy_weight`` is then 1 when the returned best
+      candidate came from them (directly, or as an elite kept from one in an earlier iteration
+      or call: the state tracks the kept elites' origin), 0 otherwise, or with
+      ``execute='mean'`` the share of the last refit's elites that came from them.
     """
     horizon = check_int("horizon", horizon)
     population = check_int("population", population)
@@ -179,6 +186,7 @@ def icem(
         return ICEMState(
             mean=jnp.broadcast_to(jnp.asarray(mid), (horizon, act_dim)),
             elites=jnp.broadcast_to(jnp.asarray(mid), (n_keep, horizon, act_dim)),
+            elites_extra=jnp.zeros((n_keep,), bool),
         )
 
     def plan(state: ICEMState, key: PRNGKey, obs: Array, objective: Objective, extra=None):
@@ -189,6 +197,11 @@ def icem(
                 f"state.elites has shape {tuple(state.elites.shape)}, expected "
                 f"{(n_keep, horizon, act_dim)}; was the state made by another planner?"
             )
+        if tuple(state.elites_extra.shape) != (n_keep,):
+            raise ValueError(
+                f"state.elites_extra has shape {tuple(state.elites_extra.shape)}, expected "
+                f"{(n_keep,)}; was the state made by another planner?"
+            )
         sample_key, eval_key = jax.random.split(key)
         # Noise for all iterations in one draw: each random-number call costs compile time.
         noise_all = colored_noise(sample_key, beta, (sum(sizes), horizon, act_dim))
@@ -196,6 +209,8 @@ def icem(
         mean = jnp.clip(jnp.asarray(state.mean, jnp.float32), lo, hi)
         std = jnp.broadcast_to(jnp.asarray(std0), (horizon, act_dim))
         kept = jnp.clip(jnp.asarray(state.elites, jnp.float32), lo, hi)
+        kept_extra = jnp.asarray(state.elites_extra, bool)  # the kept elites' origin
+        elite_share = jnp.zeros((), jnp.float32)
         best = init_best(mean)
         mean_return = jnp.zeros((), jnp.float32)
         # A Python loop, unrolled under jit: the number of candidates changes per iteration
@@ -207,16 +222,22 @@ def icem(
             parts = [kept, jnp.clip(mean + std * noise, lo, hi)]
             if i == iterations - 1:
                 parts.append(jnp.clip(mean, lo, hi)[None])
-            candidates = with_extra(jnp.concatenate(parts, axis=0), extra, lo, hi)
+            own = jnp.concatenate(parts, axis=0)
+            candidates = with_extra(own, extra, lo, hi)
+            # the kept elites carry their origin; fresh samples and the mean are the planner's
+            origin = extra_origin(own.shape[0], extra).at[:n_keep].set(kept_extra)
             scores, returns, violations = evaluate(objective, eval_key, candidates, penalty)
-            best = update_best(best, candidates, scores, returns, violations)
-            elite, mean, std = refit_elites(
+            best = update_best(best, candidates, scores, returns, violations, origin)
+            elite, mean, std, idx = refit_elites(
                 candidates, scores, elites, mean, std, momentum, std_min
             )
-            kept = elite[:n_keep]
+            kept, kept_extra = elite[:n_keep], origin[idx][:n_keep]
+            elite_share = jnp.mean(origin[idx])
             mean_return = jnp.mean(returns)
-        seq, info = elite_plan(objective, key, best, mean, mean_return, execute, lo, hi)
-        new_state = ICEMState(mean=shift(seq), elites=shift(kept))
+        seq, info = elite_plan(
+            objective, key, best, mean, mean_return, execute, lo, hi, elite_share
+        )
+        new_state = ICEMState(mean=shift(seq), elites=shift(kept), elites_extra=kept_extra)
         return seq, new_state, info
 
     return Planner(init=init, plan=plan)

@@ -87,7 +87,8 @@ def mppi(
       return of the top-ranked sample of any iteration, ``violations`` the weight-averaged
       violations of the last iteration's samples, and ``plan_return`` / ``plan_violations`` the
       returned mean evaluated once with a key of its own. ``plan(..., extra=E[M, H, A])``
-      weights the caller's candidates with the samples in every iteration.
+      weights the caller's candidates with the samples in every iteration;
+      ``PlanInfo.policy_weight`` is then the last iteration's summed weight on them.
     """
     horizon = check_int("horizon", horizon)
     population = check_int("population", population)
@@ -123,11 +124,15 @@ def mppi(
             weighted = jnp.einsum("n,nha->ha", weights, samples)
             mean = momentum * mean + (1 - momentum) * weighted
             top = jnp.argmax(scores)
+            on_extra = jnp.sum(weights[population:])  # the caller's rows come last (0 if none)
             out = (scores[top], returns[top], jnp.mean(returns), jnp.dot(weights, violations))
+            out = (*out, on_extra)
             return mean, out
 
         keys = jax.random.split(sample_key, iterations)
-        mean, (top_scores, top_returns, mean_returns, violations) = lax.scan(step, mean0, keys)
+        mean, (top_scores, top_returns, mean_returns, violations, on_extra) = lax.scan(
+            step, mean0, keys
+        )
         actions = jnp.clip(mean, lo, hi)  # already in bounds; guards against rounding
         plan_ret, plan_viol = reevaluate(objective, key, actions)
         info = PlanInfo(
@@ -136,6 +141,7 @@ def mppi(
             violations=violations[-1],
             plan_return=plan_ret,
             plan_violations=plan_viol,
+            policy_weight=jnp.asarray(on_extra[-1], jnp.float32),
         )
         return actions, MPPIState(mean=shift(actions)), info
 

@@ -55,6 +55,8 @@ def random_shooting(
       ``Planner(init, plan)``: ``init() -> RandomShootingState`` (warm start at the bounds'
       midpoint) and ``plan(state, key, obs, objective) -> (actions[H, A], state, PlanInfo)``
       returning the best-ranked candidate; the new state holds it shifted by one step.
+      ``plan(..., extra=E[M, H, A])`` ranks the caller's candidates (clipped) with the others;
+      ``PlanInfo.policy_weight`` is 1 when the returned plan is one of them, else 0.
     """
     horizon = check_int("horizon", horizon)
     population = check_int("population", population)
@@ -87,6 +89,7 @@ def random_shooting(
             violations=violations[i],
             plan_return=plan_ret,
             plan_violations=plan_viol,
+            policy_weight=(i >= population).astype(jnp.float32),  # extra rows come last
         )
         return actions, RandomShootingState(plan=shift(actions)), info
 

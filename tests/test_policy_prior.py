@@ -1,5 +1,5 @@
 """MPC with a policy, the shared pieces (mbrax.policy_prior): the population's split, the
-refusals, and the policy's share of a plan read through the marked objective."""
+refusals, and the policy's share of a plan as the planners report it (PlanInfo.policy_weight)."""
 
 import re
 
@@ -18,8 +18,9 @@ H, LOW, HIGH = 4, (-1.0,), (1.0,)
 def test_the_share_splits_the_population_and_bad_shares_are_refused():
     cfg = PlannerConfig(name="icem", population=40, elites=16)
     assert prior.policy_count(0.25, 40) == 10 and prior.policy_count(0.0, 40) == 0
-    sampled = prior.sampled_planner(cfg, 0.25, no_penalty=True)
-    assert (sampled.population, sampled.elites, sampled.violation_penalty) == (30, 16, 0.0)
+    sampled = prior.sampled_planner(cfg, 0.25)
+    assert (sampled.population, sampled.elites) == (30, 16)
+    assert sampled.violation_penalty == cfg.violation_penalty
     assert prior.sampled_planner(cfg, 0.0) is cfg
     for share, planner, fragment in [(1.0, "mppi", "must be in [0, 1)"),
                                      (-0.1, "mppi", "must be in [0, 1)"),
@@ -31,16 +32,15 @@ def test_the_share_splits_the_population_and_bad_shares_are_refused():
 
 
 def _plan(name, extra, score_of, **kw):
-    """One planning call whose objective scores ``score_of(actions)``, marked for ``extra``."""
-    planner = make_planner(name, horizon=H, low=LOW, high=HIGH, violation_penalty=0.0, **kw)
+    """One planning call whose objective scores ``score_of(actions)``, with ``extra``."""
+    planner = make_planner(name, horizon=H, low=LOW, high=HIGH, **kw)
 
     def objective(key, actions):
         return score_of(actions), jnp.zeros(actions.shape[0])
 
-    marked = prior.marked(objective, extra.shape[0], 1e3)
-    seq, _, info = jax.jit(lambda k: planner.plan(planner.init(), k, None, marked,
+    seq, _, info = jax.jit(lambda k: planner.plan(planner.init(), k, None, objective,
                                                   extra=extra))(jax.random.PRNGKey(0))  # fmt: skip
-    return np.asarray(seq), float(info.violations)
+    return np.asarray(seq), float(info.policy_weight)
 
 
 @pytest.mark.parametrize("name, kw", [
@@ -50,8 +50,8 @@ def _plan(name, extra, score_of, **kw):
 def test_a_plan_the_policy_wins_is_its_candidate_and_its_share_is_one(name, kw):
     """The policy's first candidate is the objective's optimum (far from the sampled
     population's centre at 0): the plan is that candidate (iCEM executes the best; MPPI's weights
-    all go to it) and the marked violations say the plan was the policy's; with the optimum
-    elsewhere the policy's share is 0."""
+    all go to it) and the planner's policy weight says the plan was the policy's; with the
+    optimum elsewhere the policy's share is 0."""
     extra = jnp.stack([jnp.full((H, 1), 0.9), jnp.full((H, 1), -0.9)])
     seq, share = _plan(name, extra, lambda a: -jnp.sum((a - 0.9) ** 2, axis=(1, 2)), **kw)
     np.testing.assert_allclose(seq, np.asarray(extra[0]), atol=1e-5)
@@ -60,14 +60,3 @@ def test_a_plan_the_policy_wins_is_its_candidate_and_its_share_is_one(name, kw):
     seq, share = _plan(name, extra, lambda a: -jnp.sum(a**2, axis=(1, 2)), **kw)
     assert share == pytest.approx(0.0, abs=1e-5)
     assert np.max(np.abs(seq)) < 0.9
-
-
-def test_the_marked_objective_keeps_the_penalised_ranking():
-    def objective(key, actions):
-        return jnp.sum(actions, axis=(1, 2)), jnp.arange(actions.shape[0], dtype=jnp.float32)
-
-    ret, mark = prior.marked(objective, 2, 0.5)(None, jnp.ones((5, H, 1)))
-    np.testing.assert_allclose(ret, H - 0.5 * np.arange(5))
-    np.testing.assert_array_equal(mark, [0, 0, 0, 1, 1])
-    _, mark = prior.marked(objective, 2, 0.5)(None, jnp.ones((1, H, 1)))  # a re-evaluation
-    np.testing.assert_array_equal(mark, [0])

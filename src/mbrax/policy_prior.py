@@ -14,13 +14,10 @@ Hansen et al. 2024). What PETS, MPQ and MBPO's planning actor share.
   ``policies.imitation.Student`` behaviour-cloned on the actions executed in the planned
   episodes (:func:`fit_prior`), with Gaussian noise in half-widths of the action box
   (:func:`student_policy`). PETS and MPQ use it; MBPO proposes with its SAC actor instead.
-- **Which plans were the policy's**: :func:`from_policy` (the plan is one of the candidates), or
-  without looking inside the planner :func:`marked`: the objective's violations channel carries
-  a mark on the policy's rows (the planner appends ``extra`` after its own samples) while the
-  returns carry the penalised score, so a planner built with no violation penalty ranks exactly
-  as before and reports in ``PlanInfo.violations`` the policy's share of the plan: MPPI's
-  weight on the policy's candidates in its last iteration, and for CEM / iCEM executing the
-  best candidate 1 when it was one of the policy's.
+- **Which plans were the policy's**: the planners report it themselves, as
+  ``PlanInfo.policy_weight``: for CEM / iCEM executing the best candidate 1 when it was one of
+  the policy's (for iCEM also an elite kept from one), for MPPI its weight on the policy's
+  candidates in its last iteration.
 """
 
 from __future__ import annotations
@@ -43,7 +40,7 @@ from mbrax.policies.imitation import (
     with_normalizer,
 )
 from mbrax.policy_rollout import oracle_policy_candidates, policy_candidates
-from mbrax.types import Array, Objective, PRNGKey, PyTree, TaskSpec
+from mbrax.types import Array, PRNGKey, PyTree, TaskSpec
 
 POLICY_LR = 1e-3  # Adam's learning rate of the behaviour cloning
 POLICY_BATCH = 256
@@ -78,9 +75,9 @@ def check_share(share: float, population: int, planner: str) -> None:
                          f"{population}")  # fmt: skip
 
 
-def sampled_planner(planner_cfg, share: float, *, no_penalty: bool = False):
+def sampled_planner(planner_cfg, share: float):
     """The planner's config (a ``PlannerConfig``) with its sampled population shrunk by the
-    policy's candidates; with ``no_penalty`` its violation penalty 0 (for :func:`marked`)."""
+    policy's candidates."""
     m = policy_count(share, planner_cfg.population)
     if m == 0:
         return planner_cfg
@@ -88,8 +85,7 @@ def sampled_planner(planner_cfg, share: float, *, no_penalty: bool = False):
     if m >= p.population:
         raise ValueError(f"policy share {share} leaves no sampled candidates of the population "
                          f"{p.population}")  # fmt: skip
-    penalty = 0.0 if no_penalty else p.violation_penalty
-    return dataclasses.replace(p, population=p.population - m, violation_penalty=penalty,
+    return dataclasses.replace(p, population=p.population - m,
                                elites=min(p.elites, p.population - m))  # fmt: skip
 
 
@@ -160,30 +156,6 @@ def oracle_candidates(dynamics: Callable, observe: Callable, x: Array, key: PRNG
     return oracle_policy_candidates(dynamics, observe, x, policy, policy_params, noise)
 
 
-def from_policy(seq: Array, extra: Array, low, high) -> Array:
-    """Whether the plan ``seq[H, A]`` is one of the (clipped) policy candidates ``extra``."""
-    extra = jnp.clip(extra, jnp.asarray(low), jnp.asarray(high))
-    return jnp.any(jnp.all(jnp.abs(extra - seq[None]) <= 1e-6, axis=(1, 2)))
-
-
-def marked(objective: Objective, count: int, penalty: float) -> Objective:
-    """``objective`` for a planner built with violation penalty 0 whose last ``count`` rows
-    of every batch of more rows are the policy's candidates: the returns become the scores
-    ``returns - penalty * violations`` the planner would have ranked by, and the violations
-    mark those rows (1) and the others (0). ``PlanInfo.violations`` is then the policy's share
-    of the plan (see the module docstring); the ranking is unchanged. Under it the plan's
-    ``violations`` and returns in ``PlanInfo`` are the marks and the penalised scores, not the
-    objective's: use it only where nothing reads those (no constraints, no safety filter)."""
-
-    def wrapped(key, actions):
-        returns, violations = objective(key, actions)
-        n = actions.shape[0]
-        mark = (jnp.arange(n) >= n - count) & (n > count)
-        return returns - penalty * violations, mark.astype(jnp.float32)
-
-    return wrapped
-
-
 __all__ = ["POLICY_BATCH", "POLICY_LR", "PolicyPrior", "check_share", "fit_prior",
-           "from_policy", "marked", "model_candidates", "oracle_candidates", "policy_count",
+           "model_candidates", "oracle_candidates", "policy_count",
            "prior_init", "sampled_planner", "student_policy"]  # fmt: skip

@@ -68,14 +68,6 @@ def test_the_policy_imitates_the_executed_actions():
     assert rmse < 0.3 * float(jnp.std(act[200:])), (rmse, float(jnp.std(act[200:])))
 
 
-def test_a_plan_is_the_policys_only_when_it_is_one_of_its_candidates():
-    extra = jnp.array([[[0.5], [2.0]], [[-0.2], [0.1]]])  # the second step of row 0 clips to 1
-    low, high = (-1.0,), (1.0,)
-    assert bool(pets_act.from_policy(jnp.array([[0.5], [1.0]]), extra, low, high))
-    assert bool(pets_act.from_policy(jnp.array([[-0.2], [0.1]]), extra, low, high))
-    assert not bool(pets_act.from_policy(jnp.array([[-0.2], [0.11]]), extra, low, high))
-
-
 def test_bad_policy_settings_are_refused():
     with pytest.raises(ValueError, match="policy share"):
         PETSConfig(policy_share=1.0)

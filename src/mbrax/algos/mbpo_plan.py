@@ -8,10 +8,10 @@ learned head, termination as the rollouts have it), closed with the SAC critic's
 al. 2021, closes its planner with its SAC critic). With ``policy_share`` a share of the
 population follows the SAC actor closed loop through the ensemble's mean, its
 reparameterisation noise scaled by ``policy_noise`` (:mod:`mbrax.policy_prior`), and the
-sampled population shrinks by as many. The policy's share of each plan is, for CEM / iCEM
-(executing the best candidate), 1 when the executed sequence is one of the actor's candidates
-(:func:`mbrax.policy_prior.from_policy`, which also counts iCEM's kept copies of them), and for
-MPPI its weight on the actor's candidates (:func:`mbrax.policy_prior.marked`). The actor, the
+sampled population shrinks by as many. The policy's share of each plan is the planner's
+``PlanInfo.policy_weight``: for CEM / iCEM executing the best candidate, 1 when the executed
+sequence is one of the actor's candidates (for iCEM also an elite kept from one), for MPPI its
+weight on the actor's candidates in the last iteration. The actor, the
 critic, the ensemble and its elites are arguments of the compiled chunk (they come with the
 state), so a new policy compiles nothing.
 SAC learns as in MBPO, from the real transitions the planner collects and the branched
@@ -40,7 +40,7 @@ class PlanActing:
         cfg, spec = mbpo.config, mbpo.task.spec
         self.mbpo, self.cfg = mbpo, cfg
         self.n_policy = prior.policy_count(cfg.policy_share, cfg.planner.population)
-        self.planner_cfg = prior.sampled_planner(cfg.planner, cfg.policy_share, no_penalty=True)
+        self.planner_cfg = prior.sampled_planner(cfg.planner, cfg.policy_share)
         self.planner = build_planner(self.planner_cfg, spec)
         self.low, self.high = spec.act_low, spec.act_high
         self.evaluate = jax.jit(self._evaluate, static_argnums=2)
@@ -83,13 +83,8 @@ class PlanActing:
             seq, pstate, _ = self.planner.plan(pstate, key, obs, objective)
             return seq[0], pstate, jnp.full((), jnp.nan, jnp.float32)
         extra = self.candidates(params, elites, sac.actor, key, obs)
-        if self.cfg.planner.name != "mppi":  # one executed candidate: is it the actor's?
-            seq, pstate, _ = self.planner.plan(pstate, key, obs, objective, extra=extra)
-            share = prior.from_policy(seq, extra, self.low, self.high)
-            return seq[0], pstate, share.astype(jnp.float32)
-        objective = prior.marked(objective, self.n_policy, self.cfg.planner.violation_penalty)
         seq, pstate, info = self.planner.plan(pstate, key, obs, objective, extra=extra)
-        return seq[0], pstate, jnp.asarray(info.violations, jnp.float32)
+        return seq[0], pstate, jnp.asarray(info.policy_weight, jnp.float32)
 
     def actor(self, state, warm) -> acting.Actor:
         """The behaviour of the chunk: uniform actions while ``warm`` (a traced bool), MPC

@@ -29,7 +29,7 @@ behaviour-cloned on the actions executed in the planned episodes (refitted befor
 episode), under Gaussian noise, closed loop through the model's mean (the true dynamics for the
 oracle); MPPI samples ``M`` fewer, so the population is the same. ``policy_plans`` is the mean
 over the episode's steps of MPPI's weight on the policy's candidates in its last iteration (its
-plan is a weighted mean, never one candidate), read through :func:`mbrax.policy_prior.marked`.
+plan is a weighted mean, never one candidate), MPPI's ``PlanInfo.policy_weight``.
 The student's params are an argument of the compiled episode like the critics'.
 """
 
@@ -94,8 +94,8 @@ class MPQ:
                              f"'{task.spec.name}' has none")  # fmt: skip
         self.spec = spec = task.spec
         self.n_policy = prior.policy_count(cfg.policy_share, cfg.planner.population)
-        # with a policy, MPPI samples n_policy fewer and ranks by the marked objective's returns
-        self.planner_cfg = prior.sampled_planner(cfg.planner, cfg.policy_share, no_penalty=True)
+        # with a policy, MPPI samples n_policy fewer (the same population in all)
+        self.planner_cfg = prior.sampled_planner(cfg.planner, cfg.policy_share)
         self.planner = build_planner(self.planner_cfg, spec)
         self.low, self.high = spec.act_low, spec.act_high
         self.critic_tx = optax.adam(cfg.q_lr)
@@ -259,9 +259,8 @@ class MPQ:
                 return seq[0], pstate, (pstate.mean, nan)
             extra = self.policy_candidates(params, elites, key, obs, task_state.x,
                                            policy.student)  # fmt: skip
-            objective = prior.marked(objective, self.n_policy, self.cfg.planner.violation_penalty)
             seq, pstate, info = planner.plan(pstate, key, obs, objective, extra=extra)
-            return seq[0], pstate, (pstate.mean, info.violations)
+            return seq[0], pstate, (pstate.mean, info.policy_weight)
 
         return acting.actor(act, init=lambda key, obs: planner.init())
 

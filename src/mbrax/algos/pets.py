@@ -157,7 +157,8 @@ class PETS:
               policy=None) -> Actor:  # fmt: skip
         """The acting policy of an episode: uniform random actions, or MPC through the model
         (then the safety filter). Its extras are the filter's (active, infeasible) flags, then
-        with a ``policy`` whether the plan was its; with an estimator, it acts on the belief's
+        with a ``policy`` the plan's share owed to it (``PlanInfo.policy_weight``: 1 or 0 when
+        the plan is one candidate); with an estimator, it acts on the belief's
         mean and its extras are (those, the estimate)."""
         act = self._actor(params, members, random_actions, support, bonus, policy)
         est = self.estimator
@@ -183,11 +184,10 @@ class PETS:
             objective = self._objective(params, members, obs, x, support, bonus)
             extra = None if policy is None else pets_act.candidates(self, params, members, key,
                                                                      obs, x, policy)  # fmt: skip
-            seq, pstate, _ = planner.plan(pstate, key, obs, objective, **(
+            seq, pstate, plan_info = planner.plan(pstate, key, obs, objective, **(
                 {} if policy is None else {"extra": extra}))  # fmt: skip
             action = seq[0]
-            chosen = () if policy is None else (
-                pets_act.from_policy(seq, extra, spec.act_low, spec.act_high),)  # fmt: skip
+            chosen = () if policy is None else (plan_info.policy_weight,)
             if not safe:
                 return action, pstate, chosen
             cov = () if estimate is None else (estimate.cov,)

@@ -10,9 +10,10 @@ round(policy_share * population)`` candidates follow the student under Gaussian 
 true dynamics for the oracle), and their actions join the sampled candidates
 (``plan(..., extra=...)``); the sampled population shrinks by ``M``, so the planner evaluates
 as many candidates as without the policy in its first iteration (iCEM evaluates the extra
-candidates again in each later one, on top of its decayed population). Whether the executed
-plan is one of the policy's candidates is recorded per step (with ``execute='best'`` the plan
-is the best candidate evaluated, a policy candidate or a sampled one). The pieces other
+candidates again in each later one, on top of its decayed population). The share of each
+executed plan owed to the policy, the planner's ``PlanInfo.policy_weight``, is recorded per
+step (with ``execute='best'`` the plan is the best candidate evaluated, a policy candidate or a
+sampled one: 1 or 0; MPPI's is its weight on the policy's candidates). The pieces other
 algorithms share (the student, its fit, the candidates) are :mod:`mbrax.policy_prior`'s; these
 are PETS's views of them.
 """
@@ -23,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from mbrax import policy_prior
-from mbrax.policy_prior import PolicyPrior, from_policy
+from mbrax.policy_prior import PolicyPrior
 from mbrax.safety.belief import belief_margin_filter, belief_model_filter
 from mbrax.safety.learned import ensemble_cbf_filter, ensemble_next_barrier, model_filter
 from mbrax.types import Array, TaskSpec
@@ -104,6 +105,5 @@ def safe_action(pets, params, members, obs, x, u_nom, cov=None):
     return u, info
 
 
-__all__ = ["PolicyPrior", "candidates", "evaluate_many", "fit_policy", "from_policy",
-           "planner_config",
+__all__ = ["PolicyPrior", "candidates", "evaluate_many", "fit_policy", "planner_config",
            "policy_count", "policy_fn", "policy_init", "safe_action"]  # fmt: skip

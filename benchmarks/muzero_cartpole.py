@@ -65,9 +65,9 @@ def evaluate(run: Path, seed: int, episodes: int) -> tuple[int, list[float], flo
     stored = json.loads((run / "config.json").read_text())
     state, _ = restore_state(run, config_hash(_identity(stored)), mz.state, warn=lambda m: None)
     keys = jax.random.split(jax.random.PRNGKey(10_000 + seed), episodes + 1)
-    mz.evaluate(state, keys[0])  # compile
+    mz.evaluate(state, keys[0], 1)  # compile
     t = time.perf_counter()
-    rets = [mz.evaluate(state, k) for k in keys[1:]]
+    rets = [float(mz.evaluate(state, k, 1)[0]) for k in keys[1:]]
     ms = 1e3 * (time.perf_counter() - t) / (episodes * EPISODE)
     return int(state.env_steps), rets, ms
 
@@ -151,10 +151,10 @@ def train(args, run: Path, evals_path: Path) -> None:
         nxt = min(args.steps, (have // args.chunk + 1) * args.chunk)
         if (run / "config.json").exists():
             argv = ["train", "muzero", "--resume", str(run), "--steps", str(nxt), "--quiet"]
-        else:
+        else:  # no evaluation of the CLI's: this script evaluates every chunk itself
             argv = ["train", "muzero", "--task", TASK, "--simulations", str(args.simulations),
-                    "--seed", str(args.seed), "--steps", str(nxt), "--out", str(run),
-                    "--quiet"]  # fmt: skip
+                    "--seed", str(args.seed), "--steps", str(nxt), "--eval-every", "0",
+                    "--out", str(run), "--quiet"]  # fmt: skip
         t = time.perf_counter()
         if main(argv) != 0:
             raise SystemExit(f"muzero_cartpole: {' '.join(argv)} failed")

@@ -272,3 +272,80 @@ def test_the_reward_unit_is_the_std_or_for_constant_rewards_their_scale():
     ones = rep._replace(reward=jnp.where(varied == 99.0, 99.0, 1.0))
     np.testing.assert_allclose(float(reward_unit(ones)), 1.0, rtol=1e-6)
     np.testing.assert_allclose(float(reward_unit(rep._replace(reward=jnp.zeros((3, 4))))), 1e-4)
+
+
+def _training(mz, state, rows):
+    """What the training made: the rows' training columns, the replay, networks and key."""
+    keys = ("episode", "env_steps", "return", "root_value", "loss", "updates", "unit")
+    return ([[r[k] for k in keys] for r in rows],
+            jax.tree.leaves((state.replay, state.nets, state.key)))  # fmt: skip
+
+
+def test_evaluation_leaves_the_training_unchanged_and_reports_its_returns():
+    """Three episodes evaluated after each (eval every 20 env steps, the episode's length): the
+    training's rows, replay, networks and key are those of a run without evaluation; each row
+    has the mean and std of 3 evaluation returns, finite; and with the search's noise off the
+    evaluation's returns are the greedy search's (with it on they differ on the same keys)."""
+    task = tasks.make("cartpole-swingup-discrete", episode_len=20)
+    runs = {}
+    for every in (0, 20):
+        mz = MuZero(task, dataclasses.replace(TINY, eval_every=every, eval_episodes=3), seed=0)
+        state, rows = mz.state, []
+        for _ in range(3):
+            state, row = mz.iterate(state)
+            rows.append(row)
+        runs[every] = (mz, state, rows)
+    (rows0, leaves0), (rows1, leaves1) = (_training(*runs[e]) for e in (0, 20))
+    assert rows0 == rows1
+    for a, b in zip(leaves0, leaves1, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert "eval_return" not in runs[0][2][0]
+    mz, state, rows = runs[20]
+    assert all(np.isfinite(r["eval_return"]) and np.isfinite(r["eval_return_std"]) for r in rows)
+    greedy = mz.evaluate(state, mz.eval_key, 3)
+    assert rows[-1]["eval_return"] == pytest.approx(np.mean(greedy), rel=1e-6)
+    assert rows[-1]["eval_return_std"] == pytest.approx(np.std(greedy), rel=1e-5, abs=1e-7)
+    noisy = mz.evaluate(state, mz.eval_key, 3, explore=1.0)
+    assert not np.allclose(noisy, greedy)
+
+
+def test_a_greedy_evaluation_from_one_start_state_is_one_return():
+    """The chain starts in one cell: without the Gumbel noise every evaluation episode is the
+    same search from the same states, one return whatever the key."""
+    mz = MuZero(chain_task(), dataclasses.replace(TINY, eval_every=10, eval_episodes=4), seed=0)
+    state, row = mz.iterate(mz.state)
+    rets = mz.evaluate(state, jax.random.PRNGKey(7), 4)
+    assert rets.shape == (4,) and np.all(rets == rets[0]) and row["eval_return_std"] == 0.0
+
+
+def test_evaluation_config_checks():
+    with pytest.raises(ValueError, match="eval episodes must be positive, got 0"):
+        dataclasses.replace(TINY, eval_episodes=0)
+    with pytest.raises(ValueError, match="eval every must be >= 0"):
+        dataclasses.replace(TINY, eval_every=-5)
+
+
+def test_cli_evaluation_on_a_gymnasium_task(tmp_path, capsys):
+    """CartPole-v1, 2 episodes evaluated after each on an environment of their own: the
+    training columns are those of a run without evaluation, the evaluation's are finite; a bad
+    --eval-episodes is one line and status 2."""
+    keys = ("episode", "env_steps", "return", "loss", "updates")
+    runs = {}
+    for every in ("0", "1"):
+        out = tmp_path / f"every{every}"
+        argv = [*CLI, "--task", "CartPole-v1", "--steps", "1000", "--eval-every", every,
+                "--eval-episodes", "2", "--out", str(out)]  # fmt: skip
+        assert main(argv) == 0
+        runs[every] = metrics_rows(out)
+    assert [[r[k] for k in keys] for r in runs["0"]] == [[r[k] for k in keys] for r in runs["1"]]
+    assert "eval_return" not in runs["0"][0]
+    for r in runs["1"]:
+        assert np.isfinite(float(r["eval_return"])) and np.isfinite(float(r["eval_return_std"]))
+        assert float(r["eval_return"]) >= 1.0
+    capsys.readouterr()
+    for bad in ("0", "-3"):
+        argv = [*CLI, "--eval-episodes", bad, "--out", str(tmp_path / f"bad{bad}")]
+        assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("eval episodes must be positive" in e for e in err)
+    assert not (tmp_path / "bad0").exists()

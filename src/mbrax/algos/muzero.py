@@ -29,6 +29,14 @@ With ``action_repeat = k`` the agent runs on :func:`mbrax.tasks.repeat.action_re
 task (each action held for ``k`` control steps: the replay, the model and the search step
 ``k`` at a time); ``env_steps`` counts control steps.
 
+With ``eval_every`` (env steps) the loop also evaluates: after the episode that reaches or
+passes each multiple of it, and after the run's last, ``eval_episodes`` episodes of the search
+without exploration noise (:meth:`MuZero.evaluate`, ``explore`` 0) whose returns' mean and
+standard deviation are the row's ``eval_return`` and ``eval_return_std``. They draw on keys of
+their own (the same start states every time, from the seed, not the state's key), are not added
+to the replay, and on a Python-stepped task run in an environment of their own (``eval_task``),
+so a run trains the same with evaluation or without.
+
 Everything that changes is :class:`MuZeroState`, one pytree value (checkpointed by key path);
 the networks and keys are arguments of the compiled functions, so nothing recompiles.
 """
@@ -123,7 +131,11 @@ class MuZero:
     """A MuZero run on one discrete-action task (pure-JAX, or Python-stepped such as a
     Gymnasium task); :meth:`iterate` is the loop."""
 
-    def __init__(self, task, cfg: MuZeroConfig | None = None, *, seed: int = 0):
+    def __init__(self, task, cfg: MuZeroConfig | None = None, *, seed: int = 0,
+                 eval_task=None):  # fmt: skip
+        """``eval_task``, on a Python-stepped task: a second instance of it for the evaluation
+        episodes (default: the training one, between its episodes; each starts with a seeded
+        reset)."""
         if task.spec.num_actions is None:
             raise ValueError(f"MuZero needs a discrete-action task; '{task.spec.name}' is "
                              "continuous (try cartpole-swingup-discrete)")  # fmt: skip
@@ -136,11 +148,13 @@ class MuZero:
             self.task = self.env = task
             n_rep = -(-task.spec.episode_len // cfg.action_repeat)
             self.spec = task.spec._replace(episode_len=n_rep)
+        self.eval_env = (eval_task or self.env) if self.env is not None else None
         self.n = task.spec.num_actions
         self.value_scale = 1.0 / (1.0 - cfg.discount)
         self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
                               optax.adamw(cfg.lr, weight_decay=cfg.weight_decay))  # fmt: skip
         key, k_nets = jax.random.split(jax.random.PRNGKey(seed))
+        self.eval_key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)  # apart from the state's
         nets = init_nets(k_nets, self.spec.obs_dim, self.n, cfg)
         self.state = MuZeroState(
             nets=nets, opt=self.tx.init(nets),
@@ -206,17 +220,18 @@ class MuZero:
         return self._compiled["episode"]
 
     def env_episode(self, nets: MuZeroNets, unit: Array, key: PRNGKey, episode_id,
-                    explore) -> tuple[acting.Episode, int]:  # fmt: skip
+                    explore, env=None) -> tuple[acting.Episode, int]:  # fmt: skip
         """``(episode, env steps)``: one episode of a Python-stepped task (Gymnasium) with the
         search (one jitted call a step), each action held for ``action_repeat`` of the
         environment's steps (their rewards summed, cut short by a termination or the time
         limit), padded to the spec's length like a compiled episode: the steps after the last
         are invalid and repeat its final observation. ``x`` holds nothing (the environment's
-        state is its own)."""
+        state is its own). ``env``: the environment to step (default the training one's)."""
         if "env_plan" not in self._compiled:
             one = lambda n, u, k, o, e: jax.tree.map(lambda a: a[0], self.plan(n, u, k, o[None], e))
             self._compiled["env_plan"] = jax.jit(one)
-        plan, env, spec = self._compiled["env_plan"], self.env, self.spec
+        plan, spec = self._compiled["env_plan"], self.spec
+        env = self.env if env is None else env
         k_reset, key = jax.random.split(key)
         obs = env.reset(int(jax.random.randint(k_reset, (), 0, 2**31 - 1)))
         rows, extras, real_steps = [], [], 0
@@ -334,14 +349,41 @@ class MuZero:
 
     # -- the loop -----------------------------------------------------------------------------
 
-    def evaluate(self, state: MuZeroState, key: PRNGKey, explore: float = 0.0) -> float:
-        """The return of one episode of the search with the state's networks (greedy by
-        default)."""
-        run = self.episode_fn()
-        return float(run(state.nets, state.unit, key, jnp.int32(-1), jnp.float32(explore)).ret)
+    def evaluate(self, state: MuZeroState, key: PRNGKey, episodes: int,
+                 explore: float = 0.0) -> np.ndarray:  # fmt: skip
+        """The returns of ``episodes`` episodes of the search with the state's networks, greedy
+        by default (``explore`` 0: no Gumbel or Dirichlet noise), on ``split(key, episodes)``;
+        on a Python-stepped task one after another in ``eval_env``, else in one compiled call.
+        Nothing of ``state`` changes."""
+        keys = jax.random.split(key, episodes)
+        explore = jnp.float32(explore)
+        if self.env is not None:
+            run = lambda k: self.env_episode(state.nets, state.unit, k, -1, explore,  # noqa: E731
+                                             env=self.eval_env)[0].ret  # fmt: skip
+            return np.asarray([float(run(k)) for k in keys], np.float64)
+        if "eval" not in self._compiled:
+
+            @jax.jit
+            def run_all(nets, unit, keys, explore):
+                one = lambda k: acting.episode(self.task, self.actor(nets, unit, explore), k,  # noqa: E731
+                                               episode_id=-1).ret  # fmt: skip
+                return jax.vmap(one)(keys)
+
+            self._compiled["eval"] = run_all
+        rets = self._compiled["eval"](state.nets, state.unit, keys, explore)
+        return np.asarray(rets, np.float64)
+
+    def eval_due(self, env_steps_before: int, env_steps: int, episode: int) -> bool:
+        """Whether the loop evaluates after the episode ``episode`` (counted from 1) that took
+        the env steps from ``env_steps_before`` to ``env_steps``."""
+        every = self.cfg.eval_every
+        if not every:
+            return False
+        return env_steps // every > env_steps_before // every or episode == self.cfg.episodes
 
     def iterate(self, state: MuZeroState) -> tuple[MuZeroState, dict]:
-        """One episode of the loop: collect with the search, add it, then the updates."""
+        """One episode of the loop: collect with the search, add it, then the updates (and the
+        evaluation, when due)."""
         t0 = time.perf_counter()
         key, k_ep, k_train = jax.random.split(state.key, 3)
         args = (state.nets, state.unit, k_ep, state.episode, jnp.float32(self.cfg.explore))
@@ -367,11 +409,19 @@ class MuZero:
             updates = updates + self.cfg.updates
             row |= {"loss": float(m[0]), "policy_loss": float(m[1]), "value_loss": float(m[2]),
                     "reward_loss": float(m[3]), "train_s": time.perf_counter() - t}  # fmt: skip
+        before = int(state.env_steps)
         env_steps = state.env_steps + real
         state = MuZeroState(nets, opt, rep, key, state.episode + 1, env_steps, updates, unit)
         self.state = state
         row |= {"env_steps": int(state.env_steps), "updates": int(updates), "unit": float(unit),
                 "episode_s": time.perf_counter() - t0}  # fmt: skip
+        if self.cfg.eval_every:
+            row |= {"eval_return": float("nan"), "eval_return_std": float("nan"), "eval_s": 0.0}
+            if self.eval_due(before, int(state.env_steps), int(state.episode)):
+                t = time.perf_counter()
+                rets = self.evaluate(state, self.eval_key, self.cfg.eval_episodes)
+                row |= {"eval_return": float(np.mean(rets)), "eval_return_std": float(np.std(rets)),
+                        "eval_s": time.perf_counter() - t}  # fmt: skip
         return state, row
 
     def grow(self, state: MuZeroState, capacity: int) -> MuZeroState:

@@ -70,11 +70,20 @@ class MuZeroConfig:
     """updates after every episode"""
     warmup_episodes: int = 1
     """episodes collected before the first update"""
+    eval_every: int = 0
+    """every this many env steps (after the episode that reaches or passes each multiple, and
+    after the run's last episode), ``eval_episodes`` episodes of the search without exploration
+    noise (``explore`` 0: Gumbel's chosen action without the Gumbel noise, PUCT's most visited
+    one without the Dirichlet noise), on keys of their own and not stored: the row's
+    ``eval_return`` and ``eval_return_std`` (0: none)"""
+    eval_episodes: int = 10
+    """episodes of each evaluation (the same start states every time)"""
 
     def __post_init__(self):
         if self.episodes <= 0:
             raise ValueError(f"episodes must be positive, got {self.episodes}")
-        for name in ("action_repeat", "latent", "simulations", "unroll", "td_steps", "batch"):
+        for name in ("action_repeat", "latent", "simulations", "unroll", "td_steps", "batch",
+                     "eval_episodes"):  # fmt: skip
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name.replace('_', ' ')} must be positive, got "
                                  f"{getattr(self, name)}")  # fmt: skip
@@ -105,6 +114,8 @@ class MuZeroConfig:
         if self.updates < 0 or self.warmup_episodes < 0:
             raise ValueError(f"updates and warmup episodes must be >= 0, got {self.updates} "
                              f"and {self.warmup_episodes}")  # fmt: skip
+        if self.eval_every < 0:
+            raise ValueError(f"eval every must be >= 0 (0: no evaluation), got {self.eval_every}")
 
 
 __all__ = ["BOOTSTRAPS", "MuZeroConfig"]

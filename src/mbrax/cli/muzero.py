@@ -13,6 +13,12 @@ holds the whole :class:`~mbrax.algos.muzero.MuZeroState` (networks, optimiser st
 of episodes with the search's targets, the key), so a resumed run continues with the numbers an
 uninterrupted one gives; ``--resume DIR --steps N`` extends a finished run. Every field of
 MuZeroConfig is a flag (--action-repeat, --search, --simulations, --unroll, --td-steps, ...).
+
+Every ``--eval-every`` env steps (default :data:`EVAL_EVERY`; 0: never), and after the last
+episode, ``--eval-episodes`` episodes of the search without exploration noise are the row's
+``eval_return`` and ``eval_return_std`` in metrics.csv; on a Gymnasium task they run in an
+environment of their own. They do not change the training: the run's identity (what a resume
+checks) leaves them out.
 """
 
 from __future__ import annotations
@@ -37,6 +43,8 @@ from mbrax.cli.common import (
 
 DEFAULT_TASK = "cartpole-swingup-discrete"
 DEFAULT_STEPS = 50_000
+EVAL_EVERY = 5000  # the CLI's default --eval-every (the library's is 0: none), as train sac's
+EVAL_FIELDS = ("eval_every", "eval_episodes")  # not part of the run's identity
 
 
 @dataclass(frozen=True)
@@ -59,7 +67,9 @@ class MuZeroArgs:
     --steps and --quiet are ignored)"""
     quiet: bool = False
     """no progress bar"""
-    muzero: Annotated[MuZeroConfig, tyro.conf.arg(name="")] = field(default_factory=MuZeroConfig)
+    muzero: Annotated[MuZeroConfig, tyro.conf.arg(name="")] = field(
+        default_factory=lambda: MuZeroConfig(eval_every=EVAL_EVERY)
+    )
 
     registry: ClassVar[ConstructorRegistry]  # how tyro parses it (set below)
 
@@ -115,10 +125,13 @@ def _stored_args(run_dir: Path) -> MuZeroArgs:
 
 
 def _identity(resolved: dict) -> dict:
-    """What makes two runs the same run: the resolved config without its length."""
+    """What makes two runs the same run: the resolved config without its length and its
+    evaluation (which does not change the training; a run saved before there was one
+    resumes)."""
     out = json.loads(json.dumps(resolved))
     out["args"].pop("steps", None)
-    out["muzero"].pop("episodes", None)
+    for name in ("episodes", *EVAL_FIELDS):
+        out["muzero"].pop(name, None)
     return out
 
 
@@ -128,6 +141,7 @@ def train_muzero(args: MuZeroArgs) -> Path:
     from mbrax.algos.muzero import MuZero, replay_init
     from mbrax.runs.rundir import rewrite_metrics, to_jsonable
     from mbrax.runs.runner import RunRecorder
+    from mbrax.tasks.base import Task
 
     resume_dir, quiet, started_with = args.resume, args.quiet, None
     if resume_dir is not None:
@@ -140,8 +154,11 @@ def train_muzero(args: MuZeroArgs) -> Path:
     spec = task.spec
     steps, cfg = _config(args, spec.episode_len)
     out = args.out or Path("runs") / f"muzero-{args.task}-{datetime.now():%Y%m%d-%H%M%S}"
+    eval_task = None  # a Gymnasium task's evaluation episodes: an environment of their own
+    if cfg.eval_every and not isinstance(task, Task):
+        eval_task = _make_task(args.task)
     try:
-        mz = MuZero(task, cfg, seed=args.seed)
+        mz = MuZero(task, cfg, seed=args.seed, eval_task=eval_task)
     except (ValueError, TypeError) as err:
         raise UsageError(str(err)) from None
     run_args = {"task": args.task, "seed": args.seed, "steps": steps}
@@ -163,12 +180,22 @@ def train_muzero(args: MuZeroArgs) -> Path:
     if restored is not None:
         mz.state = restored
     recorder = RunRecorder(out, run_hash, args.task, rows)
-    mz.state = run_stepped(
+    try:
+        mz.state = run_stepped(
         mz.iterate, mz.state, recorder, done=int(mz.state.episode), total=cfg.episodes,
         quiet=quiet, label=f"muzero on {args.task}", bar_total=steps,
         bar_done=int(mz.state.env_steps), loss_key="loss", loss_name="loss",
         title=f"muzero ({cfg.search}, {cfg.simulations} simulations) on {args.task}, seed "
               f"{args.seed}")  # fmt: skip
+    finally:
+        if eval_task is not None:
+            eval_task.close()
+    evals = [r for r in recorder.rows if r.get("eval_return", float("nan")) == r.get("eval_return")]
+    if evals:
+        last = evals[-1]
+        print(f"last evaluation (no exploration noise, {cfg.eval_episodes} episodes) at "
+              f"{last['env_steps']} env steps: return {last['eval_return']:.1f} +- "
+              f"{last['eval_return_std']:.1f}")  # fmt: skip
     return out
 
 

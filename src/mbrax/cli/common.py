@@ -201,8 +201,8 @@ def open_run(out, resolved: dict, identity, *, resume_like=None, adopt=None, wri
 
 
 def print_stepped_summary(out, rows: list[dict], seconds: float) -> None:
-    """The last lines of a stepped run (``train sac``, ``mbpo``, ``mpq``): its time, env steps,
-    last and best return, and the files it wrote."""
+    """The last lines of a stepped run (``train sac``, ``mbpo``, ``mpq``, ...): its time, env
+    steps, last and best return, and the files it wrote."""
     best = max(r["return"] for r in rows)
     print(f"done in {seconds:.0f} s; {rows[-1]['env_steps']} env steps, "
           f"last return {rows[-1]['return']:.1f}, best {best:.1f}")  # fmt: skip
@@ -213,12 +213,15 @@ def print_stepped_summary(out, rows: list[dict], seconds: float) -> None:
 
 def run_stepped(iterate, state, recorder, *, done: int, total: int, quiet: bool, label: str,
                 title: str, bar_total: int, bar_done: int, loss_key: str, loss_name: str,
-                unit: str = "env steps", digits: int = 4, per_iteration: bool = False):  # fmt: skip
+                unit: str = "env steps", digits: int = 4, per_iteration: bool = False,
+                summary=None):  # fmt: skip
     """The loop of a stepped `train` command after :func:`open_run`: iterations ``done`` to
     ``total`` through the runner (``recorder`` holds the rows so far; the wall time goes on from
     the last one's), a progress bar of ``bar_total`` (env steps by each row's ``env_steps``, or
     one a row with ``per_iteration``) showing the return and ``row[loss_key]``, then the learning
-    curve (``title``) and the summary lines. Returns the last state."""
+    curve (``title``) and the summary lines (:func:`print_stepped_summary`, or ``summary(state,
+    elapsed)`` in their place, ``elapsed()`` the run's seconds so far). Returns the last
+    state."""
     from mbrax.runs.rundir import plot_learning_curve
     from mbrax.runs.runner import run_iterations
 
@@ -241,5 +244,8 @@ def run_stepped(iterate, state, recorder, *, done: int, total: int, quiet: bool,
         finally:
             recorder.close()
     plot_learning_curve(recorder.out, title)
-    print_stepped_summary(recorder.out, recorder.rows, time.perf_counter() - t_start)
+    if summary is None:
+        print_stepped_summary(recorder.out, recorder.rows, wall())
+    else:
+        summary(state, wall)
     return state

@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -26,7 +25,7 @@ import tyro
 from tyro.constructors import ConstructorRegistry
 
 from mbrax.algos.distill_config import DistillConfig
-from mbrax.cli.common import UsageError, _progress, config_registry, open_run
+from mbrax.cli.common import UsageError, config_registry, open_run, run_stepped
 from mbrax.cli.sac import SACRecorder, stored_run_args
 from mbrax.cli.sac import _write_metrics as write_metrics
 from mbrax.planners.config import PlannerConfig
@@ -186,8 +185,7 @@ def train_distill(args: DistillArgs) -> Path:
     from mbrax.algos.distill import Distill, dataset_capacity
     from mbrax.data.buffer import buffer_grow, buffer_init
     from mbrax.data.files import write_atomic
-    from mbrax.runs.rundir import plot_learning_curve, to_jsonable
-    from mbrax.runs.runner import run_iterations
+    from mbrax.runs.rundir import to_jsonable
 
     resume_dir, quiet, teacher_episodes = args.resume, args.quiet, args.teacher_episodes
     started_with = None
@@ -246,39 +244,30 @@ def train_distill(args: DistillArgs) -> Path:
         row.update({"return": float(rets.mean()), "return_std": float(rets.std())})
         return state, row
 
-    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
-    progress = _progress(quiet, unit="iterations", loss_name="imitation loss")
-    with progress:
-        bar = progress.add_task(f"distill {cfg.teacher} on {args.task}", total=n_iter,
-                                completed=len(rows), ret="-", loss="-")  # fmt: skip
+    def summary(state, elapsed) -> None:  # summary.json, then the lines
+        rows = recorder.rows
+        s = summarise(distill, state, eval_key, args.teacher_episodes, rows)
+        write_atomic(out / "summary.json", lambda f: f.write(json.dumps(s, indent=2).encode()))
+        print(f"done in {elapsed():.0f} s; {rows[-1]['labels']} teacher labels, "
+              f"student return {s['student_return']:.1f}")  # fmt: skip
+        if s.get("teacher_return", 0) > 0:
+            print(f"teacher return {s['teacher_return']:.1f}: the student has "
+                  f"{100 * s['return_ratio']:.0f}% of it")  # fmt: skip
+        print(f"per control step: teacher {s['teacher_episode_ms']:.3g} ms, student "
+              f"{s['student_episode_ms']:.3g} ms (1/{1 / s['compute_ratio']:.0f}); one call "
+              f"from Python: {s['teacher_call_ms']:.3g} ms and {s['student_call_ms']:.3g} "
+              "ms")  # fmt: skip
+        for name in ("config.json", "metrics.csv", "summary.json", "learning_curve.png",
+                     "checkpoint.npz"):  # fmt: skip
+            if (out / name).exists():
+                print(f"  {out / name}")
 
-        def on_row(row: dict) -> None:
-            progress.update(bar, advance=1, ret=f"{row['return']:.1f}",
-                            loss=f"{row['loss_after']:.4f}")  # fmt: skip
-
-        try:
-            state = run_iterations(iterate, state, done=int(state.iteration), total=n_iter,
-                                   recorder=recorder, on_row=on_row,
-                                   wall=lambda: time.perf_counter() - t_start)  # fmt: skip
-        finally:
-            recorder.close()
-    rows = recorder.rows
-    plot_learning_curve(out, f"distill ({cfg.teacher} teacher) on {args.task}, seed "
-                             f"{args.seed}")  # fmt: skip
-    s = summarise(distill, state, eval_key, args.teacher_episodes, rows)
-    write_atomic(out / "summary.json", lambda f: f.write(json.dumps(s, indent=2).encode()))
-    print(f"done in {time.perf_counter() - t_start:.0f} s; {rows[-1]['labels']} teacher labels, "
-          f"student return {s['student_return']:.1f}")  # fmt: skip
-    if s.get("teacher_return", 0) > 0:
-        print(f"teacher return {s['teacher_return']:.1f}: the student has "
-              f"{100 * s['return_ratio']:.0f}% of it")  # fmt: skip
-    print(f"per control step: teacher {s['teacher_episode_ms']:.3g} ms, student "
-          f"{s['student_episode_ms']:.3g} ms (1/{1 / s['compute_ratio']:.0f}); one call from "
-          f"Python: {s['teacher_call_ms']:.3g} ms and {s['student_call_ms']:.3g} ms")  # fmt: skip
-    for name in ("config.json", "metrics.csv", "summary.json", "learning_curve.png",
-                 "checkpoint.npz"):  # fmt: skip
-        if (out / name).exists():
-            print(f"  {out / name}")
+    run_stepped(iterate, state, recorder, done=int(state.iteration), total=n_iter, quiet=quiet,
+                label=f"distill {cfg.teacher} on {args.task}", bar_total=n_iter,
+                bar_done=len(rows), loss_key="loss_after", loss_name="imitation loss",
+                unit="iterations", per_iteration=True, summary=summary,
+                title=f"distill ({cfg.teacher} teacher) on {args.task}, seed "
+                      f"{args.seed}")  # fmt: skip
     return out
 
 

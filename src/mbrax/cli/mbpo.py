@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -28,14 +27,7 @@ import tyro
 from tyro.constructors import ConstructorRegistry
 
 from mbrax.algos.mbpo_config import PRESETS, MBPOConfig
-from mbrax.cli.common import (
-    UsageError,
-    _parse,
-    _progress,
-    config_registry,
-    open_run,
-    print_stepped_summary,
-)
+from mbrax.cli.common import UsageError, _parse, config_registry, open_run, run_stepped
 from mbrax.cli.sac import SACRecorder, _identity, eval_points, stored_run_args
 from mbrax.cli.sac import _write_metrics as write_metrics
 from mbrax.models.ensemble import ModelConfig
@@ -214,8 +206,7 @@ def train_mbpo(args: MBPOArgs) -> Path:
     import jax
 
     from mbrax.algos.mbpo import MBPO
-    from mbrax.runs.rundir import plot_learning_curve, to_jsonable
-    from mbrax.runs.runner import run_iterations
+    from mbrax.runs.rundir import to_jsonable
 
     resume_dir, quiet = args.resume, args.quiet
     if resume_dir is not None:
@@ -253,26 +244,12 @@ def train_mbpo(args: MBPOArgs) -> Path:
                            recorder=recorder)  # fmt: skip
     done = len(rows)
     total = done + len(eval_points(int(state.sac.env_steps), steps, args.eval_every))
-    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
-    progress = _progress(quiet, unit="env steps", loss_name="model loss")
-    with progress:
-        bar = progress.add_task(f"mbpo on {args.task}", total=steps,
-                                completed=int(state.sac.env_steps), ret="-", loss="-")  # fmt: skip
-
-        def on_row(row: dict) -> None:
-            loss = row["model_loss"]
-            progress.update(bar, completed=row["env_steps"], ret=f"{row['return']:.1f}",
-                            loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
-
-        try:
-            run_iterations(iterate, state, done=done, total=total, recorder=recorder,
-                           on_row=on_row, wall=lambda: time.perf_counter() - t_start)  # fmt: skip
-        finally:
-            recorder.close()
-    rows = recorder.rows
-    plot_learning_curve(out, f"mbpo on {args.task}, seed {args.seed} (evaluation every "
-                             f"{args.eval_every} env steps)")  # fmt: skip
-    print_stepped_summary(out, rows, time.perf_counter() - t_start)
+    run_stepped(iterate, state, recorder, done=done, total=total, quiet=quiet,
+                label=f"mbpo on {args.task}", bar_total=steps,
+                bar_done=int(state.sac.env_steps), loss_key="model_loss",
+                loss_name="model loss",
+                title=f"mbpo on {args.task}, seed {args.seed} (evaluation every "
+                      f"{args.eval_every} env steps)")  # fmt: skip
     return out
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -30,7 +29,7 @@ import tyro
 from tyro.constructors import ConstructorRegistry
 
 from mbrax.algos.mpq_config import MPQConfig
-from mbrax.cli.common import UsageError, _progress, config_registry, open_run, print_stepped_summary
+from mbrax.cli.common import UsageError, config_registry, open_run, run_stepped
 from mbrax.models.ensemble import ModelConfig
 from mbrax.models.fit import FitConfig
 from mbrax.planners.config import PlannerConfig
@@ -120,8 +119,8 @@ def train_mpq(args: MPQArgs) -> Path:
 
     from mbrax.algos.mpq import MPQ
     from mbrax.data.buffer import buffer_init
-    from mbrax.runs.rundir import plot_learning_curve, rewrite_metrics, to_jsonable
-    from mbrax.runs.runner import RunRecorder, run_iterations
+    from mbrax.runs.rundir import rewrite_metrics, to_jsonable
+    from mbrax.runs.runner import RunRecorder
 
     resume_dir, quiet, started_with = args.resume, args.quiet, None
     if resume_dir is not None:
@@ -158,28 +157,12 @@ def train_mpq(args: MPQArgs) -> Path:
     if restored is not None:
         mpq.state = restored
     recorder = RunRecorder(out, run_hash, args.task, rows)
-    t_start = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
-    progress = _progress(quiet, unit="env steps", loss_name="Q loss")
-    with progress:
-        bar = progress.add_task(f"mpq on {args.task}", total=steps,
-                                completed=int(mpq.state.buffer.size), ret="-",
-                                loss="-")  # fmt: skip
-
-        def on_row(row: dict) -> None:
-            loss = row["q_loss"]
-            progress.update(bar, completed=row["env_steps"], ret=f"{row['return']:.1f}",
-                            loss="-" if loss != loss else f"{loss:.4f}")  # fmt: skip
-
-        try:
-            mpq.state = run_iterations(mpq.iterate, mpq.state, done=int(mpq.state.episode),
-                                       total=cfg.episodes, recorder=recorder, on_row=on_row,
-                                       wall=lambda: time.perf_counter() - t_start)  # fmt: skip
-        finally:
-            recorder.close()
-    rows = recorder.rows
-    plot_learning_curve(out, f"mpq (horizon {cfg.planner.horizon}, lambda {cfg.lam}) on "
-                             f"{args.task}, seed {args.seed}")  # fmt: skip
-    print_stepped_summary(out, rows, time.perf_counter() - t_start)
+    mpq.state = run_stepped(mpq.iterate, mpq.state, recorder, done=int(mpq.state.episode),
+                            total=cfg.episodes, quiet=quiet, label=f"mpq on {args.task}",
+                            bar_total=steps, bar_done=int(mpq.state.buffer.size),
+                            loss_key="q_loss", loss_name="Q loss",
+                            title=f"mpq (horizon {cfg.planner.horizon}, lambda {cfg.lam}) on "
+                                  f"{args.task}, seed {args.seed}")  # fmt: skip
     return out
 
 

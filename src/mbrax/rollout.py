@@ -24,6 +24,15 @@ a deterministic ensemble's particles follow the members' means (PETS's DE-TS), u
 step, shared by all candidates of a call: candidate ``n``'s particle ``p`` sees the same draw
 whatever ``N`` is, so candidates are compared under common aleatoric noise (the member
 assignment of ``ts1`` and random ``tsinf`` is not common: it is drawn over the whole batch).
+Where the noise is small it is drawn for the whole horizon before the loop (random numbers
+inside a small model's loop body cost more than its hidden layers); where the noise as the loop
+reads it (``[H, N * P, D]`` for ``tsinf``/``all``, ``[H, P, D]`` for ``ts1``) would take more
+than ``noise_max_bytes`` (default :data:`NOISE_UP_FRONT_MAX_BYTES`, 64 MiB) it is drawn inside
+the loop, one step at a time, from the same step keys and in the same shapes: the two give
+bit-identical rollouts, the second holding one step's noise instead of the horizon's. The size
+is that of all the calls one trace stands for: under ``vmap`` the size of the batch is not seen
+by the call, so a vmap over ``B`` calls declares it with :func:`noise_batch` (as
+:func:`mbrax.planners.batch.batched` does) and the noise counts ``B`` times.
 ``particles`` must be a multiple of the number of members used (the elites, if given).
 Returns are the sum over the horizon of the task's reward on predicted observations (or the
 learned reward head; a model whose heads read the next state, ``heads_at``, is scored at the
@@ -45,7 +54,9 @@ particle's own predicted state.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+import contextvars
+from collections.abc import Callable, Iterator
 from typing import Literal, NamedTuple
 
 import jax
@@ -61,6 +72,26 @@ Method = Literal["ts1", "tsinf", "mean", "all"]
 METHODS = ("ts1", "tsinf", "mean", "all")
 Assignment = Literal["random", "stratified"]
 ASSIGNMENTS = ("random", "stratified")
+
+NOISE_UP_FRONT_MAX_BYTES = 64 * 2**20
+"""The most bytes of aleatoric noise :func:`propagate` draws for the whole horizon before its
+loop (the noise as the loop reads it: ``H * N * P * D`` floats for ``tsinf``/``all``, ``H * P *
+D`` for ``ts1``); more is drawn step by step inside the loop, bit-identically. 64 MiB keeps the
+faster draw up front at the ``make run`` default (0.4 MB) and at PETS's paper size (20 MB)."""
+
+_NOISE_BATCH = contextvars.ContextVar("noise_batch", default=1)
+
+
+@contextlib.contextmanager
+def noise_batch(size: int) -> Iterator[None]:
+    """Inside: every :func:`propagate` traced stands for ``size`` calls (a ``vmap`` over
+    ``size`` starts), so its noise counts ``size`` times against ``NOISE_UP_FRONT_MAX_BYTES``.
+    Nested batches multiply. Only tracing reads it (a cached trace keeps its choice)."""
+    token = _NOISE_BATCH.set(_NOISE_BATCH.get() * int(size))
+    try:
+        yield
+    finally:
+        _NOISE_BATCH.reset(token)
 
 
 class Rollout(NamedTuple):
@@ -95,6 +126,7 @@ def propagate(
     discount: float = 1.0,
     policy: Callable | None = None,
     policy_params: PyTree = None,
+    noise_max_bytes: float | None = None,
 ) -> Rollout:
     """Predicted returns of action sequences ``actions[N, H, A]`` from ``obs[D]``.
 
@@ -112,7 +144,9 @@ def propagate(
     an alive bonus every plan does that survives the horizon), and pulls the plans back.
     ``terminal_value``, ``value_params``, ``value_kind``, ``discount``, ``policy`` and
     ``policy_params``: see the module docstring. With ``return_obs`` the rollout also holds
-    the actions taken, ``Rollout.actions[N, P, H, A]``.
+    the actions taken, ``Rollout.actions[N, P, H, A]``. ``noise_max_bytes``: the most bytes of
+    noise drawn before the loop, more is drawn step by step (None:
+    :data:`NOISE_UP_FRONT_MAX_BYTES`; ``float('inf')`` always up front, 0 always in the loop).
     """
     if method not in METHODS:
         raise ValueError(f"unknown propagation '{method}'; choose one of: {', '.join(METHODS)}")
@@ -218,6 +252,8 @@ def propagate(
     def scan_step(carry, xs):
         o, alive, ret, viol, disc, _ = carry  # o [S, D] (or [N, D] for mean)
         a_t, z_t, k_perm = xs  # a_t [N, A] (mean, ts1) or [S, A] in row order (tsinf, all)
+        if not noise_up_front:  # z_t is the step's noise key: the draw of the up-front path
+            z_t = noise_rows(draw_noise(z_t))
         a_use = a_t if method == "mean" or fixed_perm is not None else jnp.repeat(a_t, particles, 0)
         if policy is not None:  # a_t is noise; every row acts on its own state
             a_use = jax.vmap(policy, (None, 0, 0))(policy_params, o, a_use)
@@ -246,13 +282,28 @@ def propagate(
     # all the aleatoric noise in one draw: random numbers inside the loop body cost more than
     # the rest of a small model's step (the normal's inverse error function was fused into the
     # noise's gather, once per row instead of once per particle).
+    # Where the horizon's noise would be large (NOISE_UP_FRONT_MAX_BYTES) the loop draws each
+    # step's from that step's key instead, in the same shape [P, D] and gathered the same way:
+    # the same numbers, one step of them held at a time.
     k_noise, k_perm = _step_keys(key, h)
-    z = jax.vmap(lambda kk: jax.random.normal(kk, (particles, d), o0.dtype))(k_noise)  # [H, P, D]
+    draw_noise = lambda kk: jax.random.normal(kk, (particles, d), o0.dtype)  # [P, D]
+    noise_rows = (
+        (lambda z: z) if fixed_perm is None else (lambda z: z[..., fixed_perm % particles, :])
+    )
+    z_rows = particles if fixed_perm is None else s  # rows of a step's noise as the loop reads it
+    z_bytes = h * z_rows * d * jnp.dtype(o0.dtype).itemsize * _NOISE_BATCH.get()
+    limit = NOISE_UP_FRONT_MAX_BYTES if noise_max_bytes is None else noise_max_bytes
+    noise_up_front = not sample or z_bytes <= limit
     xs_a = jnp.swapaxes(actions, 0, 1)  # [H, N, A]
-    if fixed_perm is not None:  # every row's own actions and noise, once for the horizon
+    if fixed_perm is not None:  # every row's own actions, once for the horizon
         xs_a = xs_a[:, fixed_perm // particles]  # [H, S, A]
-        z = z[:, fixed_perm % particles]  # [H, S, D]
-    xs = (xs_a, z if sample else jnp.zeros((*z.shape[:2], 0), z.dtype), k_perm)
+    if not sample:
+        xs_z = jnp.zeros((h, z_rows, 0), o0.dtype)
+    elif noise_up_front:  # [H, S, D] (tsinf, all; every row's own noise) or [H, P, D] (ts1)
+        xs_z = noise_rows(jax.vmap(draw_noise)(k_noise))
+    else:
+        xs_z = k_noise  # [H] keys, drawn in the loop
+    xs = (xs_a, xs_z, k_perm)
     (o_h, alive_h, ret, viol, disc_h, last), (traj, acts) = jax.lax.scan(scan_step, init, xs)
     if terminal_value is not None:
         ret = ret + close_return(

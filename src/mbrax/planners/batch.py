@@ -8,7 +8,9 @@ The objective is built per start from its observation (``objective_of(obs)``), s
 params, the reward and the rest are shared by the whole batch. Independent episodes, the starts
 of an evaluation, or a fleet of systems each plan as they would alone; on a CPU the batch turns
 ``B`` small programs into one with ``B`` times larger matmuls (BENCHMARKS.md
-``batched_planning``).
+``batched_planning``). The batch's aleatoric noise counts against
+``rollout.NOISE_UP_FRONT_MAX_BYTES`` as a whole (:func:`mbrax.rollout.noise_batch`): past it
+every start's rollout draws its noise step by step, its results unchanged.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
+from mbrax.rollout import noise_batch
 from mbrax.types import Array, Objective, Planner, PRNGKey, PyTree
 
 
@@ -31,7 +34,10 @@ def batched(planner: Planner, objective_of: Callable[[Array], Objective]) -> Cal
     planner's ``plan`` from every observation with the objective ``objective_of(obs)``."""
 
     def plan(states: PyTree, keys: PRNGKey, obs: Array):
-        return jax.vmap(lambda s, k, o: planner.plan(s, k, o, objective_of(o)))(states, keys, obs)
+        with noise_batch(obs.shape[0]):  # B rollouts' noise: the memory of the whole batch
+            return jax.vmap(lambda s, k, o: planner.plan(s, k, o, objective_of(o)))(
+                states, keys, obs
+            )
 
     return plan
 

@@ -5,6 +5,7 @@ scan past ``noise_max_bytes``; both draw from the same step keys in the same sha
 returns, violations and trajectories must be bit-identical.
 """
 
+import dataclasses
 import functools
 
 import jax
@@ -12,7 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mbrax import rollout
+from mbrax import rollout, tasks
+from mbrax.algos import pets_act
+from mbrax.algos.pets import PETS, PETSConfig
+from mbrax.models import ModelConfig
 from mbrax.planners.batch import batched
 from mbrax.rollout import model_objective, propagate
 from mbrax.types import Planner
@@ -140,3 +144,28 @@ def test_a_batch_counts_the_noise_of_all_its_starts(monkeypatch):
     with rollout.noise_batch(2), rollout.noise_batch(b):  # nested batches multiply
         assert rollout._NOISE_BATCH.get() == 2 * b
     assert rollout._NOISE_BATCH.get() == 1
+
+
+def test_evaluate_many_counts_its_episodes_and_gives_the_same_episodes(monkeypatch):
+    """PETS's episodes vmapped in one program (``pets_act.evaluate_many``) count the noise of
+    all of them, and give the same episodes with the noise drawn in the loop."""
+    base = PETSConfig()
+    cfg = PETSConfig(ensemble=ModelConfig(members=2, hidden=(16,)), particles=2,
+                     planner=dataclasses.replace(base.planner, population=16, elites=4,
+                                                 horizon=8, iterations=1))  # fmt: skip
+    task = tasks.make("pendulum-swingup")
+    keys = jax.random.split(KEY, 2)
+    seen, inner = [], rollout.propagate
+
+    def spy(*args, **kw):
+        seen.append(rollout._NOISE_BATCH.get())
+        return inner(*args, **kw)
+
+    monkeypatch.setattr(rollout, "propagate", spy)
+    rets = []
+    for limit_bytes in (float("inf"), 0):
+        monkeypatch.setattr(rollout, "NOISE_UP_FRONT_MAX_BYTES", limit_bytes)
+        rets.append(pets_act.evaluate_many(PETS(task, cfg, seed=0), keys))
+    assert seen and set(seen) == {2}
+    np.testing.assert_array_equal(rets[1].ret, rets[0].ret)
+    np.testing.assert_array_equal(rets[1].x, rets[0].x)

@@ -32,7 +32,8 @@ the loop, one step at a time, from the same step keys and in the same shapes: th
 bit-identical rollouts, the second holding one step's noise instead of the horizon's. The size
 is that of all the calls one trace stands for: under ``vmap`` the size of the batch is not seen
 by the call, so a vmap over ``B`` calls declares it with :func:`noise_batch` (as
-:func:`mbrax.planners.batch.batched` does) and the noise counts ``B`` times.
+:func:`mbrax.planners.batch.batched`, PETS's ``evaluate_many`` and its seeds' episodes do) and
+the noise counts ``B`` times.
 ``particles`` must be a multiple of the number of members used (the elites, if given).
 Returns are the sum over the horizon of the task's reward on predicted observations (or the
 learned reward head; a model whose heads read the next state, ``heads_at``, is scored at the

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from mbrax import policy_prior
 from mbrax.policy_prior import PolicyPrior
+from mbrax.rollout import noise_batch
 from mbrax.safety.belief import belief_margin_filter, belief_model_filter
 from mbrax.safety.learned import ensemble_cbf_filter, ensemble_next_barrier, model_filter
 from mbrax.types import Array, TaskSpec
@@ -77,8 +78,9 @@ def evaluate_many(pets, keys: Array):
         axes = (None, None, 0, None, None, None)
         run = pets._compiled["episodes_vmapped"] = jax.jit(jax.vmap(pets._jax_episode_fn(False),
                                                                     in_axes=axes))  # fmt: skip
-    return run(pets.params, pets.elites, keys, jnp.int32(pets.episode), pets.support(),
-               pets.state.policy)  # fmt: skip
+    with noise_batch(keys.shape[0]):  # the B episodes' rollout noise counts together
+        return run(pets.params, pets.elites, keys, jnp.int32(pets.episode), pets.support(),
+                   pets.state.policy)  # fmt: skip
 
 
 def safe_action(pets, params, members, obs, x, u_nom, cov=None):

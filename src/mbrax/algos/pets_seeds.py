@@ -27,7 +27,7 @@ from mbrax import acting
 from mbrax.algos.pets import PETS, PETSConfig, PETSState
 from mbrax.data.buffer import buffer_add, valid_mask
 from mbrax.models.fit_batched import fit_batched
-from mbrax.rollout import data_support
+from mbrax.rollout import data_support, noise_batch
 from mbrax.safety.config import safety_metrics
 from mbrax.tasks.base import Task
 
@@ -116,7 +116,8 @@ class PETSSeeds:
         while need.any():
             new_key, k_ep = _split(key)
             key = jnp.where(jnp.asarray(need)[:, None], new_key, key)
-            ep = run(state.params, state.elites, k_ep, jnp.int32(episode), support, None)
+            with noise_batch(n):  # the seeds' rollout noise counts together
+                ep = run(state.params, state.elites, k_ep, jnp.int32(episode), support, None)
             for s in np.flatnonzero(need):
                 parts[s].append(self._one(jax.tree.map(lambda x, s=s: x[s], ep), s, episode))
             steps = np.array([sum(p[0].obs.shape[0] for p in ps) for ps in parts])

@@ -257,6 +257,51 @@ def gym_episode(
     return _stack(rows, episode_id, env.spec), actor_state
 
 
+class GymStepper:
+    """One Python-stepped environment (a ``GymTask`` or ``DMCTask``) carried between the calls
+    of a training loop that steps it once per agent step.
+
+    ``observe()`` is the observation to act on (starting an episode when none is running);
+    ``step(action)`` steps the environment and returns the transition (numpy, no leading axis):
+    ``terminated`` as the environment reports it, ``truncated`` at its time limit (or after
+    ``spec.episode_len`` steps), and on either the episode ends, the next ``observe()``
+    starting a new one with the next episode id. Episodes are seeded from ``seed``. It is not a
+    pytree: a checkpoint cannot hold the environment, so a resumed run starts a new episode.
+    """
+
+    def __init__(self, env, seed: int, episode: int = 0):
+        self.env, self.spec = env, env.spec
+        self.rng = np.random.default_rng(seed)
+        self.episode = int(episode)  # the id of the running (or next) episode
+        self.obs: np.ndarray | None = None
+        self.t = 0
+
+    def observe(self) -> np.ndarray:
+        if self.obs is None:
+            self.obs = np.asarray(self.env.reset(seed=int(self.rng.integers(0, 2**31 - 1))),
+                                  np.float32)  # fmt: skip
+            self.t = 0
+        return self.obs
+
+    def step(self, action) -> Transition:
+        obs = self.observe()
+        action = np.asarray(action, np.float32).reshape(self.spec.act_dim)
+        obs2, r, term, trunc = self.env.step(action)
+        self.t += 1
+        trunc = bool(trunc) or self.t >= self.spec.episode_len
+        obs2 = np.asarray(obs2, np.float32)
+        if not np.all(np.isfinite(obs2)):
+            raise NonFiniteObservation(f"non-finite observation from the environment in "
+                                       f"episode {self.episode} at step {self.t - 1}")  # fmt: skip
+        tr = Transition(obs, action, np.float32(r), obs2, np.bool_(term), np.bool_(trunc),
+                        np.int32(self.episode))  # fmt: skip
+        if term or trunc:
+            self.obs, self.episode = None, self.episode + 1
+        else:
+            self.obs = obs2
+        return tr
+
+
 def _stack(rows, episode_id, spec) -> Transition:
     col = lambda i, dtype: np.asarray([r[i] for r in rows], dtype)
     return Transition(
@@ -274,6 +319,7 @@ __all__ = [
     "Actor",
     "EnvsState",
     "Episode",
+    "GymStepper",
     "NonFiniteObservation",
     "actor",
     "check_finite",

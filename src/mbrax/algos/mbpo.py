@@ -39,7 +39,7 @@ from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init, sample_tran
 from mbrax.models.build import build_model
 from mbrax.models.ensemble import EnsembleParams
 from mbrax.models.fit import FitResult, fit
-from mbrax.policies.sac import SAC, SACState, evaluate
+from mbrax.policies.sac import SAC, SACState, evaluate, gym_evaluate, gym_stepper, run_gym_steps
 from mbrax.tasks.base import Task
 from mbrax.types import Array, PRNGKey, Transition
 
@@ -51,7 +51,7 @@ class MBPOState(NamedTuple):
     params: EnsembleParams  # the ensemble (normalisers inside)
     elites: Array  # [K] int32: the members rollouts draw from
     model_buffer: ReplayBuffer  # branched rollouts (episode: the rollout's id)
-    envs: acting.EnvsState  # the one environment between chunks
+    envs: acting.EnvsState | None  # the one environment between chunks (None: Python-stepped)
     key: PRNGKey
     refits: Array  # int32 []: model fits so far (each followed by a batch of rollouts)
     rollout_length: Array  # int32 []: k of the last batch of rollouts (0 before any)
@@ -90,11 +90,28 @@ def sample_newest(buf: ReplayBuffer, key: PRNGKey, n: int, window: Array) -> Tra
 class MBPO:
     """MBPO on one pure-JAX task with one config: pure functions of :class:`MBPOState`."""
 
-    def __init__(self, task: Task, config: MBPOConfig | None = None):
-        if not isinstance(task, Task):
-            raise ValueError("MBPO needs a built-in pure-JAX task")
+    def __init__(self, task, config: MBPOConfig | None = None, *, eval_task=None):
         self.task = task
         self.config = cfg = MBPOConfig() if config is None else config
+        # a Gymnasium or DMC task: stepped in Python, its registered JAX reward and termination
+        # score the branched rollouts; evaluated in an instance of its own
+        self.python_stepped = not isinstance(task, Task)
+        self.eval_task = None
+        if self.python_stepped:
+            if getattr(task, "reward", None) is None or getattr(task, "terminated", None) is None:
+                raise ValueError(f"MBPO on {task.spec.name} needs its JAX reward and termination")
+            if task.spec.num_actions is not None:
+                raise ValueError(f"MBPO needs continuous actions; {task.spec.name} has "
+                                 f"{task.spec.num_actions} discrete ones")  # fmt: skip
+            if cfg.act == "plan":
+                raise ValueError("act plan needs a built-in pure-JAX task; "
+                                 f"{task.spec.name} is stepped in Python")  # fmt: skip
+            if eval_task is None:
+                from mbrax.tasks import make_gym_task
+
+                eval_task = make_gym_task(task.spec.name)
+            self.eval_task = eval_task
+        self._stepper = None
         self.sac = SAC(task, cfg.sac)
         self.model, _ = build_model(task, "ensemble", cfg.ensemble, jax.random.PRNGKey(0))
         self.n_elites = (cfg.ensemble.members if cfg.fitting.elites is None
@@ -102,6 +119,7 @@ class MBPO:
         self.plan = PlanActing(self) if cfg.act == "plan" else None
         self.rollout = jax.jit(self._rollout)
         self.train_chunk = jax.jit(self._train_chunk)
+        self.gym_learn = jax.jit(self._gym_learn, donate_argnums=0)
 
     # -- state --------------------------------------------------------------------------------
 
@@ -110,12 +128,16 @@ class MBPO:
         cfg, spec = self.config, self.task.spec
         k_sac, k_model, k_envs, key = jax.random.split(key, 4)
         sac = self.sac.init(k_sac)
+        if self.python_stepped:  # the environment lives outside the state (gym_chunk)
+            envs = None
+        else:
+            envs = self.sac.envs_init(k_envs) if self.plan is None else self.plan.envs_init(k_envs)
         return MBPOState(
             sac=sac,
             params=self.model.init(k_model),
             elites=jnp.arange(self.n_elites, dtype=jnp.int32),
             model_buffer=buffer_init(cfg.model_capacity, spec.obs_dim, spec.act_dim),
-            envs=self.sac.envs_init(k_envs) if self.plan is None else self.plan.envs_init(k_envs),
+            envs=envs,
             key=key,
             refits=jnp.zeros((), jnp.int32),
             rollout_length=jnp.zeros((), jnp.int32),
@@ -240,6 +262,50 @@ class MBPO:
                    policy_plans=jnp.where(counted, plans, jnp.nan))  # fmt: skip
         return state, out
 
+    # -- a Python-stepped environment ----------------------------------------------------------
+
+    def _gym_learn(self, state: MBPOState, tr: Transition):
+        """One real transition (no leading axis) into the real buffer, then the G updates once
+        there are model rollouts: ``(state, metrics, learned)``."""
+        cfg, sac = self.config, self.sac
+
+        def learn(state):
+            sample = lambda k: self.sample_batch(state, k)  # noqa: E731
+            s, metrics = sac.updates(state.sac, sample, cfg.updates_per_step)
+            return state._replace(sac=s), metrics
+
+        no_metrics = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
+                                  jax.eval_shape(learn, state)[1])  # fmt: skip
+        s = state.sac
+        batch = jax.tree.map(lambda x: jnp.asarray(x)[None], tr)
+        s = s._replace(buffer=buffer_add(s.buffer, batch), env_steps=s.env_steps + 1)
+        state = state._replace(sac=s)
+        on = state.model_buffer.size > 0
+        state, metrics = jax.lax.cond(on, learn, lambda s: (s, no_metrics), state)
+        return state, metrics, on
+
+    def gym_chunk(self, state: MBPOState) -> tuple[MBPOState, dict]:
+        """F steps of the Python-stepped environment: per step one jitted act (random until
+        ``init_steps``, then SAC's stochastic actor), the environment's step in Python and one
+        jitted call adding the transition to the real buffer and running the G updates; the
+        metrics of :meth:`train_chunk`. The environment is held on this object between calls
+        (:func:`mbrax.policies.sac.gym_stepper`): a state that does not continue its last
+        chunk (a resumed run) starts a new episode."""
+        cfg, sac = self.config, self.sac
+        n = int(state.sac.env_steps)
+        if self._stepper is None or self._stepper.at != n:
+            self._stepper = gym_stepper(self.task, state.key, state.sac.buffer, n)
+        stepper, init = self._stepper, cfg.init_steps
+
+        def act(st, i, obs):
+            return sac.gym_act(st.sac.actor, stepper.key, np.int32(i), obs, np.bool_(i < init))
+
+        state, out = run_gym_steps(state, stepper, cfg.model_train_freq, n, act, self.gym_learn)
+        stepper.at = n + cfg.model_train_freq
+        out.update(env_steps=state.sac.env_steps, updates=state.sac.updates,
+                   policy_plans=np.nan)  # fmt: skip
+        return state, out
+
     # -- the loop -----------------------------------------------------------------------------
 
     def iterate(self, state: MBPOState) -> tuple[MBPOState, dict]:
@@ -253,7 +319,8 @@ class MBPO:
             k = cfg.rollout_length(self.epoch(steps))
             state, _ = self.rollout(state, jnp.int32(k))
             fit_info = {"fit_epochs": res.epochs, "model_loss": res.elite_mse}
-        state, metrics = self.train_chunk(state)
+        chunk = self.gym_chunk if self.python_stepped else self.train_chunk
+        state, metrics = chunk(state)
         return state, {**jax.device_get(metrics), **fit_info}
 
     def evaluate(self, state: MBPOState, key: PRNGKey, episodes: int) -> Array:
@@ -261,6 +328,8 @@ class MBPO:
         MPC through the state's ensemble (the agent as it acts)."""
         if self.plan is not None:
             return self.plan.evaluate(state, key, int(episodes))
+        if self.python_stepped:  # an environment of its own, not the training one mid-episode
+            return gym_evaluate(state.sac.actor, self.eval_task, key, episodes)
         return evaluate(state.sac, self.task, key, episodes)
 
 

@@ -28,7 +28,7 @@ from tyro.constructors import ConstructorRegistry
 
 from mbrax.algos.mbpo_config import PRESETS, MBPOConfig
 from mbrax.cli.common import UsageError, _parse, config_registry, open_run, run_stepped
-from mbrax.cli.sac import SACRecorder, _identity, eval_points, stored_run_args
+from mbrax.cli.sac import SACRecorder, _identity, eval_points, make_stepped_task, stored_run_args
 from mbrax.cli.sac import _write_metrics as write_metrics
 from mbrax.models.ensemble import ModelConfig
 from mbrax.models.fit import FitConfig
@@ -53,7 +53,8 @@ class MBPOArgs:
     --rollout-schedule, --real-ratio, --sac.batch-size, --ensemble.members, ...)."""
 
     task: str = "cartpole-swingup"
-    """built-in task (see `mbrax tasks`)"""
+    """built-in task (see `mbrax tasks`), or a Gymnasium or dmc: id with continuous actions and
+    a registered reward (stepped in Python; a resumed run starts a new episode)"""
     preset: str | None = None
     """start from these values: hopper and inverted-pendulum (the paper's), cartpole-swingup and
     pendulum-swingup (CPU-sized); flags given override them"""
@@ -123,9 +124,8 @@ def parse_args(argv: list[str]) -> MBPOArgs:
 def _make_task(args: MBPOArgs):
     from mbrax import tasks
 
-    if args.task not in tasks.BUILTIN_TASKS:
-        names = ", ".join(sorted(tasks.BUILTIN_TASKS))
-        raise UsageError(f"train mbpo supports the built-in tasks: {names}; got '{args.task}'")
+    if args.task not in tasks.BUILTIN_TASKS:  # a Gymnasium or dmc: id, stepped in Python
+        return make_stepped_task(args.task, "mbpo")
     try:
         return tasks.make(args.task, obs=args.obs)
     except ValueError as err:

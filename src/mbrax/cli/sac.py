@@ -1,4 +1,5 @@
-"""`mbrax train sac`: soft actor-critic on a built-in pure-JAX task, in a resumable run directory.
+"""`mbrax train sac`: soft actor-critic on a built-in pure-JAX task, or on a Gymnasium or
+DeepMind Control one (``dmc:...``), in a resumable run directory.
 
 One iteration of the runner is the ``SAC.train_chunk`` calls up to the next evaluation point
 (every ``--eval-every`` env steps, and the run's last step), then the deterministic policy's
@@ -6,6 +7,11 @@ evaluation over :data:`EVAL_EPISODES` episodes (the same start states every time
 checkpoint after each holds :class:`RunState`, the SAC state and the environments' state as
 one value, so a resumed run continues with the numbers an uninterrupted one gives; the run's
 identity leaves out its step count, so ``--resume DIR --steps N`` extends a finished run.
+
+On a Gymnasium or DMC task the environment is stepped in Python (``SAC.gym_chunk``: one
+jitted act and one jitted add-and-update call per env step) and evaluated in an instance of
+its own; the checkpoint holds the SAC state only (``RunState.envs`` is None), so a resumed run
+starts a new episode and its numbers are not those of an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -43,13 +49,15 @@ FIELDS = ("episode", "env_steps", "return", "return_std", *LOSSES, "train_reward
 
 @dataclass(frozen=True)
 class SACArgs:
-    """Train with SAC (soft actor-critic) on a built-in pure-JAX task: the environments' steps
-    and the updates run as one compiled program, and the deterministic policy is evaluated
+    """Train with SAC (soft actor-critic) on a built-in pure-JAX task (the environments' steps
+    and the updates run as one compiled program) or a Gymnasium or dmc: id (the environment
+    stepped in Python, one compiled call per step), and the deterministic policy is evaluated
     every --eval-every env steps. Every field of SACConfig is a flag (--hidden, --batch-size,
     --warmup-steps, ...)."""
 
     task: str = "cartpole-swingup"
-    """built-in task (see `mbrax tasks`); Gymnasium ids are not supported yet"""
+    """built-in task (see `mbrax tasks`), or a Gymnasium or dmc: id with continuous actions and
+    a registered reward (stepped in Python)"""
     seed: int = 0
     """the run's random seed: the same seed gives the same run"""
     obs: Literal["state"] = "state"
@@ -84,15 +92,31 @@ class RunState(NamedTuple):
     """What a SAC run carries between evaluations, checkpointed by key path."""
 
     sac: SACState
-    envs: EnvsState
+    envs: EnvsState | None  # None on a Python-stepped task: the environment is not checkpointed
+
+
+def make_stepped_task(name: str, algo: str):
+    """The Gymnasium or DeepMind Control task ``name`` (stepped in Python) for ``train
+    ALGO``: one with continuous actions and a registered JAX reward, else a ``UsageError``."""
+    from mbrax import tasks
+
+    try:
+        task = tasks.make_gym_task(name)
+    except ValueError as err:
+        raise UsageError(f"{err}; train {algo} takes a built-in task or a Gymnasium or dmc: id "
+                         "with a registered reward") from None  # fmt: skip
+    if task.spec.num_actions is not None:
+        task.close()
+        raise UsageError(f"train {algo} needs continuous actions; '{name}' has "
+                         f"{task.spec.num_actions} discrete ones")  # fmt: skip
+    return task
 
 
 def _make_task(args: SACArgs):
     from mbrax import tasks
 
     if args.task not in tasks.BUILTIN_TASKS:
-        names = ", ".join(sorted(tasks.BUILTIN_TASKS))
-        raise UsageError(f"train sac supports the built-in tasks: {names}; got '{args.task}'")
+        return make_stepped_task(args.task, "sac")
     try:
         return tasks.make(args.task, obs=args.obs)
     except ValueError as err:
@@ -186,16 +210,28 @@ class SACRecorder(RunRecorder):
         save_tree_checkpoint(self.out, state, header)
 
 
-def make_iterate(sac, task, *, steps: int, every: int, eval_key, recorder: SACRecorder):
+def make_iterate(sac, task, *, steps: int, every: int, eval_key, recorder: SACRecorder,
+                 eval_task=None):  # fmt: skip
     """``iterate(run) -> (run, row)``: train chunks up to the next evaluation point, then
     evaluate. The row's losses are means over the env steps that were followed by updates
-    (NaN when none were: the warm-up)."""
+    (NaN when none were: the warm-up). On a Python-stepped task the chunks step ``task`` in
+    Python and the evaluation runs in ``eval_task``, an instance of its own."""
     import jax
     import numpy as np
 
     from mbrax.policies.sac import evaluate
 
     per_step = sac.config.updates_per_env_step
+    stepped = {}  # the Python-stepped environment, made at the first chunk (so on resume)
+
+    def chunk(state, envs):
+        if not sac.python_stepped:
+            return sac.train_chunk(state, envs)
+        held = stepped.get("stepper")
+        if held is None or held.at != int(state.env_steps):
+            held = stepped["stepper"] = sac.stepper(task, state)
+        state, m = sac.gym_chunk(state, held)
+        return state, envs, m
 
     def iterate(run: RunState):
         state, envs = run
@@ -203,7 +239,7 @@ def make_iterate(sac, task, *, steps: int, every: int, eval_key, recorder: SACRe
         sums, learned, rewards = dict.fromkeys(LOSSES, 0.0), 0, []
         updates = int(state.updates)
         while int(state.env_steps) < target:
-            state, envs, m = sac.train_chunk(state, envs)
+            state, envs, m = chunk(state, envs)
             m = jax.device_get(m)
             n = (int(m["updates"]) - updates) // per_step  # this chunk's steps that learned
             updates = int(m["updates"])
@@ -211,7 +247,8 @@ def make_iterate(sac, task, *, steps: int, every: int, eval_key, recorder: SACRe
                 sums[k] += n * float(m[k])
             learned += n
             rewards.append(float(m["reward"]))
-        rets = np.asarray(evaluate(state, task, eval_key, EVAL_EPISODES), np.float64)
+        rets = np.asarray(evaluate(state, task if eval_task is None else eval_task, eval_key,
+                                   EVAL_EPISODES), np.float64)  # fmt: skip
         row = {"episode": len(recorder.rows) + 1, "env_steps": int(state.env_steps),
                "return": float(rets.mean()), "return_std": float(rets.std()),
                **{k: sums[k] / learned if learned else math.nan for k in LOSSES},
@@ -242,7 +279,12 @@ def train_sac(args: SACArgs) -> Path:
     except (ValueError, TypeError) as err:
         raise UsageError(str(err)) from None
     k_init, k_envs, eval_key = jax.random.split(jax.random.PRNGKey(args.seed), 3)
-    run = RunState(sac.init(k_init), sac.envs_init(k_envs))
+    eval_task = None
+    if sac.python_stepped:  # the evaluation's own instance; the environment lives outside
+        eval_task = make_stepped_task(args.task, "sac")
+        run = RunState(sac.init(k_init), None)
+    else:
+        run = RunState(sac.init(k_init), sac.envs_init(k_envs))
     run_args = {k: getattr(args, k) for k in RUN_OPTIONS} | {"steps": steps}
     resolved = {"algo": "sac", "task": args.task, "task_spec": to_jsonable(task.spec._asdict()),
                 "seed": args.seed, "eval_episodes": EVAL_EPISODES, "args": to_jsonable(run_args),
@@ -261,7 +303,7 @@ def train_sac(args: SACArgs) -> Path:
         run = restored
     recorder = SACRecorder(out, run_hash, args.task, rows)
     iterate = make_iterate(sac, task, steps=steps, every=args.eval_every, eval_key=eval_key,
-                           recorder=recorder)  # fmt: skip
+                           recorder=recorder, eval_task=eval_task)  # fmt: skip
     done = len(rows)
     total = done + len(eval_points(int(run.sac.env_steps), steps, args.eval_every))
     run_stepped(iterate, run, recorder, done=done, total=total, quiet=quiet,
@@ -272,4 +314,5 @@ def train_sac(args: SACArgs) -> Path:
     return out
 
 
-__all__ = ["EVAL_EPISODES", "FIELDS", "RunState", "SACArgs", "eval_points", "train_sac"]
+__all__ = ["EVAL_EPISODES", "FIELDS", "RunState", "SACArgs", "eval_points", "make_stepped_task",
+           "train_sac"]  # fmt: skip

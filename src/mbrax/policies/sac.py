@@ -28,6 +28,7 @@ from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from mbrax import acting
@@ -157,6 +158,14 @@ class SAC:
         self.alpha_tx = optax.adam(cfg.alpha_lr)
         self.update_many = jax.jit(self._update_many)
         self.train_chunk = jax.jit(self._train_chunk)
+        # a Python-stepped task (Gymnasium, DeepMind Control): one jitted call to act and one
+        # to learn per env step (compiled on first use only)
+        self.python_stepped = not isinstance(task, Task)
+        if self.python_stepped and cfg.n_envs != 1:
+            raise ValueError(f"a Python-stepped task ({spec.name}) steps one environment; got "
+                             f"n_envs {cfg.n_envs}")  # fmt: skip
+        self.gym_act = jax.jit(self._gym_act)
+        self.gym_learn = jax.jit(self._gym_learn, donate_argnums=0)
 
     # -- state --------------------------------------------------------------------------------
 
@@ -333,6 +342,89 @@ class SAC:
         out.update(reward=jnp.mean(reward), env_steps=state.env_steps, updates=state.updates)
         return state, envs, out
 
+    # -- a Python-stepped environment ----------------------------------------------------------
+
+    def _gym_act(self, net: MLP, key: PRNGKey, step: Array, obs: Array, warm: Array) -> Array:
+        """The behaviour policy's action at ``obs`` for env step ``step`` (its key folded in)."""
+        return self._act_fn(net, warm)((), jax.random.fold_in(key, step), obs, None)[0]
+
+    def _gym_learn(self, state: SACState, tr: Transition):
+        """One transition (no leading axis) into the buffer, then the updates once the warm-up
+        is in: ``(state, metrics, learned)``, the metrics zeros when it is not."""
+        cfg = self.config
+        batch = jax.tree.map(lambda x: jnp.asarray(x)[None], tr)
+        state = state._replace(buffer=buffer_add(state.buffer, batch),
+                               env_steps=state.env_steps + 1)  # fmt: skip
+        learn = state.env_steps >= max(cfg.warmup_steps, 1)
+        no_metrics = jax.tree.map(
+            lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(self._update_many, state)[1]
+        )
+        state, metrics = jax.lax.cond(learn, self._update_many, lambda s: (s, no_metrics), state)
+        return state, metrics, learn
+
+    def stepper(self, env, state: SACState) -> acting.GymStepper:
+        """The training loop's hold on the Python-stepped ``env``: :func:`gym_stepper`."""
+        return gym_stepper(env, state.key, state.buffer, int(state.env_steps))
+
+    def gym_chunk(self, state: SACState, stepper: acting.GymStepper):
+        """``chunk_steps`` steps of the Python-stepped environment held by ``stepper``
+        (:meth:`stepper`), each one jitted act, the environment's step in Python, and one
+        jitted call that adds the transition to the buffer and runs the updates: what
+        :meth:`train_chunk` is on a pure-JAX task, with its metrics. Returns
+        ``(state, metrics)``; ``state`` itself stays valid."""
+        cfg = self.config
+        warmup = cfg.warmup_steps
+
+        def act(s, i, obs):
+            return self.gym_act(s.actor, stepper.key, np.int32(i), obs, np.bool_(i < warmup))
+
+        n = int(state.env_steps)
+        state, out = run_gym_steps(state, stepper, cfg.chunk_steps, n, act, self.gym_learn)
+        stepper.at = n + cfg.chunk_steps
+        out.update(env_steps=state.env_steps, updates=state.updates)
+        return state, out
+
+
+def gym_stepper(env, key: PRNGKey, buffer: ReplayBuffer, env_steps: int) -> acting.GymStepper:
+    """A :class:`mbrax.acting.GymStepper` on ``env`` for a run at ``env_steps`` whose state
+    holds ``key`` and ``buffer``: a new episode (the environment cannot be checkpointed, so a
+    resumed run starts one), its id the one after the buffer's newest, its resets seeded and
+    its acting key (``stepper.key``) drawn from ``key`` and ``env_steps``."""
+    k = jax.random.fold_in(key, env_steps)
+    k_seed, k_act = jax.random.split(k)
+    size = int(buffer.size)
+    episode = int(buffer.data.episode[(int(buffer.ptr) - 1) % buffer.capacity]) + 1 if size else 0
+    stepper = acting.GymStepper(env, int(jax.random.randint(k_seed, (), 0, 2**31 - 1)), episode)
+    stepper.key = k_act  # the acting key: step i's is fold_in(key, i)
+    stepper.at = env_steps  # the run's env steps when the stepper was last handed back
+    return stepper
+
+
+def run_gym_steps(state, stepper: acting.GymStepper, steps: int, env_steps: int, act, learn):
+    """``steps`` steps of ``stepper``'s environment from env step ``env_steps``: per step
+    ``act(state, i, obs) -> action`` (one jitted call), the environment stepped in Python,
+    then ``learn(state, transition) -> (state, metrics, learned)`` (one jitted call, ``state``
+    donated). Returns the state and, like a compiled chunk, the metrics' means over the steps
+    that learned (zeros when none did) and the mean reward. The input state is copied first, so
+    it stays valid (and no leaf aliases another under donation)."""
+    state = jax.tree.map(jnp.copy, state)
+    sums, learned, rewards = None, 0, []
+    for i in range(steps):
+        action = act(state, env_steps + i, stepper.observe())
+        tr = stepper.step(np.asarray(action))
+        rewards.append(float(tr.reward))
+        state, metrics, on = learn(state, tr)
+        metrics, on = jax.device_get((metrics, on))
+        if sums is None:
+            sums = dict.fromkeys(metrics, 0.0)
+        if on:
+            learned += 1
+            for k, v in metrics.items():
+                sums[k] += float(v)
+    out = {k: v / max(learned, 1) for k, v in (sums or {}).items()}
+    out.update(reward=float(np.mean(rewards)) if rewards else 0.0, learned=learned)
+    return state, out
+
 
 def deterministic_actor(net: MLP, task: Task) -> acting.Actor:
     """The mean actor ``c + s tanh(mean(obs))`` as an :class:`mbrax.acting.Actor`."""
@@ -352,11 +444,37 @@ def _evaluate(net: MLP, task: Task, key: PRNGKey, episodes: int) -> Array:
     return eps.ret
 
 
+@jax.jit
+def _mean_action(net: MLP, obs: Array, low: Array, high: Array) -> Array:
+    return nets.squashed_mode(net(obs)[: low.shape[0]], low, high)
+
+
+def gym_evaluate(net: MLP, env, key: PRNGKey, episodes: int) -> np.ndarray:
+    """Returns ``[episodes]`` (numpy) of the deterministic actor ``net`` on the Python-stepped
+    ``env`` (:func:`mbrax.acting.gym_episode`, episode ``i`` seeded from
+    ``jax.random.split(key, episodes)[i]``, so the same key starts the same episodes)."""
+    low = np.asarray(env.spec.act_low, np.float32)
+    high = np.asarray(env.spec.act_high, np.float32)
+
+    def act(astate, k, obs):
+        return _mean_action(net, obs, low, high), astate
+
+    rets = []
+    for i, k in enumerate(jax.random.split(key, int(episodes))):
+        trs, _ = acting.gym_episode(env, act, (), k, episode_id=i)
+        rets.append(float(np.sum(trs.reward, dtype=np.float64)))
+    return np.asarray(rets)
+
+
 def evaluate(state: SACState, task: Task, key: PRNGKey, episodes: int) -> Array:
     """Returns ``[episodes]`` of the deterministic actor: episode ``i`` is
     ``acting.episode(task, actor, jax.random.split(key, episodes)[i])``, so another actor run
-    with the same keys starts from the same states."""
+    with the same keys starts from the same states. On a Python-stepped task (Gymnasium, DMC)
+    :func:`gym_evaluate`: give it an instance of its own, not the training environment."""
+    if not isinstance(task, Task):
+        return gym_evaluate(state.actor, task, key, episodes)
     return _evaluate(state.actor, task, key, int(episodes))
 
 
-__all__ = ["SAC", "SACConfig", "SACState", "critic_target", "deterministic_actor", "evaluate"]
+__all__ = ["SAC", "SACConfig", "SACState", "critic_target", "deterministic_actor", "evaluate",
+           "gym_evaluate", "gym_stepper", "run_gym_steps"]  # fmt: skip

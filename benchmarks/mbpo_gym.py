@@ -1,17 +1,19 @@
 """MBPO against SAC alone on Gymnasium's InvertedPendulum-v5 (stepped in Python), by env steps.
 
 MBPO runs `mbrax train mbpo --task InvertedPendulum-v5 --preset inverted-pendulum` (the paper's
-values: an ensemble of 7 x 4 x 200, the 5 best rolling out, refitted to early stopping every
-250 env steps; 100k one-step branched rollouts per refit; 10 SAC updates per env step on
-minibatches of 256, 5% of them real; 500 random steps first; target entropy -0.05). SAC alone
-runs `mbrax train sac` with the same networks (2 x 256), target entropy and 500 random steps,
-then one update per env step (its paper's ratio). Both evaluate the deterministic policy over
-10 episodes of a separate environment instance every 1000 env steps. The paper's mark: a return
-of at least 950 (of 1000) within 5000 env steps.
+values: an ensemble of 7 x 4 x 200, the 5 best rolling out, refitted to early stopping (at most
+100 epochs) every 250 env steps; 100k one-step branched rollouts per refit; 10 SAC updates per
+env step on minibatches of 256, 5% of them real; 500 random steps first; target entropy
+-0.05). SAC alone runs `mbrax train sac` with the same networks (2 x 256), target entropy and
+500 random steps, then one update per env step (its paper's ratio). Both evaluate the
+deterministic policy over 10 episodes of a separate environment instance every 1000 env steps.
+The paper's mark: a return of at least 950 (of 1000) within 5000 env steps.
 
-The runs are resumable: each run directory under ``--out`` is continued where it stopped
-(``--resume``) and the report is rewritten after every run, so an interrupted benchmark reports
-how far it got; rerun the same command to go on.
+The first seed runs MBPO then SAC, then SAC's other seeds (minutes each), then MBPO's. The runs
+are resumable: each run directory under ``--out`` is continued where it stopped
+(``--resume``, a new episode: the environment is not checkpointed) and the report is rewritten
+after every run, so an interrupted benchmark reports how far it got; rerun the same command to
+go on.
 
     nice -n 5 .venv/bin/python benchmarks/mbpo_gym.py --seeds 0 1 2 --steps 5000
 """
@@ -158,13 +160,14 @@ def report(out: Path, seeds: list[int], steps: int, command: str, loads) -> None
 Machine: {machine()}; {busy} (1-minute load up to {max(loads):.1f}). Date: {today()}.
 Commit: {git_rev()}. Command: `{command}`.
 MBPO: `mbrax train mbpo --task {TASK} --preset inverted-pendulum` (the paper's values: an
-ensemble of 7 x 4 x 200 refitted to early stopping every 250 env steps, the 5 best rolling
-out; 100k one-step branched rollouts per refit; 10 SAC updates per env step on minibatches of
-256, 5% real; 500 random steps first; target entropy -0.05). SAC alone: `mbrax train sac
---task {TASK} {" ".join(SAC_FLAGS)}` (the same 2 x 256 networks, target entropy and random
-steps, one update per env step). The environment is stepped in Python, one jitted act and one
-jitted add-and-update call per env step. Returns: the deterministic policy over 10 episodes of
-a separate environment instance every {EVAL_EVERY} env steps (at most 1000).{todo}
+ensemble of 7 x 4 x 200 refitted to early stopping (at most 100 epochs) every 250 env steps,
+the 5 best rolling out; 100k one-step branched rollouts per refit; 10 SAC updates per env step
+on minibatches of 256, 5% real; 500 random steps first; target entropy -0.05). SAC alone:
+`mbrax train sac --task {TASK} {" ".join(SAC_FLAGS)}` (the same 2 x 256 networks, target
+entropy and random steps, one update per env step). The environment is stepped in Python, one
+jitted act and one jitted add-and-update call per env step. Returns: the deterministic policy
+over 10 episodes of a separate environment instance every {EVAL_EVERY} env steps (at most
+1000).{todo}
 
 {chr(10).join(lines)}
 
@@ -186,11 +189,14 @@ def cli() -> None:
     a.out.mkdir(parents=True, exist_ok=True)
     loads = [os.getloadavg()[0]]
     flags = {"mbpo": MBPO_FLAGS, "sac": SAC_FLAGS}
-    for sd in a.seeds:
-        for algo in a.algos:
-            advance(algo, a.out / f"{algo}-seed{sd}", a.steps, flags[algo], sd)
-            loads.append(os.getloadavg()[0])
-            report(a.out, a.seeds, a.steps, command.strip(), loads)
+    # the first seed of both first, then SAC's other seeds (minutes), then MBPO's (longer)
+    first, rest = a.seeds[:1], a.seeds[1:]
+    order = [(algo, sd) for sd in first for algo in a.algos]
+    order += [(algo, sd) for algo in ("sac", "mbpo") if algo in a.algos for sd in rest]
+    for algo, sd in order:
+        advance(algo, a.out / f"{algo}-seed{sd}", a.steps, flags[algo], sd)
+        loads.append(os.getloadavg()[0])
+        report(a.out, a.seeds, a.steps, command.strip(), loads)
 
 
 if __name__ == "__main__":

@@ -115,8 +115,9 @@ def test_resume_of_another_algorithms_run_or_of_nothing_is_one_line(tmp_path, ca
         (["--eval-every", "30"], "--eval-every (30) must be a multiple of"),
         (["--steps", "120"], "--steps (120) must be a multiple of"),
         (["--steps", "0"], "must be positive"),
-        (["--task", "Pendulum-v1"], "train sac supports the built-in tasks: car-obstacles,"),
-        (["--task", "nowhere"], "train sac supports the built-in tasks:"),
+        (["--task", "Acrobot-v1"], "no JAX reward registered for Gymnasium id 'Acrobot-v1'"),
+        (["--task", "CartPole-v1"], "train sac needs continuous actions"),
+        (["--task", "nowhere"], "unknown task 'nowhere'"),
     ],
 )
 def test_a_bad_value_is_one_line_and_status_2(tmp_path, capsys, argv, fragment):

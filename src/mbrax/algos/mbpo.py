@@ -1,5 +1,6 @@
 """MBPO (Janner et al. 2019, "When to trust your model: model-based policy optimization") on a
-pure-JAX task: SAC trained mostly on short branched rollouts of a probabilistic ensemble.
+pure-JAX or a Gymnasium task: SAC trained mostly on short branched rollouts of a probabilistic
+ensemble.
 
 One iteration (:meth:`MBPO.iterate`) is ``model_train_freq`` (F) env steps. Before them, once
 the ``init_steps`` random steps are in the real buffer and then every F steps, the ensemble is
@@ -16,6 +17,14 @@ one environment (:func:`mbrax.acting.run_steps`) goes into the real buffer and i
 SAC updates (:meth:`mbrax.policies.sac.SAC.updates`) on minibatches of ``n_real`` real and
 ``batch_size - n_real`` model transitions. k follows the schedule linear in the epoch
 (``MBPOConfig.rollout_length``), epochs counted from the first fit.
+
+On a Gymnasium or DMC task (``tasks.make_gym_task``: stepped in Python, its registry's JAX reward
+and termination scoring the rollouts) the F env steps are :meth:`MBPO.gym_chunk` instead: per
+step one jitted act, the environment's step in Python and one jitted call adding the transition
+(``terminated``/``truncated`` as the environment reports them, a time limit not a termination)
+to the real buffer and running the G updates; the refits and rollouts are unchanged, and the
+evaluation runs in an environment instance of its own (``eval_task``). ``MBPOState.envs`` is
+then None: the environment cannot be checkpointed, so a resumed run starts a new episode.
 
 With ``act="plan"`` MBPO acts by MPC through its own ensemble instead of its actor, the SAC
 actor proposing a share of the planner's population and the critic closing its returns
@@ -88,7 +97,9 @@ def sample_newest(buf: ReplayBuffer, key: PRNGKey, n: int, window: Array) -> Tra
 
 
 class MBPO:
-    """MBPO on one pure-JAX task with one config: pure functions of :class:`MBPOState`."""
+    """MBPO on one task with one config: pure functions of :class:`MBPOState`. A Python-stepped
+    ``task`` (Gymnasium, DMC) is evaluated in ``eval_task``, by default a new instance of the
+    same id (``make_gym_task(task.spec.name)``); pass one when the task was built with options."""
 
     def __init__(self, task, config: MBPOConfig | None = None, *, eval_task=None):
         self.task = task

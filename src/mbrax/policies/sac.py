@@ -13,7 +13,17 @@ pure functions over Equinox modules, compiled end to end on a pure-JAX task.
   jitted program of ``chunk_steps`` steps of the ``n_envs`` environments
   (:func:`mbrax.acting.run_steps`, auto-reset), each followed by adding its transitions to the
   buffer and the updates. Calling it again does not recompile.
-* :func:`evaluate`: returns of the deterministic (mean) actor, episodes under ``vmap``.
+* On a Python-stepped task (a Gymnasium or DMC one, ``tasks.make_gym_task``) ``gym_chunk(state,
+  stepper) -> (state, metrics)`` is the same ``chunk_steps`` steps with the same metrics, the
+  environment held by ``stepper = sac.stepper(env, state)`` (:class:`mbrax.acting.GymStepper`):
+  per env step one jitted act, the environment's step in Python (``terminated`` as it reports,
+  ``truncated`` at the time limit, a new episode after either), then one jitted call that adds
+  the transition to the buffer and runs the updates (the state donated; fixed shapes, so
+  nothing recompiles). The state stays one pytree, but the environment is not in it: a state
+  restored from a checkpoint continues in a new episode.
+* :func:`evaluate`: returns of the deterministic (mean) actor, episodes under ``vmap``; on a
+  Python-stepped task :func:`gym_evaluate`, one episode after another in the instance given
+  (give it one of its own, not the training environment).
 
 The critic target is ``r + discount (1 - terminated) (min_j Q'_j(s', a') - alpha log pi(a'|s'))``
 with ``a' ~ pi(.|s')``: a termination stops bootstrapping, a truncation (time limit) does not.

@@ -25,6 +25,7 @@ import csv
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -109,7 +110,7 @@ def report(out: Path, seeds: list[int], steps: int, command: str, loads) -> None
     ran = [sd for sd in seeds if any(runs[a, sd] for a in ALGOS)]
     marks = sorted({int(r["env_steps"]) for t in runs.values() for r in t})
     head = " | ".join(f"{a.upper()} seed {sd}" for a in ALGOS for sd in ran)
-    lines = [f"| env steps | {head} | MBPO median | SAC median |",
+    lines = [f"| env steps | {head} | MBPO median (seeds) | SAC median (seeds) |",
              "|---" * (3 + len(ALGOS) * len(ran)) + "|"]  # fmt: skip
 
     def cell(a, sd, n, key="return"):
@@ -149,6 +150,7 @@ def report(out: Path, seeds: list[int], steps: int, command: str, loads) -> None
     tables = {f"{a}-seed{sd}": t for (a, sd), t in runs.items()}
     write_results(NAME, figures, {"seeds": seeds, "reached_env_steps": reached,
                                   "runs": tables})  # fmt: skip
+    load = f"1-minute load every 30 s: median {_median(loads):.1f}, up to {max(loads):.1f}"
     busy = ("other jobs shared the 2 cores" if loaded(loads)
             else "the cores were not shared")  # fmt: skip
     missing = [name for name in (f"{a}-seed{sd}" for a in ALGOS for sd in seeds)
@@ -157,7 +159,7 @@ def report(out: Path, seeds: list[int], steps: int, command: str, loads) -> None
             f" Not (fully) run: {', '.join(missing)} (rerun the command to continue).")  # fmt: skip
     md = f"""## MBPO on InvertedPendulum-v5 against SAC alone (Gymnasium, stepped in Python)
 
-Machine: {machine()}; {busy} (1-minute load up to {max(loads):.1f}). Date: {today()}.
+Machine: {machine()}; {busy} ({load}). Date: {today()}.
 Commit: {git_rev()}. Command: `{command}`.
 MBPO: `mbrax train mbpo --task {TASK} --preset inverted-pendulum` (the paper's values: an
 ensemble of 7 x 4 x 200 refitted to early stopping (at most 100 epochs) every 250 env steps,
@@ -188,6 +190,13 @@ def cli() -> None:
     command = "nice -n 5 .venv/bin/python benchmarks/mbpo_gym.py " + " ".join(sys.argv[1:])
     a.out.mkdir(parents=True, exist_ok=True)
     loads = [os.getloadavg()[0]]
+
+    def sample_load() -> None:  # the 1-minute load every 30 s, for the machine line
+        while True:
+            time.sleep(30)
+            loads.append(os.getloadavg()[0])
+
+    threading.Thread(target=sample_load, daemon=True).start()
     flags = {"mbpo": MBPO_FLAGS, "sac": SAC_FLAGS}
     # the first seed of both first, then SAC's other seeds (minutes), then MBPO's (longer)
     first, rest = a.seeds[:1], a.seeds[1:]

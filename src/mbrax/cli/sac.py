@@ -51,9 +51,9 @@ FIELDS = ("episode", "env_steps", "return", "return_std", *LOSSES, "train_reward
 class SACArgs:
     """Train with SAC (soft actor-critic) on a built-in pure-JAX task (the environments' steps
     and the updates run as one compiled program) or a Gymnasium or dmc: id (the environment
-    stepped in Python, one compiled call per step), and the deterministic policy is evaluated
-    every --eval-every env steps. Every field of SACConfig is a flag (--hidden, --batch-size,
-    --warmup-steps, ...)."""
+    stepped in Python, a compiled act and a compiled update call per step), and the
+    deterministic policy is evaluated every --eval-every env steps. Every field of SACConfig is
+    a flag (--hidden, --batch-size, --warmup-steps, ...)."""
 
     task: str = "cartpole-swingup"
     """built-in task (see `mbrax tasks`), or a Gymnasium or dmc: id with continuous actions and

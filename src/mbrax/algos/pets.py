@@ -21,7 +21,11 @@ Tasks with an alive bonus (``ALIVE_BONUS``): ``seed_steps`` makes the random see
 from new resets until it holds that many steps (a random episode of InvertedPendulum lasts
 5-10), and ``support_cost`` takes off the return the planner ranks the distance of imagined
 states out of the box of the data seen (every plan that keeps the pole up over the horizon
-earns the same); on InvertedPendulum-v5 the cart still drifts into a rail end.
+earns the same); on InvertedPendulum-v5 the cart still drifts into a rail end. It does so
+with a perfect model too (``benchmarks/pendulum_oracle.py``: the default planner through
+MuJoCo's own dynamics): within a 25-step horizon the alive bonus says nothing of where the cart
+is or how fast it goes, so the fix lies beyond the model (a longer horizon, or a learned value
+closing it, as MBPO's critic does), not in it.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""`mbrax train mbpo`: MBPO on a built-in pure-JAX task, in a resumable run directory.
+"""`mbrax train mbpo`: MBPO on a built-in pure-JAX task, or on a Gymnasium or DeepMind Control
+task stepped in Python, in a resumable run directory.
 
 One iteration of the runner is the MBPO iterations (``model_train_freq`` env steps each, with
 the refit and the rollouts when due) up to the next evaluation point (every ``--eval-every``
@@ -48,9 +49,10 @@ PRESET_NAMES = tuple(PRESETS)
 @dataclass(frozen=True)
 class MBPOArgs:
     """Train with MBPO (model-based policy optimisation: SAC on short branched rollouts of a
-    probabilistic ensemble) on a built-in pure-JAX task; the deterministic policy is evaluated
-    every --eval-every env steps. Every field of MBPOConfig is a flag (--model-train-freq,
-    --rollout-schedule, --real-ratio, --sac.batch-size, --ensemble.members, ...)."""
+    probabilistic ensemble) on a built-in pure-JAX task or a Gymnasium or dmc: one with a
+    registered reward; the deterministic policy is evaluated every --eval-every env steps.
+    Every field of MBPOConfig is a flag (--model-train-freq, --rollout-schedule, --real-ratio,
+    --sac.batch-size, --ensemble.members, ...)."""
 
     task: str = "cartpole-swingup"
     """built-in task (see `mbrax tasks`), or a Gymnasium or dmc: id with continuous actions and

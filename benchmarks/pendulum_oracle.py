@@ -138,12 +138,12 @@ def run(variant, seed: int) -> dict:
             "wall_s": time.perf_counter() - t0}  # fmt: skip
 
 
-def report(rows: list[dict], seeds, loads, command: str, day: str) -> str:
+def report(rows: list[dict], seeds, loads, command: str, day: str, commit: str) -> str:
     shared = "; other jobs shared the cores" if loaded(loads) else "; otherwise idle cores"
     lines = [
         "## Why PETS does not balance InvertedPendulum-v5: its planner through MuJoCo itself",
         "",
-        f"Machine: {machine()}{shared}. Date: {day}. Command: `{command}`.",
+        f"Machine: {machine()}{shared}. Date: {day}. Commit: {commit}. Command: `{command}`.",
         "",
         "PETS's default planner (iCEM, 160 candidates, horizon 25, 3 iterations, the best "
         "candidate executed) through a perfect model: each candidate rolled out by MuJoCo "
@@ -172,14 +172,21 @@ def report(rows: list[dict], seeds, loads, command: str, day: str) -> str:
         v = np.mean([r["mean_abs_v"] for r in mine.values()])
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {v:.2f} |")
     ended = [r for r in rows if r["terminated"]]
+    have = {(r["variant"], r["seed"]) for r in rows}
+    missing = [f"{v[0]} seed {s}" for v in VARIANTS for s in seeds if (v[0], s) not in have]
     at_rail = sum(abs(r["end_x"]) >= 0.99 * RAIL for r in ended)
     lines += [
         "",
         f"Of the {len(ended)} episodes that ended before the time limit, {at_rail} ended with "
         "the cart at a rail end (|x| >= 0.99). Under the alive-only reward every plan that "
         "keeps the pole up over the horizon scores the same: nothing in the objective keeps "
-        "the cart near the centre or slow, and only a model that holds the rail sees where "
-        "that leads.",
+        "the cart near the centre or slow, and the exact model, rail and all, does no better "
+        "than the models without it.",
+        *(
+            [f"Not run yet: {', '.join(missing)} (run the command again to go on)."]
+            if missing
+            else []
+        ),
     ]
     return "\n".join(lines)
 
@@ -214,7 +221,8 @@ def main() -> None:
     if args.write or args.report_only:
         saved = json.loads(PATH.read_text())
         update_section("pendulum_oracle", report(saved["runs"], args.seeds, saved["loads"],
-                                                 saved["command"], saved["date"]))  # fmt: skip
+                                                 saved["command"], saved["date"],
+                                                 saved["commit"]))  # fmt: skip
 
 
 if __name__ == "__main__":

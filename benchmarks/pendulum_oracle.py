@@ -183,7 +183,7 @@ def report(rows: list[dict], seeds, loads, command: str, day: str, commit: str) 
         "the cart near the centre or slow, and the exact model, rail and all, does no better "
         "than the models without it.",
         *(
-            [f"Not run yet: {', '.join(missing)} (run the command again to go on)."]
+            [f"Not run yet: {'; '.join(missing)} (run the command again to go on)."]
             if missing
             else []
         ),

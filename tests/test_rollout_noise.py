@@ -68,13 +68,22 @@ def noise_drawn_in_loop(noise_max_bytes, method="tsinf", **kw):
     return "erf_inv" in body  # the normal draw (ts1 draws its permutations there anyway)
 
 
-@pytest.mark.parametrize("with_policy", [False, True], ids=["open", "policy"])
-@pytest.mark.parametrize("kind", ["gaussian", "deterministic"])
+# every pair of (method and assignment, model kind, candidates) once: 6 cases, not all 12
+# (each compiles two programs, the suite's time is in compiling)
 @pytest.mark.parametrize(
-    ("method", "assignment"),
-    [("ts1", "random"), ("tsinf", "random"), ("tsinf", "stratified")],
-    ids=["ts1", "tsinf-random", "tsinf-stratified"],
-)
+    ("method", "assignment", "kind", "with_policy"),
+    [
+        ("ts1", "random", "gaussian", False),
+        ("ts1", "random", "deterministic", True),
+        ("tsinf", "random", "gaussian", True),
+        ("tsinf", "random", "deterministic", False),
+        ("tsinf", "stratified", "gaussian", False),
+        ("tsinf", "stratified", "deterministic", True),
+    ],
+    ids=["ts1-gaussian-open", "ts1-deterministic-policy", "tsinf-random-gaussian-policy",
+         "tsinf-random-deterministic-open", "tsinf-stratified-gaussian-open",
+         "tsinf-stratified-deterministic-policy"],
+)  # fmt: skip
 def test_noise_in_the_loop_is_bit_identical_to_the_noise_up_front(
     method, assignment, kind, with_policy
 ):
@@ -146,9 +155,9 @@ def test_a_batch_counts_the_noise_of_all_its_starts(monkeypatch):
     assert rollout._NOISE_BATCH.get() == 1
 
 
-def test_evaluate_many_counts_its_episodes_and_gives_the_same_episodes(monkeypatch):
+def test_evaluate_many_counts_its_episodes(monkeypatch):
     """PETS's episodes vmapped in one program (``pets_act.evaluate_many``) count the noise of
-    all of them, and give the same episodes with the noise drawn in the loop."""
+    all of them (that a batch's two paths give the same results is the test above)."""
     base = PETSConfig()
     cfg = PETSConfig(ensemble=ModelConfig(members=2, hidden=(16,)), particles=2,
                      planner=dataclasses.replace(base.planner, population=16, elites=4,
@@ -162,10 +171,6 @@ def test_evaluate_many_counts_its_episodes_and_gives_the_same_episodes(monkeypat
         return inner(*args, **kw)
 
     monkeypatch.setattr(rollout, "propagate", spy)
-    rets = []
-    for limit_bytes in (float("inf"), 0):
-        monkeypatch.setattr(rollout, "NOISE_UP_FRONT_MAX_BYTES", limit_bytes)
-        rets.append(pets_act.evaluate_many(PETS(task, cfg, seed=0), keys))
+    out = pets_act.evaluate_many(PETS(task, cfg, seed=0), keys)
     assert seen and set(seen) == {2}
-    np.testing.assert_array_equal(rets[1].ret, rets[0].ret)
-    np.testing.assert_array_equal(rets[1].x, rets[0].x)
+    assert np.all(np.isfinite(np.asarray(out.ret))) and np.asarray(out.ret).shape == (2,)

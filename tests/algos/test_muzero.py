@@ -247,16 +247,6 @@ def test_a_gymnasium_episode_is_the_environments_own_steps_with_the_actions_held
     assert np.isfinite(row["loss"])
 
 
-def test_cli_on_a_gymnasium_task_and_a_continuous_one_refused(tmp_path, capsys):
-    out = tmp_path / "run"
-    assert main([*CLI, "--task", "CartPole-v1", "--steps", "1000", "--out", str(out)]) == 0
-    rows = metrics_rows(out)
-    assert len(rows) == 2 and 0 < int(rows[0]["env_steps"]) < int(rows[1]["env_steps"]) <= 1000
-    assert main([*CLI, "--task", "Pendulum-v1", "--out", str(tmp_path / "p")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "discrete actions" in err[0] and not (tmp_path / "p").exists()
-
-
 def test_the_reward_unit_is_the_std_or_for_constant_rewards_their_scale():
     """Rewards of varied size: their standard deviation over the valid steps (padding and
     unstored episodes left out). CartPole's 1 a step: std 0 says nothing of the scale, the unit
@@ -328,7 +318,7 @@ def test_evaluation_config_checks():
 def test_cli_evaluation_on_a_gymnasium_task(tmp_path, capsys):
     """CartPole-v1, 2 episodes evaluated after each on an environment of their own: the
     training columns are those of a run without evaluation, the evaluation's are finite; a bad
-    --eval-episodes is one line and status 2."""
+    --eval-episodes, and a task with continuous actions, are one line and status 2."""
     keys = ("episode", "env_steps", "return", "loss", "updates")
     runs = {}
     for every in ("0", "1"):
@@ -337,6 +327,8 @@ def test_cli_evaluation_on_a_gymnasium_task(tmp_path, capsys):
                 "--eval-episodes", "2", "--out", str(out)]  # fmt: skip
         assert main(argv) == 0
         runs[every] = metrics_rows(out)
+    rows = runs["0"]
+    assert len(rows) == 2 and 0 < int(rows[0]["env_steps"]) < int(rows[1]["env_steps"]) <= 1000
     assert [[r[k] for k in keys] for r in runs["0"]] == [[r[k] for k in keys] for r in runs["1"]]
     assert "eval_return" not in runs["0"][0]
     for r in runs["1"]:
@@ -349,3 +341,6 @@ def test_cli_evaluation_on_a_gymnasium_task(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all("eval episodes must be positive" in e for e in err)
     assert not (tmp_path / "bad0").exists()
+    assert main([*CLI, "--task", "Pendulum-v1", "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "discrete actions" in err[0] and not (tmp_path / "p").exists()

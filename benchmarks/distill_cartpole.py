@@ -17,7 +17,6 @@ over its 200 steps, after compile, the best of three, and one jitted action call
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import sys
@@ -27,19 +26,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import loaded, machine, update_section, write_results  # noqa: E402
+from _runs import metric_rows as rows  # noqa: E402
 from mbrax.cli import main  # noqa: E402
 
 TASK = "cartpole-swingup"
 RETURN_TARGET = 0.9  # of the teacher's return
 COMPUTE_TARGET = 0.01  # of the teacher's compute per control step
-
-
-def rows(run: Path) -> list[dict]:
-    path = run / "metrics.csv"
-    if not path.exists():
-        return []
-    with open(path) as f:
-        return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
 
 
 def fresh(run: Path) -> None:

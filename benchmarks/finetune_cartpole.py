@@ -23,7 +23,6 @@ The runs resume where they stopped; rerun the same command to go on.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import sys
@@ -33,6 +32,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import RESULTS, loaded, machine, update_section, write_results  # noqa: E402
+from _runs import metric_rows as rows  # noqa: E402
 from mbrax.cli import main  # noqa: E402
 
 TASK = "cartpole-swingup"
@@ -41,14 +41,6 @@ DISTILL_FLAGS = ["--rollouts", "8", "--hidden", "128", "128", "--fit-steps", "20
                  "0.2"]  # fmt: skip
 SAC_FLAGS = ["--chunk-steps", "200", "--buffer-capacity", "50000", "--hidden", "128", "128",
              "--warmup-steps", "1000"]  # fmt: skip
-
-
-def rows(run: Path) -> list[dict]:
-    path = run / "metrics.csv"
-    if not path.exists():
-        return []
-    with open(path) as f:
-        return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
 
 
 def fresh(run: Path) -> None:

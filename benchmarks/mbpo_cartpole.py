@@ -16,7 +16,6 @@ on.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import sys
@@ -26,41 +25,14 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import RESULTS, loaded, machine, update_section, write_results  # noqa: E402
-from mbrax.cli import main  # noqa: E402
+from _runs import advance  # noqa: E402
+from _runs import metric_rows as rows  # noqa: E402
 
 TASK = "cartpole-swingup"
 EVAL_EVERY = 1000
 MARKS = (2000, 10000)  # the step counts compared
 SAC_FLAGS = ["--warmup-steps", "400", "--chunk-steps", "200", "--buffer-capacity", "50000",
              "--hidden", "128", "128"]  # fmt: skip
-
-
-def rows(run: Path) -> list[dict]:
-    path = run / "metrics.csv"
-    if not path.exists():
-        return []
-    with open(path) as f:
-        return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
-
-
-def advance(algo: str, run: Path, steps: int, flags: list[str], seed: int) -> None:
-    """Run (or resume) ``algo``'s run in ``run`` up to ``steps`` env steps."""
-    have = rows(run)
-    if have and have[-1]["env_steps"] >= steps:
-        return
-    common = ["--steps", str(steps), "--quiet"]
-    if (run / "config.json").exists() and have:
-        argv = ["train", algo, "--resume", str(run), *common]
-    else:
-        if run.exists():
-            for p in run.iterdir():  # a run stopped before its first checkpoint
-                p.unlink()
-            run.rmdir()
-        argv = ["train", algo, "--task", TASK, "--seed", str(seed), "--eval-every",
-                str(EVAL_EVERY), "--out", str(run), *flags, *common]  # fmt: skip
-    code = main(argv)
-    if code != 0:
-        raise SystemExit(code)
 
 
 def pets_returns() -> dict[int, float]:
@@ -161,7 +133,8 @@ def cli() -> None:
 
     def stage(algo: str, n: int, flags: list[str]) -> None:
         for sd in a.seeds:
-            advance(algo, a.out / f"{algo}-seed{sd}", n, flags, sd)
+            start = ["--task", TASK, "--seed", str(sd), "--eval-every", str(EVAL_EVERY)]
+            advance(algo, a.out / f"{algo}-seed{sd}", n, [*start, *flags])
             loads.append(os.getloadavg()[0])
             report(a.out, a.seeds, command.strip(), loads)
 

@@ -21,7 +21,6 @@ go on.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import subprocess
 import sys
@@ -32,7 +31,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import git_rev, loaded, update_section, write_results  # noqa: E402
-from mbrax.cli import main  # noqa: E402
+from _runs import advance  # noqa: E402
+from _runs import metric_rows as rows  # noqa: E402
 
 NAME = "mbpo_inverted_pendulum"
 TASK = "InvertedPendulum-v5"
@@ -44,32 +44,9 @@ SAC_FLAGS = ["--warmup-steps", "500", "--target-entropy", "-0.05", "--buffer-cap
 ALGOS = ("mbpo", "sac")
 
 
-def rows(run: Path) -> list[dict]:
-    path = run / "metrics.csv"
-    if not path.exists():
-        return []
-    with open(path) as f:
-        return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
-
-
-def advance(algo: str, run: Path, steps: int, flags: list[str], seed: int) -> None:
-    """Run (or resume) ``algo``'s run in ``run`` up to ``steps`` env steps."""
-    have = rows(run)
-    if have and have[-1]["env_steps"] >= steps:
-        return
-    common = ["--steps", str(steps), "--quiet"]
-    if (run / "config.json").exists() and have:
-        argv = ["train", algo, "--resume", str(run), *common]
-    else:
-        if run.exists():
-            for p in run.iterdir():  # a run stopped before its first checkpoint
-                p.unlink()
-            run.rmdir()
-        argv = ["train", algo, "--task", TASK, "--seed", str(seed), "--eval-every",
-                str(EVAL_EVERY), "--out", str(run), *flags, *common]  # fmt: skip
-    code = main(argv)
-    if code != 0:
-        raise SystemExit(code)
+def start(seed: int) -> list[str]:
+    """The flags of a new run of ``seed``."""
+    return ["--task", TASK, "--seed", str(seed), "--eval-every", str(EVAL_EVERY)]
 
 
 def machine() -> str:
@@ -203,7 +180,7 @@ def cli() -> None:
     order = [(algo, sd) for sd in first for algo in a.algos]
     order += [(algo, sd) for algo in ("sac", "mbpo") if algo in a.algos for sd in rest]
     for algo, sd in order:
-        advance(algo, a.out / f"{algo}-seed{sd}", a.steps, flags[algo], sd)
+        advance(algo, a.out / f"{algo}-seed{sd}", a.steps, [*start(sd), *flags[algo]])
         loads.append(os.getloadavg()[0])
         report(a.out, a.seeds, a.steps, command.strip(), loads)
 

@@ -19,7 +19,6 @@ to go on.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import sys
@@ -31,39 +30,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import RESULTS, loaded, machine, update_section, write_results  # noqa: E402
-from mbrax.cli import main  # noqa: E402
+from _runs import advance  # noqa: E402
+from _runs import metric_rows as rows  # noqa: E402
 
 TASK = "cartpole-swingup"
 EVERY = 1000  # the step counts compared
 MARKS = (2000, 5000, 10000)
-
-
-def rows(run: Path) -> list[dict]:
-    path = run / "metrics.csv"
-    if not path.exists():
-        return []
-    with open(path) as f:
-        return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
-
-
-def advance(run: Path, steps: int, seed: int) -> None:
-    """Run (or resume) the seed's ME-TRPO run in ``run`` up to ``steps`` env steps."""
-    have = rows(run)
-    if have and have[-1]["env_steps"] >= steps:
-        return
-    common = ["--steps", str(steps), "--quiet"]
-    if (run / "config.json").exists() and have:
-        argv = ["train", "metrpo", "--resume", str(run), *common]
-    else:
-        if run.exists():  # a run stopped before its first checkpoint
-            for p in run.iterdir():
-                p.unlink()
-            run.rmdir()
-        argv = ["train", "metrpo", "--task", TASK, "--seed", str(seed), "--out", str(run),
-                *common]  # fmt: skip
-    code = main(argv)
-    if code != 0:
-        raise SystemExit(code)
 
 
 def spin(run: Path) -> tuple[float, float]:
@@ -240,7 +212,7 @@ def cli() -> None:
     while n < a.steps:
         n = min(n + a.stage, a.steps)
         for sd in a.seeds:
-            advance(a.out / f"metrpo-seed{sd}", n, sd)
+            advance("metrpo", a.out / f"metrpo-seed{sd}", n, ["--task", TASK, "--seed", str(sd)])
             loads.append(os.getloadavg()[0])
             report(a.out, a.seeds, command.strip(), loads)
     spins = {sd: spin(a.out / f"metrpo-seed{sd}") for sd in a.seeds}

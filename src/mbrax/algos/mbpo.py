@@ -234,7 +234,9 @@ class MBPO:
                              window)  # fmt: skip
         return jax.tree.map(lambda a, b: jnp.concatenate([a, b.astype(a.dtype)]), real, fake)
 
-    def _train_chunk(self, state: MBPOState) -> tuple[MBPOState, dict]:
+    def _learn_when_ready(self, state: MBPOState):
+        """The G SAC updates, once there are model rollouts to learn from (zeros for metrics
+        before): ``(state, metrics, learned)``. Traced inside the compiled step of either path."""
         cfg, sac = self.config, self.sac
 
         def learn(state):
@@ -242,8 +244,14 @@ class MBPO:
             s, metrics = sac.updates(state.sac, sample, cfg.updates_per_step)
             return state._replace(sac=s), metrics
 
-        shapes = jax.eval_shape(learn, state)[1]
-        no_metrics = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        no_metrics = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
+                                  jax.eval_shape(learn, state)[1])  # fmt: skip
+        on = state.model_buffer.size > 0
+        state, metrics = jax.lax.cond(on, learn, lambda s: (s, no_metrics), state)
+        return state, metrics, on
+
+    def _train_chunk(self, state: MBPOState) -> tuple[MBPOState, dict]:
+        cfg, sac = self.config, self.sac
 
         def step(state, _):
             s = state.sac
@@ -257,8 +265,7 @@ class MBPO:
             share = jnp.nan if self.plan is None else share[0, 0]
             s = s._replace(buffer=buffer_add(s.buffer, trs), env_steps=s.env_steps + 1)
             state = state._replace(sac=s, envs=envs)
-            on = state.model_buffer.size > 0
-            state, metrics = jax.lax.cond(on, learn, lambda s: (s, no_metrics), state)
+            state, metrics, on = self._learn_when_ready(state)
             return state, (metrics, on, jnp.mean(trs.reward), share, ~warm)
 
         state, (metrics, learned, reward, share, planned) = jax.lax.scan(
@@ -278,22 +285,10 @@ class MBPO:
     def _gym_learn(self, state: MBPOState, tr: Transition):
         """One real transition (no leading axis) into the real buffer, then the G updates once
         there are model rollouts: ``(state, metrics, learned)``."""
-        cfg, sac = self.config, self.sac
-
-        def learn(state):
-            sample = lambda k: self.sample_batch(state, k)  # noqa: E731
-            s, metrics = sac.updates(state.sac, sample, cfg.updates_per_step)
-            return state._replace(sac=s), metrics
-
-        no_metrics = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
-                                  jax.eval_shape(learn, state)[1])  # fmt: skip
         s = state.sac
         batch = jax.tree.map(lambda x: jnp.asarray(x)[None], tr)
         s = s._replace(buffer=buffer_add(s.buffer, batch), env_steps=s.env_steps + 1)
-        state = state._replace(sac=s)
-        on = state.model_buffer.size > 0
-        state, metrics = jax.lax.cond(on, learn, lambda s: (s, no_metrics), state)
-        return state, metrics, on
+        return self._learn_when_ready(state._replace(sac=s))
 
     def gym_chunk(self, state: MBPOState) -> tuple[MBPOState, dict]:
         """F steps of the Python-stepped environment: per step one jitted act (random until

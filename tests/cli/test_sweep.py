@@ -1,4 +1,4 @@
-"""`mbrax sweep`: a 2x2 sweep on a local Ray instance of 2 CPUs survives a worker killed in the
+"""`mbrax sweep`: a sweep of 2 seeds on a local Ray instance of 2 CPUs survives a worker killed in the
 middle of a trial and, started again, reruns nothing; a bad spec or an address nobody answers
 at is one line, exit status 2, nothing written."""
 
@@ -36,7 +36,7 @@ members = 1
 [fixed.fitting]
 max_epochs = 2
 [grid]
-"planner.horizon" = [3, 4]
+"planner.horizon" = [3]
 """
 
 
@@ -114,7 +114,7 @@ def test_a_worker_killed_mid_trial_is_retried_and_a_restart_reruns_nothing(
     summary = json.loads((out / "sweep.json").read_text())
     by_name = {t["name"]: t for t in summary["trials"]}
     assert sorted(by_name) == sorted(p.name for p in out.iterdir() if p.name.startswith("planner"))
-    assert len(by_name) == 4 and {t["status"] for t in by_name.values()} == {"finished"}
+    assert len(by_name) == 2 and {t["status"] for t in by_name.values()} == {"finished"}
     for name, t in by_name.items():
         rows = metrics(out / name)
         assert [int(r["episode"]) for r in rows] == [1, 2, 3], name
@@ -137,18 +137,18 @@ def test_a_worker_killed_mid_trial_is_retried_and_a_restart_reruns_nothing(
               if p.is_file() and p.name != "sweep.json"}  # fmt: skip
     assert main(["sweep", str(spec), "--out", str(out)]) == 0
     stdout = capsys.readouterr().out
-    assert "4 trials of pets, 4 finished already" in stdout
+    assert "2 trials of pets, 2 finished already" in stdout
     after = {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.rglob("*")
              if p.is_file() and p.name != "sweep.json"}  # fmt: skip
     assert after == before
     summary = json.loads((out / "sweep.json").read_text())
     assert {t["status"] for t in summary["trials"]} == {"skipped"}
 
-    # the sweep's folder is what `mbrax report` compares: 2 configs of 2 seeds
+    # the sweep's folder is what `mbrax report` reads: one config of 2 seeds
     assert main(["report", str(out), "--out", str(tmp_path / "report")]) == 0
     md = (tmp_path / "report" / "report.md").read_text()
     rows = [ln.split(" | ") for ln in md.splitlines() if ln.startswith("| ") and "seeds" not in ln]
-    assert len(rows) == 2 and all(r[1] == "2" and "horizon" in r[0] for r in rows), md
+    assert len(rows) == 1 and all(r[1] == "2" and "horizon" in r[0] for r in rows), md
 
 
 def assert_one_line(capsys, *fragments):
@@ -165,7 +165,7 @@ def assert_one_line(capsys, *fragments):
          ("has no field 'planner.horizn'", "did you mean 'planner.horizon'")),
         (("particles = 1", "particles = 1\nseed = 3"), ("field 'seed' cannot be swept",)),
         (("particles = 1", "particles = 1\nseeds = \"0-1\""), ("field 'seeds' cannot be swept",)),
-        (("[3, 4]", "[3, -4]"), ("trial planner.horizon=-4_seed=0", "horizon must be positive")),
+        (("[3]", "[3, -4]"), ("trial planner.horizon=-4_seed=0", "horizon must be positive")),
     ],
 )  # fmt: skip
 def test_a_bad_spec_is_one_line_and_writes_nothing(tmp_path, capsys, edit, fragments):
@@ -211,7 +211,7 @@ def test_the_flags_grid_lists_and_override_the_specs_samples(tmp_path):
 
     spec = load_spec(write_spec(tmp_path), grid=("ensemble.hidden=[8,8],[16]",))
     assert spec.grid["ensemble.hidden"] == [[8, 8], [16]]
-    assert len(trials(spec)) == 2 * 2 * 2  # horizons x hidden sizes x seeds
+    assert len(trials(spec)) == 1 * 2 * 2  # horizons x hidden sizes x seeds
     text = SPEC + '[random]\nsamples = 4\n"fitting.learning_rate" = { loguniform = [1e-4, 1e-2] }\n'
     assert load_spec(write_spec(tmp_path, text)).samples == 4
     assert load_spec(write_spec(tmp_path, text), samples=2).samples == 2

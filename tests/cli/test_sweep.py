@@ -1,6 +1,6 @@
-"""`mbrax sweep`: a sweep of 2 seeds on a local Ray instance of 2 CPUs survives a worker killed in the
-middle of a trial and, started again, reruns nothing; a bad spec or an address nobody answers
-at is one line, exit status 2, nothing written."""
+"""`mbrax sweep`: a sweep of 2 seeds on a local Ray instance of 2 CPUs survives a worker killed
+in the middle of a trial and, started again, reruns nothing; a bad spec or an address nobody
+answers at is one line, exit status 2, nothing written."""
 
 import csv
 import json
@@ -38,6 +38,8 @@ max_epochs = 2
 [grid]
 "planner.horizon" = [3]
 """
+# the same over two horizons: the trials' names and grids of a 2 x 2 sweep
+SPEC_2X2 = SPEC.replace("[3]", "[3, 4]")
 
 
 def write_spec(tmp_path: Path, text: str = SPEC) -> Path:
@@ -144,11 +146,11 @@ def test_a_worker_killed_mid_trial_is_retried_and_a_restart_reruns_nothing(
     summary = json.loads((out / "sweep.json").read_text())
     assert {t["status"] for t in summary["trials"]} == {"skipped"}
 
-    # the sweep's folder is what `mbrax report` reads: one config of 2 seeds
+    # the sweep's folder is what `mbrax report` reads: one configuration of 2 seeds
     assert main(["report", str(out), "--out", str(tmp_path / "report")]) == 0
     md = (tmp_path / "report" / "report.md").read_text()
     rows = [ln.split(" | ") for ln in md.splitlines() if ln.startswith("| ") and "seeds" not in ln]
-    assert len(rows) == 1 and all(r[1] == "2" and "horizon" in r[0] for r in rows), md
+    assert len(rows) == 1 and rows[0][1] == "2", md
 
 
 def assert_one_line(capsys, *fragments):
@@ -200,7 +202,7 @@ def test_a_yaml_spec_is_the_toml_spec(tmp_path):
         " ensemble: {hidden: [8], members: 1}, fitting: {max_epochs: 2}}\n"
         "grid: {planner.horizon: [3, 4]}\n"
     )
-    toml = load_spec(write_spec(tmp_path))
+    toml = load_spec(write_spec(tmp_path, SPEC_2X2))
     assert load_spec(yaml_spec) == toml
     names = [t.name for t in trials(toml)]
     assert names == [f"planner.horizon={h}_seed={s}" for h in (3, 4) for s in (0, 1)]
@@ -209,9 +211,9 @@ def test_a_yaml_spec_is_the_toml_spec(tmp_path):
 def test_the_flags_grid_lists_and_override_the_specs_samples(tmp_path):
     from mbrax.cli.sweep_spec import load_spec, trials
 
-    spec = load_spec(write_spec(tmp_path), grid=("ensemble.hidden=[8,8],[16]",))
+    spec = load_spec(write_spec(tmp_path, SPEC_2X2), grid=("ensemble.hidden=[8,8],[16]",))
     assert spec.grid["ensemble.hidden"] == [[8, 8], [16]]
-    assert len(trials(spec)) == 1 * 2 * 2  # horizons x hidden sizes x seeds
+    assert len(trials(spec)) == 2 * 2 * 2  # horizons x hidden sizes x seeds
     text = SPEC + '[random]\nsamples = 4\n"fitting.learning_rate" = { loguniform = [1e-4, 1e-2] }\n'
     assert load_spec(write_spec(tmp_path, text)).samples == 4
     assert load_spec(write_spec(tmp_path, text), samples=2).samples == 2

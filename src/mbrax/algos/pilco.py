@@ -72,8 +72,6 @@ from mbrax.types import Array
 # Policy search
 
 
-@partial(jax.jit, static_argnames=("prob", "horizon", "iterations", "method", "lr", "patience",
-                                   "tol"))  # fmt: skip
 def optimise_policy(prob: PILCOProblem, gp: GPParams, ctrl, m0, S0, *, horizon: int,
                     iterations: int, method: str = "lbfgs", lr: float = 0.01,
                     patience: int = 10, tol: float = 1e-6):  # fmt: skip
@@ -87,6 +85,13 @@ def optimise_policy(prob: PILCOProblem, gp: GPParams, ctrl, m0, S0, *, horizon: 
     gradient as small), where L-BFGS's unit first step and Armijo tests make no progress; the
     transform rescales the gradient by ``1 / (1 - J)``.
     """
+    return _optimise_policy(prob, gp, ctrl, m0, S0, patience, tol, horizon=horizon,
+                            iterations=iterations, method=method, lr=lr)  # fmt: skip
+
+
+# patience and tol are traced: a search that stops at another point reuses the compiled one
+@partial(jax.jit, static_argnames=("prob", "horizon", "iterations", "method", "lr"))
+def _optimise_policy(prob, gp, ctrl, m0, S0, patience, tol, *, horizon, iterations, method, lr):
     W = pair_weights(gp)
 
     def loss(c):

@@ -2,6 +2,7 @@
 the policy's trajectories in MPPI's population, no recompiles, the CLI run and its resume."""
 
 import dataclasses
+import json
 
 import equinox as eqx
 import jax
@@ -14,6 +15,7 @@ from mbrax import tasks
 from mbrax.algos.tdmpc import PAPER, TDMPC, TDMPCConfig, simnorm
 from mbrax.cli import main
 from mbrax.cli.tdmpc import parse_args
+from mbrax.runs.rundir import rewrite_metrics, to_jsonable
 from mbrax.types import Transition
 
 # The CLI's flags below build this config (but its episodes), so the run directories' programs
@@ -38,6 +40,15 @@ def tiny():
         state, row = agent.iterate(state)
         rows.append(row)
     return agent, state, rows
+
+
+@pytest.fixture(scope="module")
+def third(tiny):
+    """The third episode after ``tiny``'s two, and the XLA compilations it made."""
+    agent, state, _ = tiny
+    with count_compiles() as compiled:
+        state3, row = agent.iterate(state)
+    return state3, row, compiled
 
 
 @pytest.fixture(scope="module")
@@ -158,18 +169,17 @@ def test_with_only_the_policys_trajectories_the_plan_is_the_policys_rollout(poli
     np.testing.assert_allclose(a, want[0], atol=1e-3)
 
 
-def test_episodes_updates_and_no_recompile(tiny):
+def test_episodes_updates_and_no_recompile(tiny, third):
     """The first episode is random, the second follows seed_steps / action_repeat updates (100
     agent steps an episode); a third episode (its updates and its planning) compiles
     nothing."""
     agent, state, rows = tiny
+    state3, row, compiled = third
     assert [r["env_steps"] for r in rows] == [200, 400]
     assert [r["updates"] for r in rows] == [0, 100]
     assert np.isnan(rows[0]["loss"]) and np.isnan(rows[0]["plan_ms"])
     assert all(np.isfinite(rows[1][k]) for k in ("loss", "consistency", "value_loss", "plan_ms"))
     assert int(state.buffer.size) == 200
-    with count_compiles() as compiled:
-        state3, row = agent.iterate(state)
     assert compiled == []
     assert row["updates"] == 200 and row["env_steps"] == 600
     changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), state.world, state3.world)
@@ -198,7 +208,10 @@ def test_paper_preset_under_the_flags():
     assert parse_args(["--latent", "32"]).tdmpc == dataclasses.replace(TDMPCConfig(), latent=32)
 
 
-def test_cli_run_and_its_resume_give_the_uninterrupted_run(tmp_path):
+def test_cli_run_and_its_resume_give_the_uninterrupted_run(tiny, third, tmp_path):
+    """A CLI run of 400 steps resumed to 600 gives the rows of the uninterrupted run: the
+    fixture's three episodes, of the config and seed the CLI builds (checked in config.json),
+    written as the CLI writes them."""
     out, whole = tmp_path / "run", tmp_path / "whole"
     assert main([*CLI, "--steps", "400", "--out", str(out)]) == 0
     for name in ("config.json", "metrics.csv", "checkpoint.npz", "learning_curve.png"):
@@ -209,7 +222,11 @@ def test_cli_run_and_its_resume_give_the_uninterrupted_run(tmp_path):
     assert [r["env_steps"] for r in rows] == ["200", "400", "600"]
     assert [r["updates"] for r in rows] == ["0", "100", "200"]
     assert all(float(r["wall_s"]) > 0 for r in rows)
-    assert main([*CLI, "--steps", "600", "--out", str(whole)]) == 0
+    stored = json.loads((out / "config.json").read_text())
+    assert stored["tdmpc"] == to_jsonable(TINY) and stored["seed"] == 0
+    assert stored["task"] == "cartpole-swingup"
+    whole.mkdir()
+    rewrite_metrics(whole, [*tiny[2], third[1]])
     assert_same_rows(rows, metrics_rows(whole), ("return", "loss", "consistency", "pi_loss"))
 
 

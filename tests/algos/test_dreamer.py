@@ -151,10 +151,11 @@ def test_the_squashed_entropy_pulls_a_saturated_actor_back():
         f = lambda k: beh.draw(_fixed_actor(mu, 0.0), None, k, low, high, squashed=squashed)[1]
         return jnp.mean(jax.vmap(f)(keys))
 
-    assert float(jax.grad(ent)(6.0, False)) == 0.0
-    g = float(jax.grad(ent)(6.0, True))
+    grad = jax.jit(jax.grad(ent), static_argnums=1)
+    assert float(grad(6.0, False)) == 0.0
+    g = float(grad(6.0, True))
     assert g == pytest.approx(-2.0, abs=0.05)  # d/du log(1 - tanh(u)^2) -> -2 sign(u)
-    assert float(jax.grad(ent)(-6.0, True)) == pytest.approx(2.0, abs=0.05)
+    assert float(grad(-6.0, True)) == pytest.approx(2.0, abs=0.05)
 
 
 def test_reinforce_carries_the_actors_gradient_through_the_log_probabilities_only(run):
@@ -165,11 +166,20 @@ def test_reinforce_carries_the_actors_gradient_through_the_log_probabilities_onl
     roll = lambda actor, rf: beh.imagine_with(wm, actor, s0, 5, key, low, high, reinforce=rf,
                                               with_log_prob=True)  # fmt: skip
     norm = lambda g: max(float(jnp.abs(x).max()) for x in jax.tree.leaves(g))
-    assert norm(jax.grad(lambda a: jnp.sum(roll(a, True)[2]))(b.actor)) == 0.0
-    assert norm(jax.grad(lambda a: jnp.sum(roll(a, False)[2]))(b.actor)) > 0.0
-    assert norm(jax.grad(lambda a: jnp.sum(roll(a, True)[4]))(b.actor)) > 0.0
+
+    @jax.jit  # the three gradients and both rolls in one program
+    def grads_and_states(actor):
+        return (jax.grad(lambda a: jnp.sum(roll(a, True)[2]))(actor),
+                jax.grad(lambda a: jnp.sum(roll(a, False)[2]))(actor),
+                jax.grad(lambda a: jnp.sum(roll(a, True)[4]))(actor),
+                roll(actor, True)[0], roll(actor, False)[0])  # fmt: skip
+
+    reward_rf, reward_path, logp_rf, states_rf, states_path = grads_and_states(b.actor)
+    assert norm(reward_rf) == 0.0
+    assert norm(reward_path) > 0.0
+    assert norm(logp_rf) > 0.0
     # the same draws either way
-    np.testing.assert_allclose(roll(b.actor, True)[0], roll(b.actor, False)[0], atol=1e-6)
+    np.testing.assert_allclose(states_rf, states_path, atol=1e-6)
 
 
 def test_the_sigmoid_std_stays_in_its_bounds():

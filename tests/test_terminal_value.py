@@ -42,15 +42,23 @@ def test_discount_one_and_zero_value_give_the_plain_returns_exactly():
     acts = jax.random.uniform(KEY, (6, 4, 1), minval=-1, maxval=1)
     obs = jnp.array([0.3, -0.2])
     zero = lambda p, o: jnp.zeros(())  # noqa: E731
-    for method in ("tsinf", "ts1", "mean"):
-        kw = dict(reward_fn=REWARD, method=method, particles=2)
-        plain = model_objective(MODEL, params, obs, **kw)(KEY, acts)
-        closed = model_objective(MODEL, params, obs, terminal_value=zero, discount=1.0, **kw)
-        np.testing.assert_array_equal(plain[0], closed(KEY, acts)[0])
-    oracle = dict(reward_fn=TASK.reward)
-    plain = oracle_objective(TASK.dynamics, TASK.observe, obs, **oracle)(KEY, acts)[0]
-    closed = oracle_objective(TASK.dynamics, TASK.observe, obs, terminal_value=zero, **oracle)
-    np.testing.assert_array_equal(plain, closed(KEY, acts)[0])
+
+    @jax.jit  # every pair in one program
+    def pairs(params, obs, acts):
+        out = []
+        for method in ("tsinf", "ts1", "mean"):
+            kw = dict(reward_fn=REWARD, method=method, particles=2)
+            plain = model_objective(MODEL, params, obs, **kw)(KEY, acts)
+            closed = model_objective(MODEL, params, obs, terminal_value=zero, discount=1.0, **kw)
+            out.append((plain[0], closed(KEY, acts)[0]))
+        oracle = dict(reward_fn=TASK.reward)
+        plain = oracle_objective(TASK.dynamics, TASK.observe, obs, **oracle)(KEY, acts)[0]
+        closed = oracle_objective(TASK.dynamics, TASK.observe, obs, terminal_value=zero, **oracle)
+        out.append((plain, closed(KEY, acts)[0]))
+        return out
+
+    for plain, closed in pairs(params, obs, acts):
+        np.testing.assert_array_equal(plain, closed)
 
 
 def test_the_value_enters_once_discounted_and_not_after_a_termination():
@@ -64,15 +72,19 @@ def test_the_value_enters_once_discounted_and_not_after_a_termination():
     q = model_objective(MODEL, params, obs, terminal_value=lambda p, o, a: p, value_params=5.0,
                         value_kind="q", **kw)  # fmt: skip
     geo = sum(g**t for t in range(h))
-    np.testing.assert_allclose(v(KEY, acts)[0], geo + g**h * 5.0, rtol=1e-6)
-    np.testing.assert_allclose(q(KEY, acts)[0], geo - g ** (h - 1) + g ** (h - 1) * 5.0, rtol=1e-6)
     ended = model_objective(MODEL, params, obs, terminal_value=lambda p, o: p, value_params=5.0,
                             terminated_fn=lambda o2: jnp.ones((), bool), **kw)  # fmt: skip
-    np.testing.assert_allclose(ended(KEY, acts)[0], 1.0, rtol=1e-6)
     end_o = oracle_objective(TASK.dynamics, TASK.observe, obs, reward_fn=one, discount=g,
                              terminated_fn=lambda o2: jnp.ones((), bool),
                              terminal_value=lambda p, o: p, value_params=5.0)  # fmt: skip
-    np.testing.assert_allclose(end_o(KEY, acts)[0], 1.0, rtol=1e-6)
+    # the four objectives in one program
+    got_v, got_q, got_ended, got_end_o = jax.jit(
+        lambda acts: [f(KEY, acts)[0] for f in (v, q, ended, end_o)]
+    )(acts)
+    np.testing.assert_allclose(got_v, geo + g**h * 5.0, rtol=1e-6)
+    np.testing.assert_allclose(got_q, geo - g ** (h - 1) + g ** (h - 1) * 5.0, rtol=1e-6)
+    np.testing.assert_allclose(got_ended, 1.0, rtol=1e-6)
+    np.testing.assert_allclose(got_end_o, 1.0, rtol=1e-6)
 
 
 def test_a_short_horizon_with_the_true_value_ranks_like_the_long_horizon():
@@ -108,17 +120,23 @@ def test_closed_loop_candidates_replay_open_loop_only_under_the_same_model():
     other = jax.tree.map(lambda x: x * 1.5, MODEL.init(jax.random.PRNGKey(2)))
     obs, k = jnp.array([0.3, -0.2]), jnp.asarray(K, jnp.float32)
     noise = 0.3 * jax.random.normal(KEY, (5, 4, 1))
-    acts = policy_candidates(MODEL, params, KEY, obs, lqr_policy, k, noise)
     kw = dict(reward_fn=REWARD, method="mean")
-    closed = policy_objective(MODEL, params, obs, lqr_policy, k, **kw)(KEY, noise)[0]
-    np.testing.assert_allclose(closed, model_objective(MODEL, params, obs, **kw)(KEY, acts)[0],
-                               rtol=1e-5, atol=1e-6)  # fmt: skip
-    closed2 = policy_objective(MODEL, other, obs, lqr_policy, k, **kw)(KEY, noise)[0]
-    replay2 = model_objective(MODEL, other, obs, **kw)(KEY, acts)[0]
+
+    @jax.jit  # the candidates, their scores and the trajectories in one program
+    def scores(params, other):
+        acts = policy_candidates(MODEL, params, KEY, obs, lqr_policy, k, noise)
+        closed = policy_objective(MODEL, params, obs, lqr_policy, k, **kw)(KEY, noise)[0]
+        replay = model_objective(MODEL, params, obs, **kw)(KEY, acts)[0]
+        closed2 = policy_objective(MODEL, other, obs, lqr_policy, k, **kw)(KEY, noise)[0]
+        replay2 = model_objective(MODEL, other, obs, **kw)(KEY, acts)[0]
+        traj = propagate(MODEL, params, KEY, obs, noise, return_obs=True, policy=lqr_policy,
+                         policy_params=k, particles=2, **dict(kw, method="tsinf"))  # fmt: skip
+        return closed, replay, closed2, replay2, traj.actions
+
+    closed, replay, closed2, replay2, traj_actions = scores(params, other)
+    np.testing.assert_allclose(closed, replay, rtol=1e-5, atol=1e-6)
     assert np.max(np.abs(np.asarray(closed2) - np.asarray(replay2))) > 1e-3
-    traj = propagate(MODEL, params, KEY, obs, noise, return_obs=True, policy=lqr_policy,
-                     policy_params=k, particles=2, **dict(kw, method="tsinf"))  # fmt: skip
-    assert traj.actions.shape == (5, 2, 4, 1)
+    assert traj_actions.shape == (5, 2, 4, 1)
 
 
 def test_a_planner_ranks_the_extra_candidates_with_its_population():
@@ -132,7 +150,9 @@ def test_a_planner_ranks_the_extra_candidates_with_its_population():
         if name in ("icem", "cem"):
             kw["elites"] = 4
         planner = make_planner(name, **kw)
-        seq, _, info = planner.plan(planner.init(), KEY, None, objective, extra=target[None])
+        plan = jax.jit(lambda: planner.plan(planner.init(), KEY, None, objective,  # noqa: B023
+                                            extra=target[None]))  # fmt: skip
+        seq, _, info = plan()
         if name != "mppi":
             np.testing.assert_allclose(seq, target, atol=1e-6)
         assert float(info.best_return) > -1e-6

@@ -191,10 +191,10 @@ def mpq_policy():
     return MPQ(TASK, cfg, seed=0)
 
 
-def test_the_policy_share_of_the_population_is_honoured(mpq_policy):
+def test_the_policy_share_of_the_population_is_honoured(mpq_policy, mpq):
+    assert mpq.planner_cfg.population == 8  # the same config without the policy
     mpq = mpq_policy
     assert mpq.n_policy == 2 and mpq.planner_cfg.population == 6  # 8 in all, as without it
-    assert MPQ(TASK, small_config()).planner_cfg.population == 8
     s = mpq.state
     state, obs = TASK.reset(jax.random.PRNGKey(3))
     extra = jax.jit(mpq.policy_candidates)(s.params, s.elites, jax.random.PRNGKey(4), obs,

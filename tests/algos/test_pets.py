@@ -21,8 +21,14 @@ TINY = PETSConfig(
 )
 
 
-def test_pets_loop_on_a_pure_jax_task_compiles_each_piece_once():
-    pets = PETS(tasks.make("pendulum-swingup"), TINY, seed=0)
+@pytest.fixture(scope="module")
+def pendulum_pets():
+    """A TINY run on the pendulum, seed 0 (the first test runs it; its programs are reused)."""
+    return PETS(tasks.make("pendulum-swingup"), TINY, seed=0)
+
+
+def test_pets_loop_on_a_pure_jax_task_compiles_each_piece_once(pendulum_pets):
+    pets = pendulum_pets
     rows = [pets.run_episode() for _ in range(3)]
     assert [r["episode"] for r in rows] == [1, 2, 3]
     assert [r["env_steps"] for r in rows] == [200, 400, 600]
@@ -39,12 +45,20 @@ def test_pets_loop_on_a_pure_jax_task_compiles_each_piece_once():
     assert int(np.sum(np.asarray(d.truncated))) == 3
 
 
-def test_same_seed_same_run():
+def test_same_seed_same_run(pendulum_pets):
+    """Two runs built with seed 3 give the same returns (both run on the pendulum run's object:
+    its compiled episodes and fit are reused, and each run's state is its own)."""
+
+    def returns(state):
+        out = []
+        for _ in range(2):
+            state, row = pendulum_pets.iterate(state)
+            out.append(row["return"])
+        return out
+
     a = PETS(tasks.make("pendulum-swingup"), TINY, seed=3)
     b = PETS(tasks.make("pendulum-swingup"), TINY, seed=3)
-    ra = [a.run_episode()["return"] for _ in range(2)]
-    rb = [b.run_episode()["return"] for _ in range(2)]
-    assert ra == rb
+    assert returns(a.state) == returns(b.state)
 
 
 def test_oracle_swings_up_the_cartpole():

@@ -6,6 +6,7 @@ uninterrupted rows; bad input is one line and status 2, nothing written)."""
 import dataclasses
 import json
 import shutil
+import types
 
 import jax
 import jax.numpy as jnp
@@ -26,7 +27,8 @@ from mbrax.algos.metrpo import (
 )
 from mbrax.algos.metrpo_config import METRPOConfig
 from mbrax.cli import main
-from mbrax.cli.metrpo import FIELDS
+from mbrax.cli.metrpo import FIELDS, make_iterate, parse_args
+from mbrax.cli.metrpo import _write_metrics as write_metrics
 from mbrax.data.buffer import buffer_init
 from mbrax.models.ensemble import ModelConfig
 from mbrax.models.fit import FitConfig
@@ -259,14 +261,16 @@ def one_line_error(capsys, argv):
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
+def resumed(tmp_path_factory):
+    """A CLI run of 100 steps, extended by resume to 150 (the run directory the tests read)."""
     out = tmp_path_factory.mktemp("metrpo") / "run"
-    assert main(["train", "metrpo", *CLI, "--steps", "150", "--out", str(out)]) == 0
+    assert main(["train", "metrpo", *CLI, "--steps", "100", "--out", str(out)]) == 0
+    assert main(["train", "metrpo", "--resume", str(out), "--steps", "150", "--quiet"]) == 0
     return out
 
 
-def test_the_run_directory_and_its_rows(reference):
-    rows = metrics_rows(reference)
+def test_the_run_directory_and_its_rows(resumed):
+    rows = metrics_rows(resumed)
     assert list(rows[0]) == list(FIELDS)
     assert [int(r["env_steps"]) for r in rows] == [50, 100, 150]
     for r in rows:
@@ -274,25 +278,35 @@ def test_the_run_directory_and_its_rows(reference):
         assert 0.0 <= float(r["improve_ratio"]) <= 1.0
         for k in ("return", "model_loss", "policy_loss", "value_loss", "wall_s"):
             assert np.isfinite(float(r[k])), k
-    cfg = json.loads((reference / "config.json").read_text())
+    cfg = json.loads((resumed / "config.json").read_text())
     assert cfg["algo"] == "metrpo" and cfg["metrpo"]["improvement_threshold"] == 0.7
-    with np.load(reference / LATEST) as z:
+    with np.load(resumed / LATEST) as z:
         layout = json.loads(z["__header__"].tobytes().decode())["layout"]
     for path in (".buffer.data.obs", ".policy.log_std", ".policy_opt", ".value.layers",
                  ".starts", ".key", ".params.net.layers", ".iterations"):  # fmt: skip
         assert any(k.startswith(path) for k in layout), path
 
 
-def test_a_short_run_extended_by_resume_gives_the_uninterrupted_rows(tmp_path, reference):
-    out = tmp_path / "run"
-    assert main(["train", "metrpo", *CLI, "--steps", "100", "--out", str(out)]) == 0
-    assert main(["train", "metrpo", "--resume", str(out), "--steps", "150", "--quiet"]) == 0
-    assert_same_rows(metrics_rows(out), metrics_rows(reference), COMPARED)
+def test_a_short_run_extended_by_resume_gives_the_uninterrupted_rows(tmp_path, resumed, trained):
+    """The resumed run's rows are those of an uninterrupted one: the CLI's iterations (seed 0)
+    run in this process on the ``trained`` object (the CLI's config is TINY, so its compiled
+    programs are reused), written as the CLI writes metrics.csv."""
+    metrpo = trained[0]
+    assert parse_args(CLI).metrpo == TINY and metrpo.config == TINY
+    k_init, eval_key = jax.random.split(jax.random.PRNGKey(0))  # the CLI's seed 0
+    recorder = types.SimpleNamespace(rows=[])
+    iterate = make_iterate(metrpo, eval_key=eval_key, recorder=recorder)
+    state = metrpo.init(k_init)
+    for _ in range(3):  # 150 steps
+        state, row = iterate(state)
+        recorder.rows.append(row)
+    write_metrics(tmp_path, recorder.rows)
+    assert_same_rows(metrics_rows(resumed), metrics_rows(tmp_path), COMPARED)
 
 
-def test_resume_to_fewer_steps_is_refused(tmp_path, reference, capsys):
+def test_resume_to_fewer_steps_is_refused(tmp_path, resumed, capsys):
     out = tmp_path / "run"
-    shutil.copytree(reference, out)
+    shutil.copytree(resumed, out)
     line = one_line_error(capsys, ["--resume", str(out), "--steps", "100"])
     assert "it has 150 already" in line, line
 

@@ -23,21 +23,47 @@ def ensemble():
     return model, params
 
 
-def test_ensemble_filter_is_minimally_invasive_and_enforces_the_margin(ensemble):
-    model, params = ensemble
-    kappa = 1.5
+KAPPA = 1.5  # the margin of the filter checked on random states
+N = 300  # random states
+LARGER_OBS, LARGER_U = jnp.array([-0.6, 0.5]), jnp.array([1.0])  # one state, three margins
+LARGER_KAPPAS = jnp.array([0.0, 1.0, 3.0])
 
-    def run(obs, u_nom):
+
+@pytest.fixture(scope="module")
+def filtered(ensemble):
+    """The ensemble filter on N random states and nominal actions with kappa = KAPPA, then on
+    one state with the kappas of LARGER_KAPPAS: one compiled program (kappa traced) for both
+    tests below. Returns (obs, u_nom, u_safe, state, info) of the N random ones and
+    (u_safe, info) of the others."""
+    model, params = ensemble
+
+    def run(obs, u_nom, kappa):
         flt = ensemble_cbf_filter(model, params, barrier=wall_barrier, low=-1.0, high=1.0,
                                   gamma=GAMMA, kappa=kappa)  # fmt: skip
         return flt.filter(flt.init(), obs, u_nom)
 
     k1, k2 = jax.random.split(jax.random.PRNGKey(1))
-    obs = jax.random.uniform(k1, (300, 2), minval=jnp.array([-2.0, -1.0]), maxval=jnp.array(
+    obs = jax.random.uniform(k1, (N, 2), minval=jnp.array([-2.0, -1.0]), maxval=jnp.array(
         [-0.05, 1.0]))  # fmt: skip
-    u_nom = jax.random.uniform(k2, (300, 1), minval=-1.0, maxval=1.0)
-    u, state, info = jax.jit(jax.vmap(run))(obs, u_nom)
-    u, info = np.asarray(u), jax.tree.map(np.asarray, info)
+    u_nom = jax.random.uniform(k2, (N, 1), minval=-1.0, maxval=1.0)
+    n = len(LARGER_KAPPAS)
+    u, state, info = jax.jit(jax.vmap(run))(
+        jnp.concatenate([obs, jnp.broadcast_to(LARGER_OBS, (n, 2))]),
+        jnp.concatenate([u_nom, jnp.broadcast_to(LARGER_U, (n, 1))]),
+        jnp.concatenate([jnp.full((N,), KAPPA), LARGER_KAPPAS]),
+    )
+    u, state, info = (jax.tree.map(np.asarray, x) for x in (u, state, info))
+    head, tail = (lambda x: x[:N]), (lambda x: x[N:])
+    return (
+        (obs, u_nom, head(u), jax.tree.map(head, state), jax.tree.map(head, info)),
+        (tail(u), jax.tree.map(tail, info)),
+    )
+
+
+def test_ensemble_filter_is_minimally_invasive_and_enforces_the_margin(ensemble, filtered):
+    model, params = ensemble
+    kappa = KAPPA
+    (obs, u_nom, u, state, info), _ = filtered
 
     # the condition, recomputed by hand from the members at the returned and nominal actions
     def cond(o, a):
@@ -65,20 +91,9 @@ def test_ensemble_filter_is_minimally_invasive_and_enforces_the_margin(ensemble)
     assert int(np.asarray(state.interventions).sum()) == int(info.active.sum())
 
 
-def test_larger_margin_is_more_conservative(ensemble):
-    model, params = ensemble
-    obs, u_nom = jnp.array([-0.6, 0.5]), jnp.array([1.0])
-
-    @jax.jit
-    @jax.vmap
-    def u_for(kappa):
-        flt = ensemble_cbf_filter(model, params, barrier=wall_barrier, low=-1.0, high=1.0,
-                                  gamma=GAMMA, kappa=kappa)  # fmt: skip
-        u, _, info = flt.filter(flt.init(), obs, u_nom)
-        return u[0], info.margin[0]
-
-    u, m = map(np.asarray, u_for(jnp.array([0.0, 1.0, 3.0])))
-    (u0, u1, u2), (m0, m1, m2) = u, m
+def test_larger_margin_is_more_conservative(filtered):
+    _, (u, info) = filtered  # LARGER_OBS and LARGER_U filtered with the kappas 0, 1 and 3
+    (u0, u1, u2), (m0, m1, m2) = u[:, 0], info.margin[:, 0]
     assert m0 == 0.0 and 0 < m1 < m2
     assert u2 < u1 <= u0
 
@@ -112,8 +127,10 @@ def test_margin_keeps_a_biased_model_out_of_the_wall():
                                   gamma=GAMMA, kappa=kappa, offset=1e-3)  # fmt: skip
         return lambda x, u: flt.filter(flt.init(), x, u)
 
-    h0, _ = jax.jit(lambda: wall_episode(filt(0.0)))()
-    h2, feas2 = jax.jit(lambda: wall_episode(filt(1.0)))()
+    # kappa traced: one compiled episode for both filters
+    run = jax.jit(lambda kappa: wall_episode(filt(kappa)))
+    h0, _ = run(jnp.float32(0.0))
+    h2, feas2 = run(jnp.float32(1.0))
     assert np.asarray(h0).min() < 0  # model error walks it through the wall
     assert np.asarray(h2).min() >= 0 and np.asarray(feas2).all()
     assert np.asarray(h2)[-1] < 0.3  # ... while it still gets close

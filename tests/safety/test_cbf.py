@@ -343,7 +343,9 @@ def test_control_affine_from_matches_analytic():
     flt = cbf_filter(dynamics=pend, h=lambda x: 1.0 - x[1], low=-10.0, high=10.0, alpha=2.0)
     xs = jnp.array([[0.0, 0.95], [0.1, 0.95], [1.0, 0.2]])
     us = jnp.array([[1.0], [1.0], [-0.5]])
-    ud, _, info = jax.jit(jax.vmap(lambda x, u: flt.filter(flt.init(), x, u)))(xs, us)
+    # one eager call per state: the QP's program is the one the eager tests below compile too
+    outs = [flt.filter(flt.init(), x, u) for x, u in zip(xs, us, strict=True)]
+    ud, _, info = jax.tree.map(lambda *v: jnp.stack(v), *outs)
     for i in range(3):
         f, g = pend_affine(xs[i])
         a = -g[1:2, 0] / jnp.abs(g[1, 0])  # the filter normalises the row

@@ -44,7 +44,9 @@ def _filters(**kw):
 def test_a_zero_bound_is_the_filter_as_it_was():
     plain, zero = _filters(disturbance=0.0)
     xs = jax.random.uniform(jax.random.PRNGKey(0), (32, 2), minval=-0.6, maxval=0.6)
-    run = lambda f: jax.vmap(lambda x: f.filter(f.init(), x, jnp.ones(1))[0])(xs)
+    # eagerly, one state at a time: the QP's program is then the one of the unbatched eager
+    # calls of the tests below, compiled once for all of them
+    run = lambda f: jnp.stack([f.filter(f.init(), x, jnp.ones(1))[0] for x in xs])
     np.testing.assert_array_equal(run(plain), run(zero))
     with pytest.raises(ValueError, match=">= 0"):
         _filters(disturbance=-0.1)
@@ -181,6 +183,7 @@ def test_pets_passes_the_disturbance_bound_to_its_filter():
                          safety=SafetyConfig(filter="cbf", disturbance=d))  # fmt: skip
         pets = PETS(task, cfg, seed=0)
         obs = jnp.asarray(task.observe(jnp.asarray([0.5, 0.2])))
-        _, info = jax.jit(pets._filter)(pets.params, pets.elites, obs, None, jnp.zeros(1))
+        # eagerly: its QP is the one compiled for the eager filter calls above
+        _, info = pets._filter(pets.params, pets.elites, obs, None, jnp.zeros(1))
         h.append(np.asarray(info.h_next))
     assert np.all(h[1] < h[0])  # the next barrier values are lowered by the robust margin

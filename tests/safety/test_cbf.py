@@ -297,14 +297,15 @@ def test_filter_minimally_invasive_and_safe(form):
     # eager vmap: both forms share one compilation of the (jitted) QP solver
     run = jax.vmap(lambda x, u: flt.filter(flt.init(), x, u))
     u_safe, state, info = run(x, u)
-    ok_nom = jax.jit(jax.vmap(lambda x, u: barrier_condition(form, x, u)))(x, u) >= 0
+    conds = jax.jit(jax.vmap(lambda x, u: barrier_condition(form, x, u)))  # compiled once
+    ok_nom = conds(x, u) >= 0
     assert 5 < int(ok_nom.sum()) < 59  # both cases are exercised
     # (a) nominal action satisfies the condition: returned unchanged, exactly
     np.testing.assert_array_equal(u_safe[ok_nom], u[ok_nom])
     assert np.all(info.delta[ok_nom] == 0) and np.all(state.interventions[ok_nom] == 0)
     # (b) otherwise the output satisfies the (exact) condition to the solver tolerance
     bad = ~ok_nom
-    cond = jax.jit(jax.vmap(lambda x, u: barrier_condition(form, x, u)))(x, u_safe)
+    cond = conds(x, u_safe)
     assert np.all(cond[bad] >= -info.slack[bad, 0] - 1e-5)
     assert np.all(info.slack <= 1e-3) and np.all(info.feasible)
     assert np.all(info.delta[bad] > 0) and np.all(state.interventions[bad] == 1)

@@ -70,8 +70,9 @@ def test_ensemble_filter_is_minimally_invasive_and_enforces_the_margin(ensemble,
         hs = jax.jit(jax.vmap(lambda p: wall_barrier(model.predict(p, o, a)[0])))(params)
         return hs.mean(0) - kappa * hs.std(0) - (1 - GAMMA) * wall_barrier(o)
 
-    c_nom = np.asarray(jax.jit(jax.vmap(cond))(obs, u_nom))[:, 0]
-    c_safe = np.asarray(jax.jit(jax.vmap(cond))(obs, jnp.asarray(u)))[:, 0]
+    conds = jax.jit(jax.vmap(cond))  # one compiled program for both
+    c_nom = np.asarray(conds(obs, u_nom))[:, 0]
+    c_safe = np.asarray(conds(obs, jnp.asarray(u)))[:, 0]
     safe_nom = c_nom >= 0
     assert 20 < safe_nom.sum() < 280
     # nominal action already safe: returned exactly, filter inactive

@@ -50,13 +50,26 @@ def student():
 
 
 def train(agent, state, chunks: int, key):
-    """``chunks`` train chunks; the deterministic policy's mean return after each."""
+    """``chunks`` train chunks; the states after each, and the deterministic policy's mean
+    return after each."""
     envs = agent.envs_init(jax.random.PRNGKey(2))
-    rets = []
+    states, rets = [], []
     for _ in range(chunks):
         state, envs, _ = agent.train_chunk(state, envs)
+        states.append(state)
         rets.append(float(np.mean(np.asarray(evaluate(state, agent.task, key, EPISODES)))))
-    return state, rets
+    return states, rets
+
+
+@pytest.fixture(scope="module")
+def warm(student):
+    """Fine-tuning with a critic warm-up of 100 env steps (two chunks): the agent, its start,
+    and :func:`train`'s 4 chunks from it."""
+    task = tasks.make("point-mass")
+    ft = FinetuneSAC(task, student, SMALL_SAC, FinetuneConfig(critic_warmup_steps=100))
+    start = ft.init(jax.random.PRNGKey(3))
+    states, rets = train(ft, start, 4, jax.random.PRNGKey(7))
+    return ft, start, states, rets
 
 
 def test_the_copied_actor_acts_as_the_student(student):
@@ -79,7 +92,7 @@ def test_the_copied_actor_acts_as_the_student(student):
                                rtol=1e-4)  # fmt: skip
 
 
-def test_finetuning_starts_from_the_students_return_far_above_scratch(student):
+def test_finetuning_starts_from_the_students_return_far_above_scratch(student, warm):
     """After 100 env steps (50 of the imitated policy's, then 50 updates of the critics alone)
     the fine-tuned policy's return is the student's (to 1e-4 relative: the same weights); SAC
     from scratch with the same config is far below it. Without the critic warm-up the same 50
@@ -87,9 +100,7 @@ def test_finetuning_starts_from_the_students_return_far_above_scratch(student):
     task = tasks.make("point-mass")
     key = jax.random.PRNGKey(7)
     student_ret = float(np.mean(evaluate_student(task, student, key, EPISODES)))
-    ft = FinetuneSAC(task, student, SMALL_SAC, FinetuneConfig(critic_warmup_steps=100))
-    start = ft.init(jax.random.PRNGKey(3))
-    state, rets = train(ft, start, 4, key)
+    *_, rets = warm
     assert rets[1] == pytest.approx(student_ret, rel=1e-4)
     assert rets[0] == rets[1]  # the actor moves only after the critic warm-up
     scratch = SAC(task, SMALL_SAC)
@@ -106,12 +117,11 @@ def test_finetuning_starts_from_the_students_return_far_above_scratch(student):
     assert abs(free_rets[1] - student_ret) > 1e-2 * abs(student_ret), (free_rets, student_ret)
 
 
-def test_the_critic_warmup_moves_the_critics_only(student):
-    task = tasks.make("point-mass")
-    ft = FinetuneSAC(task, student, SMALL_SAC, FinetuneConfig(critic_warmup_steps=1000))
-    start = ft.init(jax.random.PRNGKey(3))
-    state, envs, m = ft.train_chunk(start, ft.envs_init(jax.random.PRNGKey(2)))
-    state, envs, m = ft.train_chunk(state, envs)
+def test_the_critic_warmup_moves_the_critics_only(warm):
+    """Two chunks (100 env steps, the warm-up's, up to its last step) from the start move the
+    critics, and leave the actor, the temperature and their optimisers as they were."""
+    _, start, states, _ = warm
+    state = states[1]
     assert int(state.updates) == 51 and int(state.env_steps) == 100
     for name in ("actor", "log_alpha", "actor_opt", "alpha_opt"):
         for a, b in zip(jax.tree.leaves(getattr(start, name)), jax.tree.leaves(getattr(state,

@@ -192,8 +192,11 @@ def test_cli_bad_input_is_one_line_and_status_2(tmp_path, capsys):
 
 
 def test_cli_two_episodes_and_their_resume(tmp_path):
+    """The run's rows and files, and a resume's rows after them; without the evaluation after
+    the last episode (the command's default), a third of the work here: the command's
+    evaluation is test_cli_evaluation_on_a_gymnasium_task's."""
     out = tmp_path / "run"
-    assert main([*CLI, "--steps", "400", "--out", str(out)]) == 0
+    assert main([*CLI, "--steps", "400", "--eval-every", "0", "--out", str(out)]) == 0
     rows = metrics_rows(out)
     assert [r["env_steps"] for r in rows] == ["200", "400"]
     for name in ("config.json", "metrics.csv", "checkpoint.npz", "learning_curve.png"):
@@ -271,20 +274,25 @@ def _training(mz, state, rows):
             jax.tree.leaves((state.replay, state.nets, state.key)))  # fmt: skip
 
 
-def test_evaluation_leaves_the_training_unchanged_and_reports_its_returns():
+def test_evaluation_leaves_the_training_unchanged_and_reports_its_returns(tiny):
     """Three episodes evaluated after each (eval every 20 env steps, the episode's length): the
-    training's rows, replay, networks and key are those of a run without evaluation; each row
-    has the mean and std of 3 evaluation returns, finite; and with the search's noise off the
-    evaluation's returns are the greedy search's (with it on they differ on the same keys)."""
-    task = tasks.make("cartpole-swingup-discrete", episode_len=20)
-    runs = {}
-    for every in (0, 20):
-        mz = MuZero(task, dataclasses.replace(TINY, eval_every=every, eval_episodes=3), seed=0)
-        state, rows = mz.state, []
-        for _ in range(3):
-            state, row = mz.iterate(state)
-            rows.append(row)
-        runs[every] = (mz, state, rows)
+    training's rows, replay, networks and key are those of a run without evaluation (the
+    fixture's, on to 3 episodes); each row has the mean and std of 3 evaluation returns, finite;
+    and with the search's noise off the evaluation's returns are the greedy search's (with it on
+    they differ on the same keys)."""
+    plain, state, row = tiny
+    assert plain.cfg.eval_every == 0
+    rows = [row]
+    for _ in range(2):
+        state, row = plain.iterate(state)
+        rows.append(row)
+    runs = {0: (plain, state, rows)}
+    mz = MuZero(plain.task, dataclasses.replace(TINY, eval_every=20, eval_episodes=3), seed=0)
+    state, rows = mz.state, []
+    for _ in range(3):
+        state, row = mz.iterate(state)
+        rows.append(row)
+    runs[20] = (mz, state, rows)
     (rows0, leaves0), (rows1, leaves1) = (_training(*runs[e]) for e in (0, 20))
     assert rows0 == rows1
     for a, b in zip(leaves0, leaves1, strict=True):
@@ -301,8 +309,10 @@ def test_evaluation_leaves_the_training_unchanged_and_reports_its_returns():
 
 def test_a_greedy_evaluation_from_one_start_state_is_one_return():
     """The chain starts in one cell: without the Gumbel noise every evaluation episode is the
-    same search from the same states, one return whatever the key."""
-    mz = MuZero(chain_task(), dataclasses.replace(TINY, eval_every=10, eval_episodes=4), seed=0)
+    same search from the same states, one return whatever the key (whatever the networks too:
+    the episode is a warm-up one, so no updates follow it and the training is not compiled)."""
+    cfg = dataclasses.replace(TINY, eval_every=10, eval_episodes=4, warmup_episodes=2)
+    mz = MuZero(chain_task(), cfg, seed=0)
     state, row = mz.iterate(mz.state)
     rets = mz.evaluate(state, jax.random.PRNGKey(7), 4)
     assert rets.shape == (4,) and np.all(rets == rets[0]) and row["eval_return_std"] == 0.0

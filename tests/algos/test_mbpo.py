@@ -123,8 +123,9 @@ def test_the_model_buffer_holds_only_branched_rollouts(trained):
 def test_a_rollout_stops_at_k_and_after_a_predicted_termination(trained):
     mbpo, state, *_ = trained
     start = jnp.asarray(np.linspace(-1.5, 1.5, 64)[:, None] * np.array([1.0, 0.0]), jnp.float32)
-    out = mbpo.branch(state.params, state.elites, state.sac.actor, jax.random.PRNGKey(3), start,
-                      jnp.int32(2))  # fmt: skip
+    # jitted: one compilation instead of one per eager primitive
+    out = jax.jit(mbpo.branch)(state.params, state.elites, state.sac.actor, jax.random.PRNGKey(3),
+                               start, jnp.int32(2))  # fmt: skip
     valid, trs = np.asarray(out.valid), jax.tree.map(np.asarray, out.transitions)
     assert valid.shape == (TINY.max_length, 64)
     assert valid[0].all() and not valid[2:].any()  # k = 2 of max_length 3
@@ -155,8 +156,8 @@ def test_the_learned_termination_head_ends_rollouts():
                         jnp.zeros_like(last.bias)))  # fmt: skip
     params = state.params.replace(net=eqx.tree_at(lambda n: n.layers, net, (first, last)))
     start = jnp.zeros((64, 2), jnp.float32)
-    out = mbpo.branch(params, state.elites, state.sac.actor, jax.random.PRNGKey(2), start,
-                      jnp.int32(3))  # fmt: skip
+    out = jax.jit(mbpo.branch)(params, state.elites, state.sac.actor, jax.random.PRNGKey(2),
+                               start, jnp.int32(3))  # fmt: skip
     trs, valid = jax.tree.map(np.asarray, out.transitions), np.asarray(out.valid)
     p0 = jax.tree.map(lambda x: x[0], params)
     logit = jax.jit(jax.vmap(lambda o, a: mbpo.model.forward(p0, o, a).term_logit))(
@@ -196,7 +197,7 @@ def test_a_minibatch_mixes_real_and_model_data_at_the_real_ratio(trained):
     model = mb._replace(data=mb.data._replace(reward=-jnp.ones_like(mb.data.reward),
                                               episode=age.astype(jnp.int32)))  # fmt: skip
     state = state._replace(sac=state.sac._replace(buffer=real), model_buffer=model)
-    batch = mbpo.sample_batch(state, jax.random.PRNGKey(7))
+    batch = jax.jit(mbpo.sample_batch)(state, jax.random.PRNGKey(7))
     bs = TINY.sac.batch_size
     assert batch.obs.shape[0] == bs
     n_real = int(np.sum(np.asarray(batch.reward) > 0))

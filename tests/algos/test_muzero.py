@@ -166,7 +166,8 @@ def policy_entropy_floor(mz, state, key):
     k_e, k_t = jax.random.split(key)
     e = jax.random.randint(k_e, (cfg.batch,), 0, 1)
     t = jnp.floor(jax.random.uniform(k_t, (cfg.batch,)) * rep.length[e]).astype(jnp.int32)
-    tg = jax.vmap(mz.targets, (None, None, None, 0, 0))(state.nets, state.unit, rep, e, t)
+    # jitted: one compilation instead of one per eager primitive
+    tg = jax.jit(jax.vmap(mz.targets, (None, None, None, 0, 0)))(state.nets, state.unit, rep, e, t)
     pi, mask = tg[3], tg[4]
     ent = -jnp.sum(pi * jnp.log(jnp.maximum(pi, 1e-30)), axis=-1)
     return float(jnp.mean(jnp.sum(ent * mask, axis=-1) / (cfg.unroll + 1)))

@@ -302,6 +302,45 @@ class GymStepper:
         return tr
 
 
+def gym_stepper(env, key: PRNGKey, env_steps: int, episode: int) -> GymStepper:
+    """A :class:`GymStepper` on ``env`` for a run at ``env_steps`` whose state holds ``key``: a
+    new episode (the environment cannot be checkpointed, so a resumed run starts one) with the
+    id ``episode`` (the one after the run's newest: ``data.buffer.next_episode``), its resets
+    seeded and its acting key (``stepper.key``) drawn from ``key`` and ``env_steps``."""
+    k = jax.random.fold_in(key, env_steps)
+    k_seed, k_act = jax.random.split(k)
+    stepper = GymStepper(env, int(jax.random.randint(k_seed, (), 0, 2**31 - 1)), episode)
+    stepper.key = k_act  # the acting key: step i's is fold_in(key, i)
+    stepper.at = env_steps  # the run's env steps when the stepper was last handed back
+    return stepper
+
+
+def run_gym_steps(state, stepper: GymStepper, steps: int, env_steps: int, act, learn):
+    """``steps`` steps of ``stepper``'s environment from env step ``env_steps``: per step
+    ``act(state, i, obs) -> action`` (one jitted call), the environment stepped in Python,
+    then ``learn(state, transition) -> (state, metrics, learned)`` (one jitted call, ``state``
+    donated). Returns the state and, like a compiled chunk, the metrics' means over the steps
+    that learned (zeros when none did) and the mean reward. The input state is copied first, so
+    it stays valid (and no leaf aliases another under donation)."""
+    state = jax.tree.map(jnp.copy, state)
+    sums, learned, rewards = None, 0, []
+    for i in range(steps):
+        action = act(state, env_steps + i, stepper.observe())
+        tr = stepper.step(np.asarray(action))
+        rewards.append(float(tr.reward))
+        state, metrics, on = learn(state, tr)
+        metrics, on = jax.device_get((metrics, on))
+        if sums is None:
+            sums = dict.fromkeys(metrics, 0.0)
+        if on:
+            learned += 1
+            for k, v in metrics.items():
+                sums[k] += float(v)
+    out = {k: v / max(learned, 1) for k, v in (sums or {}).items()}
+    out.update(reward=float(np.mean(rewards)) if rewards else 0.0, learned=learned)
+    return state, out
+
+
 def _stack(rows, episode_id, spec) -> Transition:
     col = lambda i, dtype: np.asarray([r[i] for r in rows], dtype)
     return Transition(
@@ -327,6 +366,8 @@ __all__ = [
     "episode",
     "first_non_finite",
     "gym_episode",
+    "gym_stepper",
+    "run_gym_steps",
     "run_steps",
     "sequence_actor",
     "uniform_actor",

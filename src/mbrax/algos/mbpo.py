@@ -44,11 +44,17 @@ import numpy as np
 from mbrax import acting
 from mbrax.algos.mbpo_config import PRESETS, MBPOConfig
 from mbrax.algos.mbpo_plan import PlanActing
-from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init, sample_transitions
+from mbrax.data.buffer import (
+    ReplayBuffer,
+    buffer_add,
+    buffer_init,
+    next_episode,
+    sample_transitions,
+)
 from mbrax.models.build import build_model
 from mbrax.models.ensemble import EnsembleParams
 from mbrax.models.fit import FitResult, fit
-from mbrax.policies.sac import SAC, SACState, evaluate, gym_evaluate, gym_stepper, run_gym_steps
+from mbrax.policies.sac import SAC, SACState, evaluate, gym_evaluate
 from mbrax.tasks.base import Task
 from mbrax.types import Array, PRNGKey, Transition
 
@@ -295,18 +301,22 @@ class MBPO:
         ``init_steps``, then SAC's stochastic actor), the environment's step in Python and one
         jitted call adding the transition to the real buffer and running the G updates; the
         metrics of :meth:`train_chunk`. The environment is held on this object between calls
-        (:func:`mbrax.policies.sac.gym_stepper`): a state that does not continue its last
+        (:func:`mbrax.acting.gym_stepper`): a state that does not continue its last
         chunk (a resumed run) starts a new episode."""
         cfg, sac = self.config, self.sac
         n = int(state.sac.env_steps)
         if self._stepper is None or self._stepper.at != n:
-            self._stepper = gym_stepper(self.task, state.key, state.sac.buffer, n)
+            self._stepper = acting.gym_stepper(
+                self.task, state.key, n, next_episode(state.sac.buffer)
+            )
         stepper, init = self._stepper, cfg.init_steps
 
         def act(st, i, obs):
             return sac.gym_act(st.sac.actor, stepper.key, np.int32(i), obs, np.bool_(i < init))
 
-        state, out = run_gym_steps(state, stepper, cfg.model_train_freq, n, act, self.gym_learn)
+        state, out = acting.run_gym_steps(
+            state, stepper, cfg.model_train_freq, n, act, self.gym_learn
+        )
         stepper.at = n + cfg.model_train_freq
         out.update(env_steps=state.sac.env_steps, updates=state.sac.updates,
                    policy_plans=np.nan)  # fmt: skip

@@ -98,6 +98,13 @@ def episode_transitions(buf: ReplayBuffer, episode: int) -> Transition:
     return jax.tree.map(lambda x: np.asarray(x)[keep], buf.data)
 
 
+def next_episode(buf: ReplayBuffer) -> int:
+    """The id after that of the newest transition's episode (0 for an empty buffer)."""
+    if not int(buf.size):
+        return 0
+    return int(buf.data.episode[(int(buf.ptr) - 1) % buf.capacity]) + 1
+
+
 def sample_transitions(buf: ReplayBuffer, key: PRNGKey, batch_size: int) -> Transition:
     """``batch_size`` transitions drawn uniformly (with replacement) from the valid entries."""
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buf.size, 1))

@@ -42,7 +42,13 @@ import numpy as np
 import optax
 
 from mbrax import acting
-from mbrax.data.buffer import ReplayBuffer, buffer_add, buffer_init, sample_transitions
+from mbrax.data.buffer import (
+    ReplayBuffer,
+    buffer_add,
+    buffer_init,
+    next_episode,
+    sample_transitions,
+)
 from mbrax.models.nn import MLP
 from mbrax.policies import networks as nets
 from mbrax.tasks.base import Task
@@ -373,8 +379,9 @@ class SAC:
         return state, metrics, learn
 
     def stepper(self, env, state: SACState) -> acting.GymStepper:
-        """The training loop's hold on the Python-stepped ``env``: :func:`gym_stepper`."""
-        return gym_stepper(env, state.key, state.buffer, int(state.env_steps))
+        """The training loop's hold on the Python-stepped ``env``: :func:`mbrax.acting.gym_stepper`
+        (a new episode, the one after the buffer's newest)."""
+        return acting.gym_stepper(env, state.key, int(state.env_steps), next_episode(state.buffer))
 
     def gym_chunk(self, state: SACState, stepper: acting.GymStepper):
         """``chunk_steps`` steps of the Python-stepped environment held by ``stepper``
@@ -389,51 +396,10 @@ class SAC:
             return self.gym_act(s.actor, stepper.key, np.int32(i), obs, np.bool_(i < warmup))
 
         n = int(state.env_steps)
-        state, out = run_gym_steps(state, stepper, cfg.chunk_steps, n, act, self.gym_learn)
+        state, out = acting.run_gym_steps(state, stepper, cfg.chunk_steps, n, act, self.gym_learn)
         stepper.at = n + cfg.chunk_steps
         out.update(env_steps=state.env_steps, updates=state.updates)
         return state, out
-
-
-def gym_stepper(env, key: PRNGKey, buffer: ReplayBuffer, env_steps: int) -> acting.GymStepper:
-    """A :class:`mbrax.acting.GymStepper` on ``env`` for a run at ``env_steps`` whose state
-    holds ``key`` and ``buffer``: a new episode (the environment cannot be checkpointed, so a
-    resumed run starts one), its id the one after the buffer's newest, its resets seeded and
-    its acting key (``stepper.key``) drawn from ``key`` and ``env_steps``."""
-    k = jax.random.fold_in(key, env_steps)
-    k_seed, k_act = jax.random.split(k)
-    size = int(buffer.size)
-    episode = int(buffer.data.episode[(int(buffer.ptr) - 1) % buffer.capacity]) + 1 if size else 0
-    stepper = acting.GymStepper(env, int(jax.random.randint(k_seed, (), 0, 2**31 - 1)), episode)
-    stepper.key = k_act  # the acting key: step i's is fold_in(key, i)
-    stepper.at = env_steps  # the run's env steps when the stepper was last handed back
-    return stepper
-
-
-def run_gym_steps(state, stepper: acting.GymStepper, steps: int, env_steps: int, act, learn):
-    """``steps`` steps of ``stepper``'s environment from env step ``env_steps``: per step
-    ``act(state, i, obs) -> action`` (one jitted call), the environment stepped in Python,
-    then ``learn(state, transition) -> (state, metrics, learned)`` (one jitted call, ``state``
-    donated). Returns the state and, like a compiled chunk, the metrics' means over the steps
-    that learned (zeros when none did) and the mean reward. The input state is copied first, so
-    it stays valid (and no leaf aliases another under donation)."""
-    state = jax.tree.map(jnp.copy, state)
-    sums, learned, rewards = None, 0, []
-    for i in range(steps):
-        action = act(state, env_steps + i, stepper.observe())
-        tr = stepper.step(np.asarray(action))
-        rewards.append(float(tr.reward))
-        state, metrics, on = learn(state, tr)
-        metrics, on = jax.device_get((metrics, on))
-        if sums is None:
-            sums = dict.fromkeys(metrics, 0.0)
-        if on:
-            learned += 1
-            for k, v in metrics.items():
-                sums[k] += float(v)
-    out = {k: v / max(learned, 1) for k, v in (sums or {}).items()}
-    out.update(reward=float(np.mean(rewards)) if rewards else 0.0, learned=learned)
-    return state, out
 
 
 def deterministic_actor(net: MLP, task: Task) -> acting.Actor:
@@ -487,4 +453,4 @@ def evaluate(state: SACState, task: Task, key: PRNGKey, episodes: int) -> Array:
 
 
 __all__ = ["SAC", "SACConfig", "SACState", "critic_target", "deterministic_actor", "evaluate",
-           "gym_evaluate", "gym_stepper", "run_gym_steps"]  # fmt: skip
+           "gym_evaluate"]  # fmt: skip

@@ -182,6 +182,7 @@ def report(rows: list[dict], seeds, loads, command: str, day: str, commit: str) 
         "keeps the pole up over the horizon scores the same: nothing in the objective keeps "
         "the cart near the centre or slow, and the exact model, rail and all, does no better "
         "than the models without it.",
+        *_horizon_lines(rows),
         *(
             [f"Not run yet: {'; '.join(missing)} (run the command again to go on)."]
             if missing
@@ -189,6 +190,24 @@ def report(rows: list[dict], seeds, loads, command: str, day: str, commit: str) 
         ),
     ]
     return "\n".join(lines)
+
+
+def _horizon_lines(rows: list[dict]) -> list[str]:
+    """What doubling the horizon changes, from the exact model's runs at 25 and 50 steps."""
+    by = {h: [r for r in rows if r["variant"] == name] for name, _, _, h in VARIANTS
+          if name.startswith("exact")}  # fmt: skip
+    if not by.get(50):
+        return []
+    mean = {h: np.mean([r["return"] for r in rs]) for h, rs in by.items() if rs}
+    rail = sum(r["terminated"] and abs(r["end_x"]) >= 0.99 * RAIL for r in by[50])
+    return [
+        "",
+        f"Exact model, horizon 50 (2 s): mean return {mean[50]:.0f} over {len(by[50])} seed(s) "
+        f"against {mean.get(25, float('nan')):.0f} at 25; {rail} of those episodes still ended "
+        "at a rail end: the longer horizon delays the drift towards a rail end, and where an "
+        "episode still ends there it does not stop it; a value of the state beyond the horizon "
+        "does (section pets_critic_pendulum).",
+    ]
 
 
 def main() -> None:

@@ -205,8 +205,8 @@ def _horizon_lines(rows: list[dict]) -> list[str]:
         f"Exact model, horizon 50 (2 s): mean return {mean[50]:.0f} over {len(by[50])} seed(s) "
         f"against {mean.get(25, float('nan')):.0f} at 25; {rail} of those episodes still ended "
         "at a rail end: the longer horizon delays the drift towards a rail end, and where an "
-        "episode still ends there it does not stop it; a value of the state beyond the horizon "
-        "does (section pets_critic_pendulum).",
+        "episode still ends there it does not stop it (section pets_critic_pendulum adds a "
+        "learned value of the state beyond the horizon).",
     ]
 
 

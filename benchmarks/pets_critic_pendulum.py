@@ -160,6 +160,10 @@ def report(runs: list[dict], command: str, date: str, commit: str, steps: int) -
         "",
         f"A return of at least {SOLVED:.0f} within {steps:,} env steps on {len(solved)} of "
         f"{len(runs)} seeds (without the critic, `pets_registry`: 0 of 3, best 274-417).",
+        "The critic's mean Q on its last minibatches: "
+        + ", ".join(f"{r['rows'][-1]['q']:.0f}" for r in runs)
+        + f" (a discounted alive bonus is at most 1 / (1 - {SAC_CONFIG.discount}) = "
+        f"{1 / (1 - SAC_CONFIG.discount):.0f}; SAC's soft Q adds the entropy bonus).",
     ]
     return "\n".join(lines)
 

@@ -275,6 +275,8 @@ class GymStepper:
         self.episode = int(episode)  # the id of the running (or next) episode
         self.obs: np.ndarray | None = None
         self.t = 0
+        self.key = None  # the acting key of the run that holds it (gym_stepper)
+        self.at = 0  # the run's env steps when the stepper was last handed back
 
     def observe(self) -> np.ndarray:
         if self.obs is None:
@@ -310,8 +312,7 @@ def gym_stepper(env, key: PRNGKey, env_steps: int, episode: int) -> GymStepper:
     k = jax.random.fold_in(key, env_steps)
     k_seed, k_act = jax.random.split(k)
     stepper = GymStepper(env, int(jax.random.randint(k_seed, (), 0, 2**31 - 1)), episode)
-    stepper.key = k_act  # the acting key: step i's is fold_in(key, i)
-    stepper.at = env_steps  # the run's env steps when the stepper was last handed back
+    stepper.key, stepper.at = k_act, env_steps  # the acting key: step i's is fold_in(key, i)
     return stepper
 
 

@@ -54,7 +54,7 @@ from mbrax.data.buffer import (
 from mbrax.models.build import build_model
 from mbrax.models.ensemble import EnsembleParams
 from mbrax.models.fit import FitResult, fit
-from mbrax.policies.sac import SAC, SACState, evaluate, gym_evaluate
+from mbrax.policies.sac import SAC, SACState, add_transition, evaluate, gym_evaluate, learn_if
 from mbrax.tasks.base import Task
 from mbrax.types import Array, PRNGKey, Transition
 
@@ -250,10 +250,8 @@ class MBPO:
             s, metrics = sac.updates(state.sac, sample, cfg.updates_per_step)
             return state._replace(sac=s), metrics
 
-        no_metrics = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
-                                  jax.eval_shape(learn, state)[1])  # fmt: skip
         on = state.model_buffer.size > 0
-        state, metrics = jax.lax.cond(on, learn, lambda s: (s, no_metrics), state)
+        state, metrics = learn_if(on, learn, state)
         return state, metrics, on
 
     def _train_chunk(self, state: MBPOState) -> tuple[MBPOState, dict]:
@@ -291,10 +289,7 @@ class MBPO:
     def _gym_learn(self, state: MBPOState, tr: Transition):
         """One real transition (no leading axis) into the real buffer, then the G updates once
         there are model rollouts: ``(state, metrics, learned)``."""
-        s = state.sac
-        batch = jax.tree.map(lambda x: jnp.asarray(x)[None], tr)
-        s = s._replace(buffer=buffer_add(s.buffer, batch), env_steps=s.env_steps + 1)
-        return self._learn_when_ready(state._replace(sac=s))
+        return self._learn_when_ready(state._replace(sac=add_transition(state.sac, tr)))
 
     def gym_chunk(self, state: MBPOState) -> tuple[MBPOState, dict]:
         """F steps of the Python-stepped environment: per step one jitted act (random until

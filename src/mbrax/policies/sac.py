@@ -331,9 +331,6 @@ class SAC:
     def _train_chunk(self, state: SACState, envs: acting.EnvsState):
         cfg = self.config
         start = max(cfg.warmup_steps, 1)
-        no_metrics = jax.tree.map(
-            lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(self._update_many, state)[1]
-        )
 
         def step(carry, _):
             state, envs = carry
@@ -345,9 +342,7 @@ class SAC:
                 buffer=buffer_add(state.buffer, trs), env_steps=state.env_steps + cfg.n_envs
             )
             learn = state.env_steps >= start
-            state, metrics = jax.lax.cond(
-                learn, self._update_many, lambda s: (s, no_metrics), state
-            )
+            state, metrics = learn_if(learn, self._update_many, state)
             return (state, envs), (metrics, learn, jnp.mean(trs.reward))
 
         (state, envs), (metrics, learned, reward) = jax.lax.scan(
@@ -367,15 +362,9 @@ class SAC:
     def _gym_learn(self, state: SACState, tr: Transition):
         """One transition (no leading axis) into the buffer, then the updates once the warm-up
         is in: ``(state, metrics, learned)``, the metrics zeros when it is not."""
-        cfg = self.config
-        batch = jax.tree.map(lambda x: jnp.asarray(x)[None], tr)
-        state = state._replace(buffer=buffer_add(state.buffer, batch),
-                               env_steps=state.env_steps + 1)  # fmt: skip
-        learn = state.env_steps >= max(cfg.warmup_steps, 1)
-        no_metrics = jax.tree.map(
-            lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(self._update_many, state)[1]
-        )
-        state, metrics = jax.lax.cond(learn, self._update_many, lambda s: (s, no_metrics), state)
+        state = add_transition(state, tr)
+        learn = state.env_steps >= max(self.config.warmup_steps, 1)
+        state, metrics = learn_if(learn, self._update_many, state)
         return state, metrics, learn
 
     def stepper(self, env, state: SACState) -> acting.GymStepper:
@@ -400,6 +389,21 @@ class SAC:
         stepper.at = n + cfg.chunk_steps
         out.update(env_steps=state.env_steps, updates=state.updates)
         return state, out
+
+
+def learn_if(pred: Array, update, state):
+    """``update(state) -> (state, metrics)`` where the traced ``pred`` holds, else ``state`` as
+    it is and metrics of zeros of the same shapes (one ``lax.cond``)."""
+    shapes = jax.eval_shape(update, state)[1]
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    return jax.lax.cond(pred, update, lambda s: (s, zeros), state)
+
+
+def add_transition(state: SACState, tr: Transition) -> SACState:
+    """``state`` with one transition (no leading axis, as a Python-stepped env gives it) added
+    to its buffer and its env steps counted."""
+    batch = jax.tree.map(lambda x: jnp.asarray(x)[None], tr)
+    return state._replace(buffer=buffer_add(state.buffer, batch), env_steps=state.env_steps + 1)
 
 
 def deterministic_actor(net: MLP, task: Task) -> acting.Actor:
@@ -452,5 +456,5 @@ def evaluate(state: SACState, task: Task, key: PRNGKey, episodes: int) -> Array:
     return _evaluate(state.actor, task, key, int(episodes))
 
 
-__all__ = ["SAC", "SACConfig", "SACState", "critic_target", "deterministic_actor", "evaluate",
-           "gym_evaluate"]  # fmt: skip
+__all__ = ["SAC", "SACConfig", "SACState", "add_transition", "critic_target",
+           "deterministic_actor", "evaluate", "gym_evaluate", "learn_if"]  # fmt: skip
